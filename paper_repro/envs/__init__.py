@@ -1,0 +1,80 @@
+"""Simulated stand-ins for the paper's manipulation tasks (MuJoCo + dm_control).
+
+    env = envs.make("lift", seed=0, obs="low_dim")   # a dm_env.Environment
+    expert = envs.scripted_expert(env, seed=0)
+    ts = env.reset()
+    while not ts.last():
+        ts = env.step(expert(ts))
+    env.is_success()
+
+To add a task: write ``envs/<task>.py`` with a :class:`base.ManipulationEnv` subclass decorated
+``@register("<task>")`` (imitate ``lift.py``), and add its module name to ``_TASK_MODULES``.
+
+Seeds: demonstrations use episode seeds in ``[DEMO_SEED_OFFSET, EVAL_SEED_OFFSET)``,
+evaluation rollouts use seeds from ``EVAL_SEED_OFFSET`` on, so no evaluation episode is
+ever a training demonstration.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+import dm_env
+import numpy as np
+
+from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register
+
+DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
+EVAL_SEED_OFFSET = 1_000_000  # evaluation episode seeds start here
+
+_TASK_MODULES = ("lift",)
+for _mod in _TASK_MODULES:
+    importlib.import_module(f"{__name__}.{_mod}")
+
+TASKS: tuple[str, ...] = tuple(REGISTRY)
+
+__all__ = ["CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET", "TASKS", "ManipulationEnv",
+           "make", "register", "scripted_expert"]
+
+
+def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> ManipulationEnv:
+    """Build a task environment.
+
+    Args:
+        task: one of :data:`TASKS`.
+        seed: episode RNG seed (``env.reset(seed=s)`` re-seeds later).
+        obs: ``"low_dim"`` or ``"image"``.
+        **knobs: overrides of the task's difficulty knobs (fields of ``<Task>.Knobs``).
+
+    Raises:
+        ValueError: unknown task, obs mode or knob.
+    """
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
+    return REGISTRY[task](seed=seed, obs=obs, **knobs)
+
+
+def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeStep], np.ndarray]:
+    """A privileged scripted expert for ``env``: ``expert(ts) -> action`` (A,) float32.
+
+    It plans from the simulator state at the first timestep of each episode (and re-plans
+    at phase boundaries), with its own RNG (``seed``: int, sequence of ints or None for
+    fresh entropy) for waypoints, speeds and modes. Once its plan is done it holds still.
+    """
+    rng = np.random.default_rng(seed)
+    plan = None
+    last = None
+
+    def expert(ts: dm_env.TimeStep) -> np.ndarray:
+        nonlocal plan, last
+        if plan is None or ts.first():
+            plan = env.make_expert(rng)
+            last = None
+        a = next(plan, None)
+        if a is None:  # plan finished: hold the last command
+            a = last
+        last = a
+        return np.asarray(a, dtype=np.float32)
+
+    return expert

@@ -1,0 +1,92 @@
+"""Lift: pick a cube up off the table (robomimic Lift stand-in).
+
+A cube lies at a random position and yaw. Success: the cube is held between both pads with
+its centre more than ``LIFT_HEIGHT`` above the table. The expert grasps across either of the
+cube's two face axes (wrist yaws 90 deg apart: two modes) at a random speed.
+
+Observation ``"object"`` (10,): cube position (3), cube quaternion (x, y, z, w) (4),
+eef position minus cube position (3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from paper_repro.envs import base
+
+CUBE_HALF = 0.02  # m, half side of the cube
+CUBE_RANGE = 0.08  # m, cube x and y uniform in [-CUBE_RANGE, CUBE_RANGE]
+LIFT_HEIGHT = 0.10  # m, cube centre height above the table that counts as lifted
+TIME_LIMIT = 8.0  # s (160 control steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class LiftKnobs:
+    cube_half: float = CUBE_HALF
+    cube_range: float = CUBE_RANGE
+    lift_height: float = LIFT_HEIGHT
+    time_limit: float = TIME_LIMIT
+
+
+def pose_obs(pos, quat_wxyz, eef) -> np.ndarray:
+    """(10,) object position, quaternion (x, y, z, w) and ``eef - position``."""
+    w, x, y, z = quat_wxyz
+    return np.array([*pos, x, y, z, w, *(np.asarray(eef) - pos)])
+
+
+@base.register("lift")
+class Lift(base.ManipulationEnv):
+    """Cube lifting with one floating gripper; action (5,) = (x, y, z, yaw, grip)."""
+
+    Knobs = LiftKnobs
+    SCENE = {"agentview_pos": (-0.32, 0.0, 0.34)}
+
+    def _build(self, root):
+        k = self.knobs
+        h = k.cube_half
+        base.add_free_body(root, "cube", [dict(type="box", size=(h, h, h),
+                                               rgba=(0.8, 0.15, 0.1, 1), density=800)])
+        spec = base.GripperSpec("robot0", home=(-0.1, 0.0, 0.2), low=(-0.25, -0.25, 0.015),
+                                high=(0.25, 0.25, 0.35))
+        return [base.add_gripper(root, spec)]
+
+    def _init_episode(self, rng):
+        k = self.knobs
+        xy = rng.uniform(-k.cube_range, k.cube_range, 2)
+        yaw = rng.uniform(-math.pi / 4, math.pi / 4)
+        base.set_free_pose(self.model, self.data, "cube", (*xy, k.cube_half), yaw)
+
+    def cube_pose(self) -> np.ndarray:
+        return base.free_pose(self.model, self.data, "cube")
+
+    def _object_obs(self):
+        p = self.cube_pose()
+        return pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+
+    def is_success(self) -> bool:
+        lifted = self.cube_pose()[2] > self.knobs.lift_height
+        return bool(lifted and self.grippers[0].touching(self.data, self.geom_ids("cube")) == 2)
+
+    def make_expert(self, rng):
+        g = self.grippers[0]
+        p = self.cube_pose()
+        yaw0 = base.quat_to_yaw(p[3:])
+        face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
+        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2, 2), key=abs)
+        speed = rng.uniform(0.15, 0.35)
+        start = g.pose(self.data)
+        grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
+                          max(p[2], base.FINGER_HALF[2] + 0.004) + rng.uniform(0, 0.006), yaw])
+        pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.05, 0.12), 0.0]
+        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
+        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
+        yield from base.wait_until_reached(self, 0, grasp, 0.0)
+        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
+        yield from base.hold(grasp, 1.0, 0.2)
+        up = np.array([*(grasp[:2] + rng.uniform(-0.05, 0.05, 2)),
+                       rng.uniform(0.18, 0.25), yaw + rng.uniform(-0.3, 0.3)])
+        yield from base.move(grasp, up, 1.0, base.travel_time(grasp, up, speed))
+        yield from base.hold(up, 1.0, 1.0)

@@ -1,0 +1,145 @@
+"""Smoke tests over every registered task, plus task-specific physics checks."""
+
+import numpy as np
+import pytest
+
+from paper_repro import envs
+
+EXPERT_SEEDS = (0, 1, 2)
+
+
+def _mid_action(env):
+    spec = env.action_spec()
+    a = (spec.minimum + spec.maximum) / 2
+    a[2::5] = spec.maximum[2::5] * 0.6  # stay well above the table
+    return a.astype(np.float32)
+
+
+def _rollout(env, seed, n_steps=None):
+    ts = env.reset(seed=seed)
+    expert = envs.scripted_expert(env, seed=[seed, 1])
+    steps = 0
+    while not ts.last() and (n_steps is None or steps < n_steps):
+        ts = env.step(expert(ts))
+        steps += 1
+    return ts
+
+
+def test_unknown_task_lists_known():
+    with pytest.raises(ValueError, match="known tasks: .*lift"):
+        envs.make("no_such_task")
+
+
+def test_unknown_knob_and_obs_mode():
+    with pytest.raises(ValueError, match="known knobs"):
+        envs.make("lift", not_a_knob=1.0)
+    with pytest.raises(ValueError, match="obs must be one of"):
+        envs.make("lift", obs="depth")
+
+
+def test_seed_ranges_are_disjoint():
+    assert envs.DEMO_SEED_OFFSET < envs.EVAL_SEED_OFFSET
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_task_smoke(task):
+    env = envs.make(task, seed=0)
+    ts = env.reset()
+    assert ts.first()
+    spec = env.observation_spec()
+    assert set(spec) == set(ts.observation)
+    for _ in range(3):
+        ts = env.step(_mid_action(env))
+        for key, s in spec.items():
+            s.validate(ts.observation[key])
+            assert ts.observation[key].dtype == np.float32
+        assert ts.reward in (0.0, 1.0)
+    assert isinstance(env.is_success(), bool)
+    a_spec = env.action_spec()
+    assert a_spec.shape == (5 * len(env.grippers),) and a_spec.dtype == np.float32
+    assert "robot0_eef_pos" in spec and spec["robot0_eef_quat"].shape == (4,)
+    assert spec["robot0_gripper_qpos"].shape == (2,)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_image_observations(task):
+    env = envs.make(task, seed=0, obs="image")
+    ts = env.reset()
+    spec = env.observation_spec()
+    images = [k for k in ts.observation if k.endswith("_image")]
+    assert "agentview_image" in images and "robot0_eye_in_hand_image" in images
+    for key in images:
+        img = ts.observation[key]
+        assert img.shape == (84, 84, 3) and img.dtype == np.uint8
+        assert img.std() > 5  # not a blank frame
+        spec[key].validate(img)
+    ts = env.step(_mid_action(env))
+    assert ts.observation["agentview_image"].shape == (84, 84, 3)
+    env.close()
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_deterministic_reset(task):
+    a, b = envs.make(task, seed=7), envs.make(task, seed=7)
+    obs_a, obs_b = a.reset().observation, b.reset().observation
+    for key in obs_a:
+        np.testing.assert_array_equal(obs_a[key], obs_b[key])
+    np.testing.assert_array_equal(a.reset(seed=3).observation["object"],
+                                  b.reset(seed=3).observation["object"])
+    assert not np.array_equal(a.reset(seed=4).observation["object"],
+                              b.reset(seed=5).observation["object"])
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_state_round_trip(task):
+    env = envs.make(task, seed=0)
+    _rollout(env, seed=0, n_steps=30)
+    state = env.get_state()
+    assert state.dtype == np.float64 and state.ndim == 1
+    actions = [_mid_action(env) for _ in range(5)]
+    after = [env.step(a).observation for a in actions]
+    other = envs.make(task, seed=99)
+    other.reset()
+    other.set_state(state)
+    np.testing.assert_array_equal(other.get_state(), state)
+    for a, ref in zip(actions, after, strict=True):
+        obs = other.step(a).observation
+        for key in ref:
+            np.testing.assert_array_equal(obs[key], ref[key])
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_expert_succeeds(task):
+    env = envs.make(task)
+    for seed in EXPERT_SEEDS:
+        ts = _rollout(env, seed)
+        assert ts.last()
+        assert env.is_success(), f"{task}: expert failed on seed {seed}"
+        assert ts.reward == 1.0
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_time_limit_truncates(task):
+    env = envs.make(task, seed=0, time_limit=0.5)
+    ts = env.reset()
+    for _ in range(10):
+        ts = env.step(_mid_action(env))
+    assert ts.last() and ts.discount == 1.0 and not env.is_success()
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_bad_actions_raise(task):
+    env = envs.make(task, seed=0)
+    env.reset()
+    good = _mid_action(env)
+    bad_nan = good.copy()
+    bad_nan[0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        env.step(bad_nan)
+    with pytest.raises(ValueError, match=r"shape \(\d+,\)"):
+        env.step(good[:-1])
+    with pytest.raises(ValueError, match="dtype"):
+        env.step(good.astype(np.int64))
+    clipped = good.copy()
+    clipped[0] = 1e3  # out of bounds: clipped, not an error
+    env.step(clipped)
