@@ -1,0 +1,290 @@
+"""Demonstrations: reading robomimic-layout HDF5, sequence windows, min/max normalisation.
+
+File layout (ours and robomimic's ``low_dim.hdf5`` / ``image.hdf5``)::
+
+    data/                 attrs: total, env_args (JSON)
+      demo_<i>/           attrs: num_samples
+        obs/<key>         (T, ...)   low-dim float, or ``*_image`` uint8 (T, H, W, 3)
+        actions           (T, Da)
+        rewards, dones    (T,)       optional
+        states            (T, Ds)    optional
+    mask/<split>          array of demo names as bytes, e.g. mask/train, mask/valid
+
+Windows follow Diffusion Policy's ``SequenceSampler``: a window is ``horizon`` consecutive
+steps starting at ``s`` with ``-pad_before <= s <= T - horizon + pad_after``; steps outside the
+episode repeat its first / last frame. The observations of a window are its first
+``n_obs_steps`` steps and the actions all ``horizon`` steps, so the action chunk starts at the
+first observed step (the current step is ``n_obs_steps - 1`` into the chunk).
+
+Normalisation follows Diffusion Policy's ``LinearNormalizer`` in ``limits`` mode: per dimension
+``y = x * scale + offset`` maps ``[min, max]`` to ``[-1, 1]``; a dimension whose range is below
+``1e-4`` keeps ``scale = 1`` and is shifted so its value maps to 0. Images map ``uint8`` to
+float ``[0, 1]`` (``scale = 1/255``); the image encoder standardises further.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch import nn
+
+IMAGE_SUFFIX = "_image"
+RANGE_EPS = 1e-4
+
+
+def is_image_key(key: str) -> bool:
+    """Whether an observation key holds camera images (``uint8`` ``(H, W, 3)`` per step)."""
+    return key.endswith(IMAGE_SUFFIX)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _demo_index(name: str) -> int:
+    try:
+        return int(name.split("_", 1)[1])
+    except (IndexError, ValueError):
+        raise ValueError(f"demo group {name!r} is not named demo_<integer>") from None
+
+
+def read_episodes(
+    path: str | os.PathLike,
+    obs_keys: Sequence[str] | None = None,
+    split: str | None = None,
+) -> list[dict]:
+    """Read demonstrations from a robomimic-layout HDF5 file.
+
+    Args:
+        path: the ``.hdf5`` file.
+        obs_keys: observation keys to read; ``None`` reads every key of the first demo.
+        split: name of a filter key under ``mask/`` (``"train"``, ``"valid"``, ...);
+            ``None`` reads all demos.
+
+    Returns:
+        Episodes sorted by demo index, each
+        ``{"name": str, "obs": {key: (T, ...)}, "actions": (T, Da) float32}`` plus
+        ``"rewards"``, ``"dones"`` (``(T,)``) and ``"states"`` ``(T, Ds)`` where the file has
+        them. Low-dim observations are float32; images keep their stored dtype (uint8).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: not an HDF5 file, no ``data`` group, no demos, inconsistent lengths.
+        KeyError: unknown observation key or split (the message lists the available ones).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"demonstration file not found: {path}")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"not an HDF5 file: {path}")
+    with h5py.File(path, "r") as f:
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise ValueError(f"{path} has no 'data' group (not a robomimic-layout file)")
+        data = f["data"]
+        names = sorted((n for n in data if n.startswith("demo_")), key=_demo_index)
+        if split is not None:
+            masks = sorted(f["mask"]) if "mask" in f else []
+            if split not in masks:
+                raise KeyError(f"unknown split {split!r} in {path}; available masks: {masks}")
+            selected = {
+                n.decode() if isinstance(n, bytes) else str(n) for n in f["mask"][split][()]
+            }
+            unknown = selected.difference(names)
+            if unknown:
+                raise ValueError(f"mask/{split} names demos not in the file: {sorted(unknown)}")
+            names = [n for n in names if n in selected]
+        if not names:
+            raise ValueError(f"{path} has no demos" + (f" in split {split!r}" if split else ""))
+        if obs_keys is None:
+            obs_keys = sorted(data[names[0]]["obs"])
+        return [_read_demo(data[n], n, list(obs_keys), path) for n in names]
+
+
+def _read_demo(group: h5py.Group, name: str, obs_keys: list[str], path: str) -> dict:
+    available = sorted(group["obs"]) if "obs" in group else []
+    missing = [k for k in obs_keys if k not in available]
+    if missing:
+        raise KeyError(f"{path}:{name} has no obs key(s) {missing}; available: {available}")
+    actions = np.asarray(group["actions"][()], dtype=np.float32)
+    if actions.ndim != 2:
+        raise ValueError(f"{path}:{name}/actions must be (T, Da), got shape {actions.shape}")
+    episode = {"name": name, "obs": {}, "actions": actions}
+    for key in obs_keys:
+        value = group["obs"][key][()]
+        if not is_image_key(key):
+            value = np.asarray(value, dtype=np.float32)
+            value = value[:, None] if value.ndim == 1 else value
+            if value.ndim != 2:
+                raise ValueError(f"{path}:{name}/obs/{key} must be (T, D), got {value.shape}")
+        if len(value) != len(actions):
+            raise ValueError(
+                f"{path}:{name}/obs/{key} has {len(value)} steps but actions has {len(actions)}"
+            )
+        episode["obs"][key] = value
+    for extra in ("rewards", "dones", "states"):
+        if extra in group:
+            episode[extra] = group[extra][()]
+    return episode
+
+
+# --------------------------------------------------------------------------- windows
+
+
+class SequenceDataset(torch.utils.data.Dataset):
+    """Fixed-length windows over episodes, padded at the edges as Diffusion Policy does.
+
+    Item ``i`` is ``{"obs": {key: (n_obs_steps, ...)}, "action": (horizon, Da)}``: low-dim
+    observations and actions as float32 tensors, images as uint8 tensors ``(n_obs_steps, H,
+    W, 3)`` exactly as stored (``Normalizer`` maps them to float ``[0, 1]``).
+
+    Args:
+        episodes: output of ``read_episodes``.
+        obs_keys: observation keys to return.
+        n_obs_steps: observation steps per window.
+        horizon: action steps per window (``>= n_obs_steps``).
+        n_action_steps: actions executed per chunk; only sets the default ``pad_after``.
+        pad_before: window starts allowed before the episode; default ``n_obs_steps - 1``.
+        pad_after: window steps allowed past the end; default ``n_action_steps - 1``.
+            Both are clipped to ``[0, horizon - 1]`` as in ``SequenceSampler``.
+    """
+
+    def __init__(
+        self,
+        episodes: Sequence[dict],
+        obs_keys: Sequence[str],
+        n_obs_steps: int = 2,
+        horizon: int = 16,
+        n_action_steps: int = 8,
+        pad_before: int | None = None,
+        pad_after: int | None = None,
+    ):
+        if not 1 <= n_obs_steps <= horizon:
+            raise ValueError(f"need 1 <= n_obs_steps <= horizon, got {n_obs_steps}, {horizon}")
+        if not episodes:
+            raise ValueError("episodes is empty")
+        pad_before = n_obs_steps - 1 if pad_before is None else pad_before
+        pad_after = n_action_steps - 1 if pad_after is None else pad_after
+        pad_before = min(max(pad_before, 0), horizon - 1)
+        pad_after = min(max(pad_after, 0), horizon - 1)
+        self.obs_keys = list(obs_keys)
+        self.n_obs_steps, self.horizon = n_obs_steps, horizon
+
+        # one flat buffer per key; a window is (episode start, episode length, window start)
+        self.obs = {k: np.concatenate([ep["obs"][k] for ep in episodes]) for k in self.obs_keys}
+        self.actions = np.concatenate([ep["actions"] for ep in episodes]).astype(np.float32)
+        windows, begin = [], 0
+        for ep in episodes:
+            length = len(ep["actions"])
+            for s in range(-pad_before, length - horizon + pad_after + 1):
+                windows.append((begin, length, s))
+            begin += length
+        if not windows:
+            raise ValueError(f"no episode is long enough for horizon {horizon}")
+        self.windows = np.asarray(windows, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict:
+        begin, length, start = self.windows[i]
+        steps = begin + np.clip(np.arange(start, start + self.horizon), 0, length - 1)
+        obs_steps = steps[: self.n_obs_steps]
+        return {
+            "obs": {k: torch.from_numpy(v[obs_steps]) for k, v in self.obs.items()},
+            "action": torch.from_numpy(self.actions[steps]),
+        }
+
+
+# --------------------------------------------------------------------------- normalisation
+
+
+class Normalizer(nn.Module):
+    """Per-key affine map ``y = x * scale + offset`` over the last dimension.
+
+    Fields: ``"action"`` and each observation key. Low-dim fields map the fitted ``[min, max]``
+    to ``[-1, 1]``; image fields map ``[0, 255]`` to ``[0, 1]``. All parameters are buffers
+    (``fields.<key>.{scale,offset,min,max}``), so the normalizer travels inside a model's
+    ``state_dict`` and rebuilds from it with ``from_state_dict`` alone.
+    """
+
+    _NAMES = ("scale", "offset", "min", "max")
+
+    def __init__(self, params: Mapping[str, Mapping[str, torch.Tensor]]):
+        """Args: params: ``{field: {"scale", "offset", "min", "max": (D,) float32}}``."""
+        super().__init__()
+        self.fields = nn.ModuleDict()
+        for key, p in params.items():
+            if "." in key:
+                raise ValueError(f"normalizer field names may not contain '.': {key!r}")
+            module = nn.Module()
+            shapes = {n: tuple(torch.as_tensor(p[n]).shape) for n in self._NAMES}
+            if len(set(shapes.values())) != 1 or len(shapes["scale"]) != 1:
+                raise ValueError(f"normalizer field {key!r}: inconsistent shapes {shapes}")
+            for n in self._NAMES:
+                module.register_buffer(n, torch.as_tensor(p[n], dtype=torch.float32).clone())
+            self.fields[key] = module
+
+    @classmethod
+    def fit(cls, episodes: Sequence[dict], obs_keys: Sequence[str]) -> Normalizer:
+        """Fit on every frame of ``episodes`` (pass the training split)."""
+        params = {"action": _limits(np.concatenate([ep["actions"] for ep in episodes]))}
+        for key in obs_keys:
+            if is_image_key(key):
+                one, zero = torch.ones(1), torch.zeros(1)
+                params[key] = {"scale": one / 255, "offset": zero, "min": zero, "max": one * 255}
+            else:
+                params[key] = _limits(np.concatenate([ep["obs"][key] for ep in episodes]))
+        return cls(params)
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, torch.Tensor]) -> Normalizer:
+        """Rebuild from ``state_dict()`` (keys ``fields.<key>.<name>``)."""
+        params: dict[str, dict[str, torch.Tensor]] = {}
+        for name, value in state.items():
+            parts = name.split(".")
+            if len(parts) != 3 or parts[0] != "fields" or parts[2] not in cls._NAMES:
+                raise ValueError(f"unexpected normalizer tensor {name!r}")
+            params.setdefault(parts[1], {})[parts[2]] = value
+        for key, p in params.items():
+            missing = [n for n in cls._NAMES if n not in p]
+            if missing:
+                raise ValueError(f"normalizer field {key!r} lacks tensors {missing}")
+        return cls(params)
+
+    @property
+    def keys(self) -> list[str]:
+        return list(self.fields)
+
+    def _field(self, key: str) -> nn.Module:
+        if key not in self.fields:
+            raise KeyError(f"normalizer has no field {key!r}; fields: {self.keys}")
+        return self.fields[key]
+
+    def normalize(self, key: str, x: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """``(..., D)`` raw -> ``(..., D)`` float32 normalised, on the normalizer's device."""
+        f = self._field(key)
+        x = torch.as_tensor(x).to(device=f.scale.device, dtype=torch.float32)
+        return x * f.scale + f.offset
+
+    def unnormalize(self, key: str, y: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Inverse of ``normalize``: ``(..., D)`` normalised -> raw units."""
+        f = self._field(key)
+        y = torch.as_tensor(y).to(device=f.scale.device, dtype=torch.float32)
+        return (y - f.offset) / f.scale
+
+    def normalize_obs(self, obs: Mapping[str, torch.Tensor | np.ndarray]) -> dict:
+        """Normalise every key of an observation dict."""
+        return {k: self.normalize(k, v) for k, v in obs.items()}
+
+
+def _limits(x: np.ndarray) -> dict[str, torch.Tensor]:
+    x = torch.as_tensor(x, dtype=torch.float32).reshape(len(x), -1)
+    lo, hi = x.min(dim=0).values, x.max(dim=0).values
+    span = hi - lo
+    constant = span < RANGE_EPS
+    scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(RANGE_EPS))
+    offset = torch.where(constant, -lo, -1.0 - scale * lo)
+    return {"scale": scale, "offset": offset, "min": lo, "max": hi}
