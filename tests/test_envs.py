@@ -93,11 +93,13 @@ def test_deterministic_reset(task):
 @pytest.mark.parametrize("task", envs.TASKS)
 def test_state_round_trip(task):
     env = envs.make(task, seed=0)
-    _rollout(env, seed=0, n_steps=30)
+    _rollout(env, seed=0, n_steps=15)
     state = env.get_state()
     assert state.dtype == np.float64 and state.ndim == 1
     actions = [_mid_action(env) for _ in range(5)]
-    after = [env.step(a).observation for a in actions]
+    steps = [env.step(a) for a in actions]
+    assert not any(ts.last() for ts in steps)  # no auto-reset inside the compared window
+    after = [ts.observation for ts in steps]
     other = envs.make(task, seed=99)
     other.reset()
     other.set_state(state)
@@ -143,3 +145,24 @@ def test_bad_actions_raise(task):
     clipped = good.copy()
     clipped[0] = 1e3  # out of bounds: clipped, not an error
     env.step(clipped)
+
+
+@pytest.mark.parametrize(("offset", "succeeds"), [(0.0, True), (0.003, False)])
+@pytest.mark.parametrize("direction", [0.0, np.pi / 2])
+def test_square_clearance_punishes_error(offset, succeeds, direction):
+    """A nut released just above the peg drops on only when centred to within ~1 mm."""
+    import mujoco
+
+    from paper_repro.envs import base, square
+
+    env = envs.make("square", seed=0)
+    env.reset()
+    xy = np.add(square.PEG_POS, offset * np.array([np.cos(direction), np.sin(direction)]))
+    z = env.knobs.peg_height + square.NUT_HALF_HEIGHT + 0.003
+    base.set_free_pose(env.model, env.data, "nut", (*xy, z), yaw=np.pi / 2)
+    mujoco.mj_forward(env.model, env.data)
+    away = np.array([-0.25, 0.25, 0.3, 0.0, 0.0], np.float32)  # gripper out of the way
+    for _ in range(40):
+        if env.step(away).last():
+            break
+    assert env.is_success() == succeeds

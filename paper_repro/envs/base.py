@@ -96,6 +96,7 @@ def make_scene(name: str, table_half=(0.45, 0.6), agentview_pos=(-0.42, 0.0, 0.4
         agentview_fovy: vertical field of view, deg.
     """
     root = mjcf.RootElement(model=name)
+    root.compiler.angle = "radian"
     opt = root.option
     opt.timestep = PHYSICS_DT
     opt.integrator = "implicitfast"
@@ -282,6 +283,30 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def planar_compose(a, b) -> np.ndarray:
+    """Planar pose composition ``a * b`` of ``(x, y, yaw)`` triples (m, m, rad)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
+
+
+def planar_inverse(a) -> np.ndarray:
+    """Inverse of a planar pose ``(x, y, yaw)``."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]])
+
+
+def gripper_goal(grip_pose, obj_pose, obj_goal) -> np.ndarray:
+    """Gripper ``(x, y, yaw)`` that puts a rigidly held object at ``obj_goal`` (x, y, yaw).
+
+    ``grip_pose`` and ``obj_pose`` are the current planar poses; the returned yaw is the
+    equivalent (mod 2 pi) closest to the current gripper yaw.
+    """
+    held = planar_compose(planar_inverse(grip_pose), obj_pose)
+    goal = planar_compose(obj_goal, planar_inverse(held))
+    goal[2] = wrap_angle(goal[2] - grip_pose[2]) + grip_pose[2]
+    return goal
+
+
 def set_free_pose(model, data, joint: str, pos, yaw: float = 0.0) -> None:
     """Place the free joint ``joint`` at ``pos`` (3,) with ``yaw`` about +z, at rest."""
     j = model.joint(joint)
@@ -324,6 +349,24 @@ def hold(pose: Pose, grip: float, duration: float) -> Iterator[np.ndarray]:
     """Yield the same action for ``duration`` s."""
     for _ in range(max(1, round(duration * CONTROL_HZ))):
         yield np.array([*pose, grip])
+
+
+def parallel(*plans: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """Run one plan per gripper side by side; a finished plan repeats its last action."""
+    plans = list(plans)
+    last = [next(p) for p in plans]
+    done = [False] * len(plans)
+    while True:
+        yield np.concatenate(last)
+        for i, p in enumerate(plans):
+            if not done[i]:
+                a = next(p, None)
+                if a is None:
+                    done[i] = True
+                else:
+                    last[i] = a
+        if all(done):
+            return
 
 
 def wait_until_reached(env: ManipulationEnv, gripper: int, pose: Pose, grip: float,

@@ -1,0 +1,189 @@
+"""Transport: a two-gripper handover into a far bin (robomimic TwoArmTransport stand-in).
+
+Two grippers face each other along y. ``robot0`` may only move in ``y <= HANDOVER_REACH``,
+``robot1`` only in ``y >= -HANDOVER_REACH``. A bar starts on robot0's side, out of robot1's
+reach; the target bin stands on robot1's side, out of robot0's reach (even holding the bar by
+its far end). So robot0 must pick the bar and hand it over mid-table, and robot1 must take it
+and place it. Success: the bar rests inside the target bin, touched by neither gripper.
+
+The expert hands over at one of two heights (low or high: two modes) at a random spot, with
+random grasp points and speeds. Action (10,): ``(x, y, z, yaw, grip)`` of robot0 then robot1.
+Observation ``"object"`` (13,): bar position (3), quaternion (x, y, z, w) (4), robot0 eef
+minus bar position (3), robot1 eef minus bar position (3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from paper_repro.envs import base
+
+BAR_HALF = (0.09, 0.015, 0.015)  # m, bar half extents (long axis = bar's local x)
+BAR_X_RANGE = (-0.08, 0.08)  # m, bar start x
+BAR_Y_RANGE = (-0.34, -0.26)  # m, bar start y (robot0's side)
+BAR_YAW_RANGE = 0.35  # rad, bar start yaw is pi/2 +- this (long axis roughly along y)
+HANDOVER_REACH = 0.05  # m, how far each gripper may cross the table's centre line
+BIN_POS = (0.0, 0.32)  # m, target bin centre (robot1's side)
+BIN_HALF = (0.06, 0.125)  # m, inner half extents of the target bin
+WALL_HEIGHT = 0.04  # m
+HANDOVER_HEIGHTS = (0.12, 0.22)  # m, the expert's two handover heights (modes)
+REST_SPEED = 0.05  # m/s
+TIME_LIMIT = 20.0  # s (400 control steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class TransportKnobs:
+    bar_x_range: tuple[float, float] = BAR_X_RANGE
+    bar_y_range: tuple[float, float] = BAR_Y_RANGE
+    bar_yaw_range: float = BAR_YAW_RANGE
+    handover_reach: float = HANDOVER_REACH
+    bin_half: tuple[float, float] = BIN_HALF
+    wall_height: float = WALL_HEIGHT
+    time_limit: float = TIME_LIMIT
+
+
+@base.register("transport")
+class Transport(base.ManipulationEnv):
+    """Pick, hand over and place with two floating grippers; action (10,)."""
+
+    Knobs = TransportKnobs
+    SCENE = {"agentview_pos": (-0.55, 0.0, 0.7), "agentview_target": (0.02, 0.0, 0.0),
+             "agentview_fovy": 65.0}
+
+    def _build(self, root):
+        k = self.knobs
+        base.add_bin(root, "target_bin", BIN_POS, k.bin_half, k.wall_height,
+                     rgba=(0.2, 0.45, 0.25, 1))
+        base.add_free_body(root, "bar", [dict(type="box", size=BAR_HALF, density=500,
+                                              rgba=(0.2, 0.35, 0.8, 1))])
+        r = k.handover_reach
+        specs = [
+            base.GripperSpec("robot0", home=(-0.1, -0.3, 0.22), low=(-0.25, -0.45, 0.015),
+                             high=(0.25, r, 0.35), home_yaw=math.pi / 2),
+            base.GripperSpec("robot1", home=(-0.1, 0.3, 0.22), low=(-0.25, -r, 0.015),
+                             high=(0.25, 0.45, 0.35), home_yaw=-math.pi / 2),
+        ]
+        base.add_gripper(root, specs[0], rgba=(0.2, 0.25, 0.3, 1))
+        base.add_gripper(root, specs[1], rgba=(0.3, 0.22, 0.2, 1))
+        return specs
+
+    def _init_episode(self, rng):
+        k = self.knobs
+        pos = (rng.uniform(*k.bar_x_range), rng.uniform(*k.bar_y_range), BAR_HALF[2])
+        yaw = math.pi / 2 + rng.uniform(-k.bar_yaw_range, k.bar_yaw_range)
+        base.set_free_pose(self.model, self.data, "bar", pos, yaw)
+
+    def bar_pose(self) -> np.ndarray:
+        return base.free_pose(self.model, self.data, "bar")
+
+    def bar_planar(self) -> np.ndarray:
+        p = self.bar_pose()
+        return np.array([p[0], p[1], base.quat_to_yaw(p[3:])])
+
+    def _object_obs(self):
+        p = self.bar_pose()
+        w, x, y, z = p[3:]
+        e0, e1 = (g.eef_pos(self.data) for g in self.grippers)
+        return np.array([*p[:3], x, y, z, w, *(e0 - p[:3]), *(e1 - p[:3])])
+
+    def is_success(self) -> bool:
+        k = self.knobs
+        p = self.bar_pose()
+        inside = bool(np.all(np.abs(p[:2] - BIN_POS) < k.bin_half)) and p[2] < k.wall_height
+        if not inside or self.body_speed("bar") > REST_SPEED:
+            return False
+        bar = self.geom_ids("bar")
+        return all(g.touching(self.data, bar) == 0 for g in self.grippers)
+
+    # -- expert ---------------------------------------------------------------------------
+    def _axis_to_plus_y(self, yaw: float) -> np.ndarray:
+        """Unit vector along the bar's long axis, oriented towards +y."""
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        return u if u[1] >= 0 else -u
+
+    def make_expert(self, rng):
+        k = self.knobs
+        g0, g1 = self.grippers
+        speed = rng.uniform(0.18, 0.32)
+        bar = self.bar_planar()
+        u = self._axis_to_plus_y(bar[2])
+        # robot0: grasp the bar's -y half across its width
+        s0 = rng.uniform(0.035, 0.065)
+        yaw0 = min(base.grasp_yaws(bar[2] + math.pi / 2, 2),
+                   key=lambda y: abs(y - g0.yaw(self.data)))
+        grasp0 = np.array([*(bar[:2] - s0 * u), base.FINGER_HALF[2] + 0.004
+                           + rng.uniform(0, 0.004), yaw0])
+        pre0 = grasp0 + [0.0, 0.0, rng.uniform(0.06, 0.12), 0.0]
+        start0, start1 = g0.pose(self.data), g1.pose(self.data)
+        # handover spot (mode: low or high) and robot1's ready pose above its side of it
+        z_h = HANDOVER_HEIGHTS[rng.integers(2)] + rng.uniform(-0.015, 0.015)
+        hand = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.01, 0.01),
+                         math.pi / 2 + rng.uniform(-0.15, 0.15)])
+        ready1 = np.array([hand[0], k.handover_reach + 0.06, z_h + 0.1, start1[3]])
+
+        def pick0():
+            yield from base.move(start0, pre0, 0.0, base.travel_time(start0, pre0, speed))
+            yield from base.move(pre0, grasp0, 0.0, base.travel_time(pre0, grasp0, speed * 0.6))
+            yield from base.wait_until_reached(self, 0, grasp0, 0.0)
+            yield from base.grip_to(grasp0, 0.0, 1.0, rng.uniform(0.25, 0.45))
+            yield from base.hold(grasp0, 1.0, 0.2)
+
+        idle1 = base.move(start1, ready1, 0.0, base.travel_time(start1, ready1, speed))
+        yield from base.parallel(pick0(), idle1)
+        # robot0 brings the bar to the handover spot
+        lift0 = grasp0 + [0.0, 0.0, 0.08, 0.0]
+        yield from base.parallel(base.move(grasp0, lift0, 1.0, 0.6), base.hold(ready1, 0.0, 0.6))
+        cur0 = np.array([*g0.eef_pos(self.data)[:2], g0.yaw(self.data)])
+        goal0 = base.gripper_goal(cur0, self.bar_planar(), hand)
+        dz0 = g0.eef_pos(self.data)[2] - self.bar_pose()[2]
+        at0 = np.array([*goal0[:2], z_h + dz0, goal0[2]])
+        t = base.travel_time(lift0, at0, speed)
+        yield from base.parallel(base.move(lift0, at0, 1.0, t), base.hold(ready1, 0.0, t))
+        yield from base.parallel(base.hold(at0, 1.0, 0.3), base.hold(ready1, 0.0, 0.3))
+        # robot1 grasps the bar's +y half from above
+        bar = self.bar_planar()
+        u = self._axis_to_plus_y(bar[2])
+        s1 = rng.uniform(0.035, 0.065)
+        yaw1 = min(base.grasp_yaws(bar[2] + math.pi / 2, 2),
+                   key=lambda y: abs(y - g1.yaw(self.data)))
+        grasp1 = np.array([*(bar[:2] + s1 * u), self.bar_pose()[2] + 0.012
+                           + rng.uniform(0, 0.004), yaw1])
+        pre1 = grasp1 + [0.0, 0.0, 0.07, 0.0]
+
+        def take1():
+            yield from base.move(ready1, pre1, 0.0, base.travel_time(ready1, pre1, speed))
+            yield from base.move(pre1, grasp1, 0.0, base.travel_time(pre1, grasp1, speed * 0.6))
+            yield from base.wait_until_reached(self, 1, grasp1, 0.0)
+            yield from base.grip_to(grasp1, 0.0, 1.0, rng.uniform(0.25, 0.45))
+            yield from base.hold(grasp1, 1.0, 0.2)
+
+        yield from base.parallel(base.hold(at0, 1.0, 0.0), take1())
+        release = rng.uniform(0.25, 0.4)
+        yield from base.parallel(base.grip_to(at0, 1.0, 0.0, release),
+                                 base.hold(grasp1, 1.0, release))
+        # robot0 backs off; robot1 carries the bar over the bin and sets it down
+        away0 = np.array([at0[0], -0.2, at0[2] + 0.06, at0[3]])
+        cur1 = np.array([*g1.eef_pos(self.data)[:2], g1.yaw(self.data)])
+        bar_goal = np.array([*(np.add(BIN_POS, rng.uniform(-0.012, 0.012, 2))),
+                             math.pi / 2 + rng.uniform(-0.08, 0.08)])
+        goal1 = base.gripper_goal(cur1, self.bar_planar(), bar_goal)
+        dz1 = g1.eef_pos(self.data)[2] - self.bar_pose()[2]
+        up1 = grasp1 + [0.0, 0.0, 0.05, 0.0]
+        above1 = np.array([*goal1[:2], k.wall_height + BAR_HALF[2] + dz1 + 0.05, goal1[2]])
+        place1 = np.array([*goal1[:2], BAR_HALF[2] + dz1 + 0.008, goal1[2]])
+
+        def carry1():
+            yield from base.move(grasp1, up1, 1.0, 0.5)
+            yield from base.move(up1, above1, 1.0, base.travel_time(up1, above1, speed))
+            yield from base.move(above1, place1, 1.0,
+                                 base.travel_time(above1, place1, speed * 0.5))
+            yield from base.wait_until_reached(self, 1, place1, 1.0, tol=0.006, timeout=0.6)
+            yield from base.grip_to(place1, 1.0, 0.3, rng.uniform(0.2, 0.35))
+            retreat = place1 + [0.0, 0.0, rng.uniform(0.08, 0.12), 0.0]
+            yield from base.move(place1, retreat, 0.3, 0.6)
+            yield from base.hold(retreat, 0.3, 2.0)
+
+        yield from base.parallel(base.move(at0, away0, 0.0, 0.8), carry1())
