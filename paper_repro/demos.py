@@ -1,0 +1,191 @@
+"""Scripted demonstrations, written in robomimic's HDF5 layout.
+
+    paper-repro demos --task lift --episodes 200 --out data/lift.hdf5 [--seed 0] [--obs image]
+    paper-repro demos --task all --episodes 200 --out data/        # one file per task
+
+Layout (read back by ``paper_repro.data.read_episodes`` or any robomimic reader)::
+
+    data/                 attrs: total (samples), env_args (JSON), attempts, successes
+      demo_<i>/           attrs: num_samples, seed (episode seed)
+        obs/<key>         (T, ...) float32; ``*_image`` uint8 (T, 84, 84, 3), chunked + gzip
+        actions           (T, Da) float32, the expert's commands
+        rewards, dones    (T,) float64 / uint8 (dones: 1 on the last step)
+        states            (T, Ds) float64, ``env.get_state()`` before each action
+    mask/train, mask/valid   demo names (bytes), a seeded 90/10 split
+
+Step ``t`` pairs the observation and state seen before action ``t`` with that action, and
+the reward observed after it. Only successful episodes are kept; attempt ``k`` uses episode
+seed ``DEMO_SEED_OFFSET + seed + k`` (expert seed ``[episode_seed, 1]``), so a file is a
+pure function of its arguments: same arguments, same bytes. Files are written to
+``<out>.tmp`` and renamed into place, so a crash never leaves a partial file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from paper_repro import envs
+
+VALID_FRACTION = 0.1
+IMAGE_COMPRESSION = ("gzip", 4)
+
+
+def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
+            obs: str = "low_dim", progress: bool = False, **knobs) -> dict:
+    """Run the scripted expert until ``episodes`` successes and write them to ``out``.
+
+    Args:
+        task: one of ``envs.TASKS``.
+        episodes: number of successful demonstrations to keep (>= 1).
+        out: the ``.hdf5`` file to write (parent directories are created).
+        seed: first episode seed, offset by ``envs.DEMO_SEED_OFFSET``; the demo seed range
+            ends before ``envs.EVAL_SEED_OFFSET``.
+        obs: ``"low_dim"`` or ``"image"``.
+        progress: show a tqdm bar.
+        **knobs: task difficulty knobs, passed to ``envs.make``.
+
+    Returns:
+        ``{"path", "episodes", "attempts", "total"}``.
+
+    Raises:
+        ValueError: bad arguments; RuntimeError: the expert keeps failing.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    max_attempts = 2 * episodes + 20
+    last_seed = envs.DEMO_SEED_OFFSET + seed + max_attempts
+    if last_seed >= envs.EVAL_SEED_OFFSET:
+        raise ValueError(f"demo seeds {seed}..{seed + max_attempts} would reach the evaluation "
+                         f"seed range (>= {envs.EVAL_SEED_OFFSET}); use a smaller seed")
+    env = envs.make(task, seed=seed, obs=obs, **knobs)
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"out must be a file path, got the directory {out}")
+    demos, attempts = [], 0
+    bar = tqdm(total=episodes, desc=f"demos {task}", unit="demo", disable=not progress)
+    while len(demos) < episodes:
+        if attempts >= max_attempts:
+            raise RuntimeError(f"{task}: only {len(demos)} successes in {attempts} attempts")
+        ep_seed = envs.DEMO_SEED_OFFSET + seed + attempts
+        attempts += 1
+        demo = _rollout(env, ep_seed)
+        bar.set_postfix(attempts=attempts, refresh=False)
+        if demo is not None:
+            demos.append(demo)
+            bar.update(1)
+    bar.close()
+    env_args = env.env_args()
+    env_args["seed"] = seed
+    env.close()
+    total = _write(out, demos, env_args, attempts, seed)
+    return {"path": str(out), "episodes": len(demos), "attempts": attempts, "total": total}
+
+
+def _rollout(env, ep_seed: int) -> dict | None:
+    """One expert episode; its arrays if it succeeded, else None."""
+    ts = env.reset(seed=ep_seed)
+    expert = envs.scripted_expert(env, seed=[ep_seed, 1])
+    obs = {k: [] for k in ts.observation}
+    actions, rewards, states = [], [], []
+    while not ts.last():
+        for k, v in ts.observation.items():
+            obs[k].append(v)
+        states.append(env.get_state())
+        action = expert(ts)
+        ts = env.step(action)
+        actions.append(action)
+        rewards.append(ts.reward)
+    if not env.is_success():
+        return None
+    dones = np.zeros(len(actions), np.uint8)
+    dones[-1] = 1
+    return {"seed": ep_seed, "obs": {k: np.stack(v) for k, v in obs.items()},
+            "actions": np.stack(actions).astype(np.float32),
+            "rewards": np.asarray(rewards, np.float64), "dones": dones,
+            "states": np.stack(states)}
+
+
+def _write(out: Path, demos: list[dict], env_args: dict, attempts: int, seed: int) -> int:
+    """Write ``demos`` atomically to ``out``; returns the total number of samples."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    names = [f"demo_{i}" for i in range(len(demos))]
+    total = sum(len(d["actions"]) for d in demos)
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
+            data.attrs["attempts"] = attempts
+            data.attrs["successes"] = len(demos)
+            for name, d in zip(names, demos, strict=True):
+                g = data.create_group(name)
+                g.attrs["num_samples"] = len(d["actions"])
+                g.attrs["seed"] = d["seed"]
+                for key, value in d["obs"].items():
+                    kw = {}
+                    if value.dtype == np.uint8 and value.ndim == 4:
+                        kw = dict(chunks=(1, *value.shape[1:]), compression=IMAGE_COMPRESSION[0],
+                                  compression_opts=IMAGE_COMPRESSION[1])
+                    g.create_dataset(f"obs/{key}", data=value, **kw)
+                for key in ("actions", "rewards", "dones", "states"):
+                    g.create_dataset(key, data=d[key])
+            perm = np.random.default_rng(seed).permutation(len(names))
+            n_valid = round(VALID_FRACTION * len(names))
+            if len(names) > 1:
+                n_valid = max(1, n_valid)
+            valid = sorted(perm[:n_valid].tolist())
+            train = sorted(perm[n_valid:].tolist())
+            f.create_dataset("mask/train", data=np.array([names[i] for i in train], dtype="S"))
+            f.create_dataset("mask/valid", data=np.array([names[i] for i in valid], dtype="S"))
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return total
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``paper-repro demos``."""
+    p = subparsers.add_parser("demos", help="generate scripted demonstrations (robomimic HDF5)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--task", required=True,
+                   help=f"task name ({', '.join(envs.TASKS)}) or 'all' (then --out is a dir)")
+    p.add_argument("--episodes", type=int, required=True, help="successful demos per task")
+    p.add_argument("--out", required=True, help="output .hdf5 file (directory for --task all)")
+    p.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
+    p.add_argument("--obs", default="low_dim", help="low_dim (default) or image")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.task == "all":
+        tasks, out_dir = envs.TASKS, Path(args.out)
+        if out_dir.suffix in (".hdf5", ".h5"):
+            raise ValueError(f"--task all writes one file per task: --out must be a "
+                             f"directory, got {args.out}")
+        paths = [out_dir / f"{t}.hdf5" for t in tasks]
+    elif args.task in envs.TASKS:
+        tasks, paths = (args.task,), [Path(args.out)]
+    else:
+        raise ValueError(f"unknown task {args.task!r}; known tasks: "
+                         f"{', '.join(envs.TASKS)} or 'all'")
+    if args.obs not in ("low_dim", "image"):
+        raise ValueError(f"--obs must be low_dim or image, got {args.obs!r}")
+    for task, path in zip(tasks, paths, strict=True):
+        info = collect(task, args.episodes, path, seed=args.seed, obs=args.obs, progress=True)
+        print(f"{task}: {info['episodes']} demos ({info['attempts']} attempts, "
+              f"{info['total']} samples) -> {info['path']}")
+    return 0
