@@ -166,3 +166,34 @@ def test_square_clearance_punishes_error(offset, succeeds, direction):
         if env.step(away).last():
             break
     assert env.is_success() == succeeds
+
+
+def test_transport_needs_both_grippers():
+    """robot1 cannot reach the bar's start, robot0 cannot get the bar's centre into the bin."""
+    from paper_repro.envs import base, transport
+
+    spec = envs.make("transport").action_spec()
+    reach = base.PALM_HALF[1]  # farthest any part of a gripper sticks out from its eef
+    assert spec.minimum[6] - reach > max(transport.BAR_Y_RANGE) + transport.BAR_HALF[0]
+    bin_start = transport.BIN_POS[1] - transport.BIN_HALF[1]
+    assert spec.maximum[1] + transport.BAR_HALF[0] < bin_start  # even holding the bar's end
+
+
+def test_lift_expert_is_multimodal():
+    """The expert grasps across either face axis: wrist-vs-cube yaw (mod pi) takes two values."""
+    from paper_repro.envs import base
+
+    env = envs.make("lift")
+    modes = set()
+    for seed in range(8):
+        ts = env.reset(seed=seed)
+        cube_yaw = base.quat_to_yaw(env.cube_pose()[3:])
+        expert = envs.scripted_expert(env, seed=[seed, 1])
+        while not ts.last():
+            action = expert(ts)
+            if action[4] > 0.5:  # first closing command: the grasp yaw is set
+                break
+            ts = env.step(action)
+        rel = (action[3] - cube_yaw) % np.pi
+        modes.add(int(round(rel / (np.pi / 2))) % 2)
+    assert modes == {0, 1}

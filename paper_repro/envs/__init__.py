@@ -61,8 +61,10 @@ def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeSte
     It plans from the simulator state at the first timestep of each episode (and re-plans
     at phase boundaries), with its own RNG (``seed``: int, sequence of ints or None for
     fresh entropy) for waypoints, speeds and modes. Once its plan is done it holds still.
+    Actions are clipped to the action spec, so they are exactly what the env executes.
     """
     rng = np.random.default_rng(seed)
+    spec = env.action_spec()
     plan = None
     last = None
 
@@ -75,6 +77,6 @@ def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeSte
         if a is None:  # plan finished: hold the last command
             a = last
         last = a
-        return np.asarray(a, dtype=np.float32)
+        return np.clip(a, spec.minimum, spec.maximum).astype(np.float32)
 
     return expert

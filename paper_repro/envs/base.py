@@ -16,6 +16,10 @@ action is the absolute end-effector target ``(x, y, z, yaw, grip)``: ``x, y, z``
 point between the finger pads (m, world frame), ``yaw`` about ``+z`` (rad), ``grip`` in
 ``[0, 1]`` (0 open, 1 closed). Grippers are driven by position servos on slide/hinge joints
 with gravity compensation; objects are held by contact and friction only.
+
+Episodes end with a LAST timestep on success (termination, discount 0) or at the time limit
+(truncation, discount 1). Reward is 1.0 on success steps, else 0.0. Quaternions in
+observations are ``(x, y, z, w)`` as in robosuite / robomimic.
 """
 
 from __future__ import annotations
@@ -283,6 +287,12 @@ def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def pose_obs(pos, quat_wxyz, eef) -> np.ndarray:
+    """(10,) object position, quaternion (x, y, z, w) and ``eef - position``."""
+    w, x, y, z = quat_wxyz
+    return np.array([*pos, x, y, z, w, *(np.asarray(eef) - pos)])
+
+
 def planar_compose(a, b) -> np.ndarray:
     """Planar pose composition ``a * b`` of ``(x, y, yaw)`` triples (m, m, rad)."""
     c, s = math.cos(a[2]), math.sin(a[2])
@@ -386,21 +396,17 @@ def travel_time(a: Pose, b: Pose, speed: float, min_time: float = 0.4) -> float:
     return max(min_time, d / speed)
 
 
-def grasp_yaws(axis_yaw: float, symmetry: int) -> list[float]:
-    """Wrist yaws within the joint range that close the fingers across ``axis_yaw``.
+def grasp_yaws(axis_yaw: float) -> list[float]:
+    """Wrist yaws within the joint range whose fingers close along the direction ``axis_yaw``.
 
-    Args:
-        axis_yaw: yaw (rad) of the direction the fingers must close along.
-        symmetry: 2 for a parallel jaw on one axis (yaw and yaw + pi are the same grasp),
-            4 for a square section (both face axes).
+    A parallel jaw closes along its local y, so the yaws are ``axis_yaw - pi/2 + k pi``.
     """
-    step = 2 * math.pi / symmetry
     out = []
-    for k in range(-symmetry, symmetry + 1):
-        y = axis_yaw - math.pi / 2 + k * step  # fingers close along the gripper's local y
+    for k in range(-2, 3):
+        y = axis_yaw - math.pi / 2 + k * math.pi
         if -YAW_LIMIT + 0.3 < y < YAW_LIMIT - 0.3:
             out.append(y)
-    return sorted(set(round(y, 12) for y in out))
+    return out
 
 
 # ----------------------------------------------------------------------------- environment
@@ -448,6 +454,7 @@ class ManipulationEnv(dm_env.Environment):
         self._high = np.concatenate([g.high for g in self.grippers]).astype(np.float32)
         self.horizon = round(self.knobs.time_limit * CONTROL_HZ)
         self._renderer: mujoco.Renderer | None = None
+        self._geom_ids: dict[str, tuple[int, ...]] = {}
         self._t = 0
         self._needs_reset = True
         mujoco.mj_forward(self.model, self.data)
@@ -578,10 +585,12 @@ class ManipulationEnv(dm_env.Environment):
                 "control_hz": CONTROL_HZ, "physics_dt": PHYSICS_DT, "seed": self.seed}
 
     # -- helpers for tasks ----------------------------------------------------------------
-    def geom_ids(self, prefix: str) -> list[int]:
-        """Ids of all geoms whose name starts with ``prefix``."""
-        return [i for i in range(self.model.ngeom)
-                if (self.model.geom(i).name or "").startswith(prefix)]
+    def geom_ids(self, prefix: str) -> tuple[int, ...]:
+        """Ids of all geoms whose name starts with ``prefix`` (cached)."""
+        if prefix not in self._geom_ids:
+            self._geom_ids[prefix] = tuple(i for i in range(self.model.ngeom)
+                                           if (self.model.geom(i).name or "").startswith(prefix))
+        return self._geom_ids[prefix]
 
     def body_speed(self, body: str) -> float:
         """Linear speed (m/s) of ``body``'s free joint."""

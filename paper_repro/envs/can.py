@@ -18,7 +18,6 @@ import math
 import numpy as np
 
 from paper_repro.envs import base
-from paper_repro.envs.lift import pose_obs
 
 CAN_RADIUS = 0.025  # m
 CAN_HALF_HEIGHT = 0.04  # m
@@ -77,7 +76,7 @@ class Can(base.ManipulationEnv):
 
     def _object_obs(self):
         p = self.can_pose()
-        return pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         k = self.knobs

@@ -31,12 +31,6 @@ class LiftKnobs:
     time_limit: float = TIME_LIMIT
 
 
-def pose_obs(pos, quat_wxyz, eef) -> np.ndarray:
-    """(10,) object position, quaternion (x, y, z, w) and ``eef - position``."""
-    w, x, y, z = quat_wxyz
-    return np.array([*pos, x, y, z, w, *(np.asarray(eef) - pos)])
-
-
 @base.register("lift")
 class Lift(base.ManipulationEnv):
     """Cube lifting with one floating gripper; action (5,) = (x, y, z, yaw, grip)."""
@@ -64,7 +58,7 @@ class Lift(base.ManipulationEnv):
 
     def _object_obs(self):
         p = self.cube_pose()
-        return pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         lifted = self.cube_pose()[2] > self.knobs.lift_height
@@ -75,7 +69,7 @@ class Lift(base.ManipulationEnv):
         p = self.cube_pose()
         yaw0 = base.quat_to_yaw(p[3:])
         face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
-        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2, 2), key=abs)
+        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2), key=abs)
         speed = rng.uniform(0.15, 0.35)
         start = g.pose(self.data)
         grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),

@@ -21,7 +21,6 @@ import math
 import numpy as np
 
 from paper_repro.envs import base
-from paper_repro.envs.lift import pose_obs
 
 CLEARANCE = 0.001  # m, per side between the nut hole and the peg
 PEG_HALF = 0.015  # m, half side of the square peg
@@ -91,7 +90,7 @@ class Square(base.ManipulationEnv):
 
     def _object_obs(self):
         p = self.nut_pose()
-        return pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         p = self.nut_pose()
@@ -105,7 +104,7 @@ class Square(base.ManipulationEnv):
         speed = rng.uniform(0.15, 0.3)
         # grasp the handle across its width at a random distance from the hole centre
         d = k.peg_half + k.clearance + NUT_WALL + HANDLE_LENGTH * rng.uniform(0.45, 0.75)
-        yaws = base.grasp_yaws(nut[2] + math.pi / 2, 2)
+        yaws = base.grasp_yaws(nut[2] + math.pi / 2)
         yaw = yaws[rng.integers(len(yaws))]
         gxy = base.planar_compose(nut, (d, 0.0, 0.0))[:2]
         start = g.pose(self.data)

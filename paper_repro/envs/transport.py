@@ -112,7 +112,7 @@ class Transport(base.ManipulationEnv):
         u = self._axis_to_plus_y(bar[2])
         # robot0: grasp the bar's -y half across its width
         s0 = rng.uniform(0.035, 0.065)
-        yaw0 = min(base.grasp_yaws(bar[2] + math.pi / 2, 2),
+        yaw0 = min(base.grasp_yaws(bar[2] + math.pi / 2),
                    key=lambda y: abs(y - g0.yaw(self.data)))
         grasp0 = np.array([*(bar[:2] - s0 * u), base.FINGER_HALF[2] + 0.004
                            + rng.uniform(0, 0.004), yaw0])
@@ -147,7 +147,7 @@ class Transport(base.ManipulationEnv):
         bar = self.bar_planar()
         u = self._axis_to_plus_y(bar[2])
         s1 = rng.uniform(0.035, 0.065)
-        yaw1 = min(base.grasp_yaws(bar[2] + math.pi / 2, 2),
+        yaw1 = min(base.grasp_yaws(bar[2] + math.pi / 2),
                    key=lambda y: abs(y - g1.yaw(self.data)))
         grasp1 = np.array([*(bar[:2] + s1 * u), self.bar_pose()[2] + 0.012
                            + rng.uniform(0, 0.004), yaw1])
