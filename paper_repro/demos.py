@@ -23,6 +23,7 @@ pure function of its arguments: same arguments, same bytes. Files are written to
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -30,8 +31,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 from tqdm import tqdm
-
-from paper_repro import envs
 
 VALID_FRACTION = 0.1
 IMAGE_COMPRESSION = ("gzip", 4)
@@ -57,6 +56,8 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     Raises:
         ValueError: bad arguments; RuntimeError: the expert keeps failing.
     """
+    from paper_repro import envs  # MuJoCo is imported on use, so `paper-repro --help` is fast
+
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -70,30 +71,41 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     out = Path(out)
     if out.is_dir():
         raise ValueError(f"out must be a file path, got the directory {out}")
-    demos, attempts = [], 0
+    names, attempts, total = [], 0, 0
     bar = tqdm(total=episodes, desc=f"demos {task}", unit="demo", disable=not progress)
-    while len(demos) < episodes:
-        if attempts >= max_attempts:
-            raise RuntimeError(f"{task}: only {len(demos)} successes in {attempts} attempts")
-        ep_seed = envs.DEMO_SEED_OFFSET + seed + attempts
-        attempts += 1
-        demo = _rollout(env, ep_seed)
-        bar.set_postfix(attempts=attempts, refresh=False)
-        if demo is not None:
-            demos.append(demo)
-            bar.update(1)
+    with _atomic_h5(out) as f:
+        data = f.create_group("data")
+        while len(names) < episodes:
+            if attempts >= max_attempts:
+                raise RuntimeError(f"{task}: only {len(names)} successes in {attempts} attempts")
+            ep_seed = envs.DEMO_SEED_OFFSET + seed + attempts
+            attempts += 1
+            demo = _rollout(env, envs.scripted_expert(env, seed=[ep_seed, 1]), ep_seed)
+            bar.set_postfix(attempts=attempts, refresh=False)
+            if demo is not None:  # written at once: image demos never pile up in memory
+                names.append(f"demo_{len(names)}")
+                _write_demo(data.create_group(names[-1]), demo)
+                total += len(demo["actions"])
+                bar.update(1)
+        env_args = env.env_args()
+        env_args["seed"] = seed
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
+        data.attrs["attempts"] = attempts
+        data.attrs["successes"] = len(names)
+        perm = np.random.default_rng(seed).permutation(len(names))
+        n_valid = max(1, round(VALID_FRACTION * len(names))) if len(names) > 1 else 0
+        for split, idx in (("train", perm[n_valid:]), ("valid", perm[:n_valid])):
+            f.create_dataset(f"mask/{split}",
+                             data=np.array([names[i] for i in sorted(idx)], dtype="S"))
     bar.close()
-    env_args = env.env_args()
-    env_args["seed"] = seed
     env.close()
-    total = _write(out, demos, env_args, attempts, seed)
-    return {"path": str(out), "episodes": len(demos), "attempts": attempts, "total": total}
+    return {"path": str(out), "episodes": len(names), "attempts": attempts, "total": total}
 
 
-def _rollout(env, ep_seed: int) -> dict | None:
-    """One expert episode; its arrays if it succeeded, else None."""
+def _rollout(env, expert, ep_seed: int) -> dict | None:
+    """One episode of ``expert`` (from ``envs.scripted_expert``); its arrays if it succeeded."""
     ts = env.reset(seed=ep_seed)
-    expert = envs.scripted_expert(env, seed=[ep_seed, 1])
     obs = {k: [] for k in ts.observation}
     actions, rewards, states = [], [], []
     while not ts.last():
@@ -114,43 +126,31 @@ def _rollout(env, ep_seed: int) -> dict | None:
             "states": np.stack(states)}
 
 
-def _write(out: Path, demos: list[dict], env_args: dict, attempts: int, seed: int) -> int:
-    """Write ``demos`` atomically to ``out``; returns the total number of samples."""
+def _write_demo(g: h5py.Group, demo: dict) -> None:
+    """Write one episode's arrays and attrs into the (new, empty) group ``g``."""
+    g.attrs["num_samples"] = len(demo["actions"])
+    g.attrs["seed"] = demo["seed"]
+    for key, value in demo["obs"].items():
+        kw = {}
+        if value.dtype == np.uint8 and value.ndim == 4:
+            kw = dict(chunks=(1, *value.shape[1:]), compression=IMAGE_COMPRESSION[0],
+                      compression_opts=IMAGE_COMPRESSION[1])
+        g.create_dataset(f"obs/{key}", data=value, **kw)
+    for key in ("actions", "rewards", "dones", "states"):
+        g.create_dataset(key, data=demo[key])
+
+
+@contextlib.contextmanager
+def _atomic_h5(out: Path):
+    """An HDF5 file opened at ``<out>.tmp``, renamed to ``out`` only if the block succeeds."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
-    names = [f"demo_{i}" for i in range(len(demos))]
-    total = sum(len(d["actions"]) for d in demos)
     try:
         with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps(env_args, sort_keys=True)
-            data.attrs["attempts"] = attempts
-            data.attrs["successes"] = len(demos)
-            for name, d in zip(names, demos, strict=True):
-                g = data.create_group(name)
-                g.attrs["num_samples"] = len(d["actions"])
-                g.attrs["seed"] = d["seed"]
-                for key, value in d["obs"].items():
-                    kw = {}
-                    if value.dtype == np.uint8 and value.ndim == 4:
-                        kw = dict(chunks=(1, *value.shape[1:]), compression=IMAGE_COMPRESSION[0],
-                                  compression_opts=IMAGE_COMPRESSION[1])
-                    g.create_dataset(f"obs/{key}", data=value, **kw)
-                for key in ("actions", "rewards", "dones", "states"):
-                    g.create_dataset(key, data=d[key])
-            perm = np.random.default_rng(seed).permutation(len(names))
-            n_valid = round(VALID_FRACTION * len(names))
-            if len(names) > 1:
-                n_valid = max(1, n_valid)
-            valid = sorted(perm[:n_valid].tolist())
-            train = sorted(perm[n_valid:].tolist())
-            f.create_dataset("mask/train", data=np.array([names[i] for i in train], dtype="S"))
-            f.create_dataset("mask/valid", data=np.array([names[i] for i in valid], dtype="S"))
+            yield f
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
-    return total
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -161,7 +161,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("demos", help="generate scripted demonstrations (robomimic HDF5)",
                               description=__doc__.splitlines()[0])
     p.add_argument("--task", required=True,
-                   help=f"task name ({', '.join(envs.TASKS)}) or 'all' (then --out is a dir)")
+                   help="a task of paper_repro.envs.TASKS, or 'all' (then --out is a directory)")
     p.add_argument("--episodes", type=int, required=True, help="successful demos per task")
     p.add_argument("--out", required=True, help="output .hdf5 file (directory for --task all)")
     p.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
@@ -171,6 +171,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace) -> int:
+    """Run ``paper-repro demos``; bad input raises ValueError (exit status 2)."""
+    from paper_repro import envs
+
     if args.task == "all":
         tasks, out_dir = envs.TASKS, Path(args.out)
         if out_dir.suffix in (".hdf5", ".h5"):

@@ -103,3 +103,27 @@ def test_cli_writes_file(tmp_path):
 def test_collect_rejects_eval_seed_range(tmp_path):
     with pytest.raises(ValueError, match="evaluation"):
         demos.collect("lift", 1, tmp_path / "x.hdf5", seed=envs.EVAL_SEED_OFFSET)
+
+
+def test_cli_all_tasks_writes_one_file_each(tmp_path):
+    assert cli.main(["demos", "--task", "all", "--episodes", "1", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{t}.hdf5" for t in envs.TASKS)
+
+
+def test_crash_leaves_no_partial_file(tmp_path, monkeypatch):
+    out = tmp_path / "lift.hdf5"
+    out.write_bytes(b"previous")
+    calls = []
+
+    def flaky(env, expert, ep_seed):
+        calls.append(ep_seed)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(env, expert, ep_seed)
+
+    real = demos._rollout
+    monkeypatch.setattr(demos, "_rollout", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        demos.collect("lift", 3, out)
+    assert out.read_bytes() == b"previous"  # the old file is untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5"]
