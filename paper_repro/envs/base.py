@@ -42,6 +42,7 @@ PHYSICS_DT = 0.002  # s, 500 Hz physics
 CONTROL_HZ = 20  # policy / expert rate
 N_SUBSTEPS = round(1.0 / (CONTROL_HZ * PHYSICS_DT))  # 25 physics steps per control step
 IMAGE_SIZE = 84  # px, square camera observations
+OFFSCREEN_MSAA = 0  # multisampling off: 4x MSAA costs ~2.5x per frame on Mesa's CPU renderer
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step reads: exact replay
 
 # Floating parallel-jaw gripper (gripper frame: fingers close along local y, z up).
@@ -108,7 +109,8 @@ def make_scene(name: str, table_half=(0.45, 0.6), agentview_pos=(-0.42, 0.0, 0.4
     opt.impratio = 10
     root.visual.__getattr__("global").offwidth = 640
     root.visual.__getattr__("global").offheight = 480
-    root.visual.quality.shadowsize = 0
+    root.visual.quality.shadowsize = 0  # no shadow maps
+    root.visual.quality.offsamples = OFFSCREEN_MSAA
     root.visual.headlight.ambient = (0.35, 0.35, 0.35)
     root.visual.headlight.diffuse = (0.5, 0.5, 0.5)
     root.worldbody.add("light", name="top", pos=(0, 0, 1.5), dir=(0, 0, -1),
@@ -569,7 +571,12 @@ class ManipulationEnv(dm_env.Environment):
     def render(self, camera: str = "agentview") -> np.ndarray:
         """RGB frame (IMAGE_SIZE, IMAGE_SIZE, 3) uint8 from ``camera``; one renderer per env."""
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            try:
+                self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            except mujoco.FatalError as err:
+                raise RuntimeError(
+                    f"offscreen rendering failed ({err}); set MUJOCO_GL=egl (or osmesa) "
+                    "before mujoco is first imported") from err
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
 
