@@ -5,7 +5,7 @@ import pytest
 
 from paper_repro import envs
 
-EXPERT_SEEDS = (0, 1, 2)
+EXPERT_SEEDS = (0, 1, 2, 3, 4)
 
 
 def _mid_action(env):
