@@ -1,0 +1,201 @@
+"""Training objectives, each ``loss_fn(net, x, cond, **options) -> (scalar loss, metrics)``.
+
+``x: (B, ...)`` clean actions (normalised), ``cond: (B, Dc)`` or ``None``. Path and time
+convention: ``z_t = (1 - t) x + t e``, ``e ~ N(0, I)``, conditional velocity ``v = e - x``;
+``t = 1`` is noise. Optional ``t``, ``r``, ``noise`` arguments fix the random draws (tests,
+and comparing a DDP run with a single process on the same global batch).
+
+- ``meanflow_loss`` (Geng et al. 2025): ``u_tgt = v - (t - r) du/dt`` with
+  ``du/dt = J_z u . v + d_t u`` from an exact forward-mode JVP (``torch.func.jvp``, tangents
+  ``(v, 0, 1)`` for ``(z, r, t)``), stop-gradient on the target, adaptive weight
+  ``w = 1 / sg(||u - u_tgt||^2 + c)^p``.
+- ``flow_matching_loss`` (ReFlow): ``||u(z_t, t, t) - v||^2``, ``t ~ U(0, 1)``.
+- ``ddpm_loss`` (Diffusion Policy): epsilon prediction on the 100-step ``squaredcos_cap_v2``
+  schedule, the network called at ``r = t = k / 100``.
+- ``shortcut_loss`` (Frans et al. 2024): flow matching at ``d = t - r = 0`` plus, on a
+  fraction of the batch, self-consistency ``u(z, t - 2h, t) = (u(z, t - h, t) + u(z', t - 2h,
+  t - h)) / 2`` with ``z' = z - h u(z, t - h, t)``, on the dyadic grid of ``d = 2h``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch.nn.parallel import DistributedDataParallel
+
+from . import samplers
+
+
+def _bcast(s: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``(B,) -> (B, 1, ..., 1)`` broadcastable against ``like``."""
+    return s.view(-1, *([1] * (like.ndim - 1)))
+
+
+def _unwrap(net):
+    """The module inside a DDP wrapper (``torch.func`` transforms cannot see through DDP)."""
+    return net.module if isinstance(net, DistributedDataParallel) else net
+
+
+def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a - b).pow(2).flatten(1).mean(dim=1)
+
+
+def sample_logit_normal(n: int, mean: float, std: float, generator=None,
+                        device=None) -> torch.Tensor:
+    """``sigmoid(N(mean, std^2))``, shape ``(n,)``."""
+    return torch.sigmoid(mean + std * torch.randn(n, generator=generator, device=device))
+
+
+def sample_meanflow_times(n: int, ratio_r_neq_t: float = 0.25, mean: float = -0.4,
+                          std: float = 1.0, generator=None, device=None):
+    """``(r, t)`` each ``(n,)``: two logit-normal draws sorted so ``r <= t``; on a random
+    ``1 - ratio_r_neq_t`` of the batch ``r = t`` (the flow-matching part)."""
+    a = sample_logit_normal(n, mean, std, generator, device)
+    b = sample_logit_normal(n, mean, std, generator, device)
+    t, r = torch.maximum(a, b), torch.minimum(a, b)
+    keep = torch.rand(n, generator=generator, device=device) < ratio_r_neq_t
+    return torch.where(keep, r, t), t
+
+
+def meanflow_dudt(net, z, r, t, cond, v) -> torch.Tensor:
+    """Total derivative ``du/dt = J_z u . v + d_t u`` along the path, exact forward-mode JVP.
+
+    Computed without grad on the module inside any DDP wrapper. Rows with ``r == t`` are
+    skipped (their ``du/dt`` is multiplied by ``t - r = 0`` in the target), which is exact for
+    networks that treat batch rows independently (no BatchNorm). Returns ``(B, ...)``.
+    """
+    inner = _unwrap(net)
+    dudt = torch.zeros_like(z)
+    idx = (t != r).nonzero(as_tuple=True)[0]
+    if idx.numel() == 0:
+        return dudt
+    c = None if cond is None else cond[idx].detach()
+
+    def u(z_, r_, t_):
+        return inner(z_, r_, t_, c)
+
+    with torch.no_grad():
+        _, jvp = torch.func.jvp(u, (z[idx], r[idx], t[idx]),
+                                (v[idx], torch.zeros_like(r[idx]), torch.ones_like(t[idx])))
+    dudt[idx] = jvp
+    return dudt
+
+
+def meanflow_target(net, z, r, t, cond, v) -> torch.Tensor:
+    """Stop-gradient regression target ``v - (t - r) du/dt``, ``(B, ...)``.
+
+    Its conditional mean given ``z_t`` is the true average velocity ``u*`` (the MeanFlow
+    identity, since ``du/dt`` is linear in ``v`` and ``E[v | z_t] = v*``).
+    """
+    scale = _bcast(t - r, z)
+    return (v - scale * meanflow_dudt(net, z, r, t, cond, v)).detach()
+
+
+def meanflow_loss(net, x, cond=None, *, ratio_r_neq_t: float = 0.25, time_mean: float = -0.4,
+                  time_std: float = 1.0, adaptive_p: float = 1.0, adaptive_c: float = 1e-3,
+                  t=None, r=None, noise=None, generator=None):
+    """MeanFlow objective. Returns ``(loss, {"loss", "mse", "frac_r_neq_t"})``.
+
+    Per sample, ``err = ||u(z_t, r, t) - sg(v - (t - r) du/dt)||^2`` (mean over elements) and
+    ``loss = mean(err / sg(err + c)^p)``; ``p = 0`` gives the plain MSE.
+    """
+    b = x.shape[0]
+    if (t is None) != (r is None):
+        raise ValueError("give both t and r, or neither")
+    if t is None:
+        r, t = sample_meanflow_times(b, ratio_r_neq_t, time_mean, time_std, generator,
+                                     x.device)
+    e = torch.randn(x.shape, generator=generator, device=x.device) if noise is None else noise
+    tb = _bcast(t, x)
+    z = (1 - tb) * x + tb * e
+    v = e - x
+    u_tgt = meanflow_target(net, z, r, t, cond, v)
+    u = net(z, r, t, cond)  # the primal through the (possibly DDP) wrapper
+    err = _per_sample_mse(u, u_tgt)
+    w = 1.0 / (err.detach() + adaptive_c).pow(adaptive_p)
+    loss = (w * err).mean()
+    return loss, {"loss": loss.item(), "mse": err.mean().item(),
+                  "frac_r_neq_t": (t != r).float().mean().item()}
+
+
+def flow_matching_loss(net, x, cond=None, *, t=None, noise=None, generator=None):
+    """ReFlow / flow matching: ``mean ||u(z_t, t, t) - (e - x)||^2``, ``t ~ U(0, 1)``."""
+    b = x.shape[0]
+    t = torch.rand(b, generator=generator, device=x.device) if t is None else t
+    e = torch.randn(x.shape, generator=generator, device=x.device) if noise is None else noise
+    tb = _bcast(t, x)
+    z = (1 - tb) * x + tb * e
+    loss = _per_sample_mse(net(z, t, t, cond), e - x).mean()
+    return loss, {"loss": loss.item(), "mse": loss.item()}
+
+
+def ddpm_loss(net, x, cond=None, *, k=None, noise=None, generator=None):
+    """Epsilon prediction: ``z_k = sqrt(abar_k) x + sqrt(1 - abar_k) e``,
+    ``mean ||net(z_k, k/100, k/100) - e||^2``, ``k ~ U{0, ..., 99}``."""
+    b = x.shape[0]
+    n = samplers.DDPM_TRAIN_STEPS
+    if k is None:
+        k = torch.randint(0, n, (b,), generator=generator, device=x.device)
+    e = torch.randn(x.shape, generator=generator, device=x.device) if noise is None else noise
+    abar = samplers.ddpm_alphas_cumprod(n).to(device=x.device, dtype=x.dtype)[k]
+    ab = _bcast(abar, x)
+    z = ab.sqrt() * x + (1 - ab).sqrt() * e
+    tk = k.to(x.dtype) / n
+    loss = _per_sample_mse(net(z, tk, tk, cond), e).mean()
+    return loss, {"loss": loss.item(), "mse": loss.item()}
+
+
+def shortcut_loss(net, x, cond=None, *, bootstrap_frac: float = 0.25,
+                  max_steps: int = samplers.SHORTCUT_MAX_STEPS, noise=None, generator=None):
+    """Shortcut model objective (Frans et al.), ``d = t - r``.
+
+    The first ``round(bootstrap_frac * B)`` rows get ``d = 2^-j`` (``j`` uniform in
+    ``0 .. log2(max_steps)``), ``t`` uniform on the grid ``{d, 2d, ..., 1}`` and the
+    stop-gradient self-consistency target from two half steps of size ``h = d / 2``; at the
+    smallest ``d = 1 / max_steps`` the half steps use the instantaneous velocity (``d = 0``).
+    The other rows are flow matching at ``d = 0`` with ``t ~ U(0, 1)``.
+    """
+    b = x.shape[0]
+    nb = int(round(bootstrap_frac * b))
+    e = torch.randn(x.shape, generator=generator, device=x.device) if noise is None else noise
+    dev = x.device
+    levels = int(math.log2(max_steps))
+    # bootstrap part
+    j = torch.randint(0, levels + 1, (nb,), generator=generator, device=dev)
+    d = 2.0 ** (-j.to(x.dtype))
+    n_cells = (1.0 / d).round()
+    t_b = d * (torch.floor(torch.rand(nb, generator=generator, device=dev) * n_cells) + 1)
+    # flow-matching part
+    t_f = torch.rand(b - nb, generator=generator, device=dev)
+    t = torch.cat([t_b, t_f])
+    r = torch.cat([t_b - d, t_f])
+    tb = _bcast(t, x)
+    z = (1 - tb) * x + tb * e
+    target = e - x
+    if nb:
+        zb, cb = z[:nb], None if cond is None else cond[:nb].detach()
+        h = d / 2
+        # half steps of size h; at the smallest d they use the instantaneous velocity
+        smallest = j == levels
+        r1 = torch.where(smallest, t_b, t_b - h)
+        with torch.no_grad():
+            inner = _unwrap(net)
+            u1 = inner(zb, r1, t_b, cb)
+            z_mid = zb - _bcast(h, zb) * u1
+            r2 = torch.where(smallest, t_b - h, t_b - d)
+            u2 = inner(z_mid, r2, t_b - h, cb)
+        target = torch.cat([(u1 + u2) / 2, target[nb:]])
+    err = _per_sample_mse(net(z, r, t, cond), target.detach())
+    loss = err.mean()
+    metrics = {"loss": loss.item(), "mse": err[nb:].mean().item() if nb < b else float("nan"),
+               "self_consistency": err[:nb].mean().item() if nb else float("nan")}
+    return loss, metrics
+
+
+OBJECTIVES = {
+    "meanflow": meanflow_loss,
+    "flow_matching": flow_matching_loss,
+    "ddpm": ddpm_loss,
+    "shortcut": shortcut_loss,
+}

@@ -1,0 +1,207 @@
+"""Networks with the one signature every objective and sampler uses: ``net(z, r, t, cond)``.
+
+Shapes (``B`` batch, ``H`` horizon, ``Da`` action dimension, ``Dc`` condition dimension):
+
+- ``z``: ``(B, H, Da)`` noisy action chunk (the residual MLP also takes any ``(B, ...)``);
+- ``r``, ``t``: ``(B,)`` float times in ``[0, 1]`` (``t = 1`` noise, ``t = 0`` data);
+- ``cond``: ``(B, Dc)`` observation embedding, or ``None`` when ``cond_dim == 0``;
+- output: the average velocity ``u(z, r, t, cond)`` over ``[r, t]``, the same shape as ``z``.
+  With ``r = t`` it is the instantaneous velocity (ReFlow mode); a DDPM network returns
+  epsilon instead and is called with ``r = t = k / 100``.
+
+Both networks embed ``t`` and the interval ``t - r`` separately with sinusoidal features of
+``TIME_SCALE * t`` (so times that differ by 1e-3 get clearly different embeddings; a raw
+``t`` in ``[0, 1]`` fed into an embedding built for integer steps would be nearly constant),
+and condition every block by FiLM on ``[emb(t), emb(t - r), cond]``.
+
+``ConditionalUnet1D`` follows Diffusion Policy's ``ConditionalUnet1D`` (Chi et al. 2023):
+Conv1d residual blocks with GroupNorm and Mish, FiLM scale and bias, strided down-sampling and
+transposed-convolution up-sampling over the horizon. Every network keeps a JSON-able
+``config`` dict; ``make_network(net.config)`` rebuilds it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+TIME_SCALE = 1000.0
+
+
+class SinusoidalTimeEmbedding(nn.Module):
+    """``t (B,) -> (B, dim)``: sin/cos features of ``TIME_SCALE * t``, then a 2-layer MLP."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"time embedding dim must be even, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half) / max(half - 1, 1))
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        arg = (TIME_SCALE * t)[:, None] * self.freqs[None, :]
+        return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))
+
+
+class Conv1dBlock(nn.Sequential):
+    """Conv1d -> GroupNorm -> Mish on ``(B, C, H)``."""
+
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, c_out),
+            nn.Mish(),
+        )
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two conv blocks; FiLM ``scale * h + bias`` from the embedding between them."""
+
+    def __init__(self, c_in: int, c_out: int, emb_dim: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(emb)[:, :, None].chunk(2, dim=1)
+        h = self.block1(x) * scale + bias
+        return self.block2(h) + self.skip(x)
+
+
+class _TimeCondNet(nn.Module):
+    """Shared part: embeddings of ``t`` and ``t - r`` concatenated with ``cond``."""
+
+    def __init__(self, cond_dim: int, time_dim: int):
+        super().__init__()
+        self.cond_dim = cond_dim
+        self.emb_t = SinusoidalTimeEmbedding(time_dim)
+        self.emb_d = SinusoidalTimeEmbedding(time_dim)
+        self.emb_dim = 2 * time_dim + cond_dim
+
+    def embed(self, r: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
+        parts = [self.emb_t(t), self.emb_d(t - r)]
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"this network expects cond of shape (B, {self.cond_dim})")
+            parts.append(cond)
+        return torch.cat(parts, dim=-1)
+
+
+class ConditionalUnet1D(_TimeCondNet):
+    """Diffusion-Policy-style temporal U-Net, ``(B, H, Da) -> (B, H, Da)``.
+
+    Args:
+        action_dim: ``Da``.
+        cond_dim: ``Dc`` (0 for unconditional).
+        down_dims: channels per resolution level; the horizon is halved between levels, so
+            ``H`` must be divisible by ``2 ** (len(down_dims) - 1)``.
+        time_dim: width of each time embedding.
+        kernel_size, n_groups: conv kernel and GroupNorm groups.
+    """
+
+    def __init__(self, action_dim: int, cond_dim: int = 0, down_dims=(64, 128, 256),
+                 time_dim: int = 64, kernel_size: int = 5, n_groups: int = 8):
+        super().__init__(cond_dim, time_dim)
+        down_dims = tuple(int(d) for d in down_dims)
+        self.config = dict(kind="unet1d", action_dim=action_dim, cond_dim=cond_dim,
+                           down_dims=list(down_dims), time_dim=time_dim,
+                           kernel_size=kernel_size, n_groups=n_groups)
+        self.levels = len(down_dims)
+        dims = (action_dim, *down_dims)
+        block = lambda a, b: ConditionalResidualBlock1D(  # noqa: E731
+            a, b, self.emb_dim, kernel_size, n_groups)
+        self.down = nn.ModuleList()
+        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            last = i == self.levels - 1
+            self.down.append(nn.ModuleList([
+                block(a, b), block(b, b),
+                nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        for a, b in reversed(list(zip(down_dims[:-1], down_dims[1:], strict=True))):
+            self.up.append(nn.ModuleList([
+                block(2 * b, a), block(a, a), nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+                                   nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, z, r, t, cond=None):
+        div = 2 ** (self.levels - 1)
+        if z.ndim != 3 or z.shape[1] % div:
+            raise ValueError(f"z must be (B, H, Da) with H divisible by {div}, got {tuple(z.shape)}")
+        emb = self.embed(r, t, cond)
+        x = z.transpose(1, 2)  # (B, Da, H)
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res2(res1(x, emb), emb)
+            skips.append(x)
+            x = downsample(x)
+        for res in self.mid:
+            x = res(x, emb)
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)  # as Diffusion Policy: the top skip is unused
+            x = upsample(res2(res1(x, emb), emb))
+        return self.final(x).transpose(1, 2)
+
+
+class ResidualMLP(_TimeCondNet):
+    """Residual MLP on the flattened input: ``(B, *shape) -> (B, *shape)``.
+
+    Each block is ``h + W2 mish(W1 LN(h) * (1 + scale) + bias)`` with FiLM from the embedding.
+    Used for the 2-D toy problems and as a cheap alternative backbone.
+    """
+
+    def __init__(self, shape, cond_dim: int = 0, width: int = 256, depth: int = 4,
+                 time_dim: int = 64):
+        super().__init__(cond_dim, time_dim)
+        shape = [int(s) for s in (shape if isinstance(shape, list | tuple) else [shape])]
+        self.config = dict(kind="mlp", shape=shape, cond_dim=cond_dim, width=width, depth=depth,
+                           time_dim=time_dim)
+        self.shape = tuple(shape)
+        n = math.prod(shape)
+        self.inp = nn.Linear(n, width)
+        self.norms = nn.ModuleList([nn.LayerNorm(width) for _ in range(depth)])
+        self.fc1 = nn.ModuleList([nn.Linear(width, width) for _ in range(depth)])
+        self.fc2 = nn.ModuleList([nn.Linear(width, width) for _ in range(depth)])
+        self.films = nn.ModuleList([nn.Linear(self.emb_dim, 2 * width) for _ in range(depth)])
+        self.out = nn.Linear(width, n)
+
+    def forward(self, z, r, t, cond=None):
+        if tuple(z.shape[1:]) != self.shape:
+            raise ValueError(f"z must be (B, {self.shape}), got {tuple(z.shape)}")
+        emb = F.mish(self.embed(r, t, cond))
+        h = self.inp(z.flatten(1))
+        for norm, fc1, fc2, film in zip(self.norms, self.fc1, self.fc2, self.films, strict=True):
+            scale, bias = film(emb).chunk(2, dim=-1)
+            h = h + fc2(F.mish(fc1(norm(h)) * (1 + scale) + bias))
+        return self.out(h).view_as(z)
+
+
+_KINDS = {"unet1d": ConditionalUnet1D, "mlp": ResidualMLP}
+
+
+def make_network(config: dict) -> nn.Module:
+    """Rebuild a network from its ``config`` dict (as saved in a checkpoint's JSON)."""
+    config = dict(config)
+    kind = config.pop("kind", None)
+    if kind not in _KINDS:
+        raise ValueError(f"unknown network kind {kind!r}; known: {sorted(_KINDS)}")
+    return _KINDS[kind](**config)
+
+
+def default_network(action_dim: int, horizon: int, cond_dim: int) -> nn.Module:
+    """The network of the full profile for low-dimensional tasks.
+
+    A 3-level ``ConditionalUnet1D`` with channels (64, 128, 256) (about 2.6M parameters at
+    ``Da = 7``): a quarter of Diffusion Policy's width so that it trains on a 2-core CPU.
+    """
+    if horizon % 4:
+        raise ValueError(f"horizon must be divisible by 4 for the default U-Net, got {horizon}")
+    return ConditionalUnet1D(action_dim, cond_dim, down_dims=(64, 128, 256), time_dim=64)

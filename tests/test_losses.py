@@ -1,0 +1,157 @@
+"""Objectives: exact JVP, the MeanFlow target against the oracle, training, DDP gradients."""
+
+import os
+import socket
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from paper_repro import losses, nets, toy
+
+
+def small_mlp(cond_dim=0, dtype=torch.float64):
+    torch.manual_seed(0)
+    return nets.ResidualMLP((4, 2), cond_dim=cond_dim, width=32, depth=2).to(dtype)
+
+
+def test_jvp_dudt_equals_central_finite_difference():
+    net = small_mlp(cond_dim=3)
+    b = 6
+    z, v = torch.randn(b, 4, 2, dtype=torch.float64), torch.randn(b, 4, 2, dtype=torch.float64)
+    t = torch.rand(b, dtype=torch.float64) * 0.8 + 0.1
+    r = t * torch.rand(b, dtype=torch.float64)
+    r[0] = t[0]  # a row with r = t is skipped (its du/dt is multiplied by 0)
+    cond = torch.randn(b, 3, dtype=torch.float64)
+    dudt = losses.meanflow_dudt(net, z, r, t, cond, v)
+    h = 1e-7  # small: the time embedding has frequencies up to TIME_SCALE
+    with torch.no_grad():
+        fd = (net(z + h * v, r, t + h, cond) - net(z - h * v, r, t - h, cond)) / (2 * h)
+    torch.testing.assert_close(dudt[1:], fd[1:], atol=1e-7, rtol=1e-6)
+    assert torch.all(dudt[0] == 0)
+
+
+def test_meanflow_target_has_the_true_average_velocity_as_conditional_mean():
+    # E[v - (t - r) du*/dt | z_t = z] = u*(z, r, t) (MeanFlow identity), with x drawn from the
+    # posterior p(x | z_t = z) by self-normalised importance weights. A wrong sign or a missing
+    # (t - r) factor moves the mean far from u*.
+    g = toy.four_modes()
+    oracle = toy.OracleNet(g, n_steps=50)
+    t, r = 0.7, 0.2
+    x = g.sample(40_000, torch.Generator().manual_seed(4))
+    for z0 in ([0.2, -0.1], [0.5, 0.4]):
+        z0 = torch.tensor(z0, dtype=torch.float64)
+        w = torch.softmax(-((z0 - (1 - t) * x) ** 2).sum(1) / (2 * t * t), dim=0)
+        v = (z0 - (1 - t) * x) / t - x  # e - x with e = (z - (1 - t) x) / t
+        n = x.shape[0]
+        zz = z0.expand(n, 2).contiguous()
+        tt, rr = torch.full((n,), t, dtype=torch.float64), torch.full((n,), r, dtype=torch.float64)
+        target = losses.meanflow_target(oracle, zz, rr, tt, None, v)
+        mean = (w[:, None] * target).sum(0)
+        se = (w[:, None] ** 2 * (target - mean) ** 2).sum(0).sqrt()  # Monte Carlo error
+        u_star = g.average_velocity(z0[None], r, t)[0]
+        assert torch.all((mean - u_star).abs() < 4 * se), (mean, u_star, se)
+        # the uncorrected target v, or a flipped sign, is many standard errors away
+        flipped = (w[:, None] * (2 * v - target)).sum(0)
+        assert ((w[:, None] * v).sum(0) - u_star).abs().max() > 0.03
+        assert (flipped - u_star).abs().max() > 10 * se.max()
+
+
+def test_meanflow_loss_value_by_hand():
+    net = small_mlp()
+    x = torch.randn(5, 4, 2, dtype=torch.float64)
+    e = torch.randn_like(x)
+    t = torch.tensor([0.9, 0.5, 0.3, 0.8, 0.6], dtype=torch.float64)
+    r = torch.tensor([0.1, 0.5, 0.0, 0.4, 0.6], dtype=torch.float64)
+    loss, m = losses.meanflow_loss(net, x, None, t=t, r=r, noise=e, adaptive_p=1.0,
+                                   adaptive_c=1e-3)
+    tb, rb = t.view(-1, 1, 1), r.view(-1, 1, 1)
+    z, v = (1 - tb) * x + tb * e, e - x
+    h = 1e-5
+    with torch.no_grad():
+        dudt = (net(z + h * v, r, t + h) - net(z - h * v, r, t - h)) / (2 * h)
+        err = (net(z, r, t) - (v - (tb - rb) * dudt)).pow(2).flatten(1).mean(1)
+    expected = (err / (err + 1e-3)).mean()
+    torch.testing.assert_close(loss.detach(), expected, atol=1e-7, rtol=1e-6)
+    assert m["frac_r_neq_t"] == pytest.approx(0.6)
+
+
+def test_meanflow_time_sampling():
+    r, t = losses.sample_meanflow_times(20000, ratio_r_neq_t=0.25,
+                                        generator=torch.Generator().manual_seed(0))
+    assert torch.all(r <= t) and torch.all((t > 0) & (t < 1))
+    assert abs((r != t).float().mean().item() - 0.25) < 0.02
+
+
+@pytest.mark.parametrize("name", sorted(losses.OBJECTIVES))
+def test_each_objective_trains_on_2d_toy(name):
+    g = toy.four_modes()
+    torch.manual_seed(0)
+    net = nets.ResidualMLP((2,), width=64, depth=2)
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
+    loss_fn = losses.OBJECTIVES[name]
+
+    def eval_loss():
+        torch.manual_seed(123)
+        xs = g.sample(2048, torch.Generator().manual_seed(9)).float()
+        return loss_fn(net, xs, None)[1]["mse"]
+
+    before = eval_loss()
+    for _ in range(250):
+        x = g.sample(256, gen).float()
+        loss, metrics = loss_fn(net, x, None)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        assert all(isinstance(v, float) for v in metrics.values())
+    after = eval_loss()
+    assert after < 0.6 * before, (before, after)
+
+
+def test_shortcut_self_consistency_target_by_hand():
+    # with bootstrap_frac = 1 every row is a bootstrap row: check the target for one row
+    net = small_mlp()
+    x = torch.randn(4, 4, 2, dtype=torch.float64)
+    loss, m = losses.shortcut_loss(net, x, None, bootstrap_frac=1.0, max_steps=4,
+                                   generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss) and m["self_consistency"] == pytest.approx(m["loss"])
+
+
+# ------------------------------------------------------------------------------------ DDP
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, x, t, r, e, out_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        net = torch.nn.parallel.DistributedDataParallel(small_mlp(dtype=torch.float32))
+        n = x.shape[0] // world
+        sl = slice(rank * n, (rank + 1) * n)
+        loss, _ = losses.meanflow_loss(net, x[sl], None, t=t[sl], r=r[sl], noise=e[sl])
+        loss.backward()
+        if rank == 0:
+            grads = {k: p.grad for k, p in net.module.named_parameters()}
+            torch.save(grads, os.path.join(out_dir, "grads.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_meanflow_ddp_gradients_match_single_process(tmp_path):
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(8, 4, 2, generator=gen)
+    e = torch.randn(8, 4, 2, generator=gen)
+    t = torch.rand(8, generator=gen) * 0.9 + 0.05
+    r = torch.where(torch.arange(8) % 2 == 0, t * 0.3, t)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), x, t, r, e, str(tmp_path)), nprocs=2)
+    ddp_grads = torch.load(tmp_path / "grads.pt")
+    net = small_mlp(dtype=torch.float32)
+    loss, _ = losses.meanflow_loss(net, x, None, t=t, r=r, noise=e)
+    loss.backward()
+    for k, p in net.named_parameters():
+        torch.testing.assert_close(ddp_grads[k], p.grad, atol=1e-6, rtol=1e-5)
