@@ -1,0 +1,318 @@
+"""Tests of paper_repro.policy: losses, sampling, receding horizon, checkpoints."""
+
+import hashlib
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from paper_repro import losses, nets, samplers
+from paper_repro.data import Normalizer, SequenceDataset
+from paper_repro.encoders import default_encoder
+from paper_repro.policy import Policy
+
+H, TO, TA, DA = 8, 2, 4, 2
+SMALL_CNN = dict(channels=(8, 8), strides=(2, 2), groups=4, num_keypoints=4, feature_dim=8)
+
+
+def small_net(action_dim, horizon, cond_dim):
+    return nets.ResidualMLP([horizon, action_dim], cond_dim, width=64, depth=2, time_dim=16)
+
+
+def episodes(n=4, length=24, image=False):
+    """Actions are a smooth function of a 2-d state; optional 12x12 camera."""
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        s = np.linspace(0, 1, length, dtype=np.float32)
+        state = np.stack([s, np.full(length, i / n, np.float32)], axis=1)
+        actions = np.stack([np.sin(3 * s) * 2 + 5, np.cos(3 * s) + i / n], axis=1)
+        obs = {"robot0_eef_pos": state}
+        if image:
+            obs["agentview_image"] = rng.integers(0, 255, (length, 12, 12, 3), dtype=np.uint8)
+        out.append({"name": f"demo_{i}", "obs": obs, "actions": actions.astype(np.float32)})
+    return out
+
+
+def make_policy(objective="meanflow", image=False, **kwargs):
+    torch.manual_seed(0)
+    keys = ["robot0_eef_pos"] + (["agentview_image"] if image else [])
+    return Policy.from_dataset(
+        episodes(image=image), keys, objective, horizon=H, n_obs_steps=TO, n_action_steps=TA,
+        encoder_kwargs=SMALL_CNN if image else None, make_net=small_net, **kwargs,
+    )  # fmt: skip
+
+
+def obs_batch(b=3, image=False):
+    ds = SequenceDataset(episodes(image=image), ["robot0_eef_pos"] + (["agentview_image"] * image),
+                         n_obs_steps=TO, horizon=H, n_action_steps=TA)  # fmt: skip
+    return {k: torch.stack([ds[5 * i]["obs"][k] for i in range(b)]) for k in ds.obs_keys}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These models are tiny: one intra-op thread is faster and immune to a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+class EchoNet(nn.Module):
+    """``u(z, r, t, cond) = z``."""
+
+    def forward(self, z, r, t, cond):
+        return z
+
+
+class CountingNet(nn.Module):
+    """Wraps a network and counts its forward calls."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.inner, self.calls, self.config = net, 0, net.config
+
+    def forward(self, z, r, t, cond):
+        self.calls += 1
+        return self.inner(z, r, t, cond)
+
+
+# ---------------------------------------------------------------------------- training
+
+
+def reflow_error(policy, batch):
+    """Instantaneous-velocity (r = t) error at fixed times and noise."""
+    obs, _ = policy._check_obs(batch["obs"], TO)
+    with torch.no_grad():
+        cond = policy.encoder(policy.normalizer.normalize_obs(obs))
+        x = policy.normalizer.normalize("action", batch["action"])
+        gen = torch.Generator().manual_seed(0)
+        return losses.flow_matching_loss(policy.net, x, cond, generator=gen)[0].item()
+
+
+@pytest.mark.parametrize("objective", ["meanflow", "flow_matching", "ddpm", "shortcut"])
+def test_compute_loss_decreases(objective):
+    policy = make_policy(objective)
+    ds = SequenceDataset(episodes(), ["robot0_eef_pos"], n_obs_steps=TO, horizon=H,
+                         n_action_steps=TA)  # fmt: skip
+    loader = torch.utils.data.DataLoader(ds, 32, shuffle=True, generator=torch.Generator())
+    batch = next(iter(loader))
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    before = reflow_error(policy, batch)
+    history = []
+    for _ in range(30):
+        loss, metrics = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(metrics["loss"])
+    first, last = np.mean(history[:6]), np.mean(history[-6:])
+    assert last < first
+    if objective == "meanflow":
+        # the adaptive weight keeps the loss near 1 while err >> c (it is ~ 1 - c / err);
+        # the r = t part of the objective is plain flow matching and must improve clearly
+        assert reflow_error(policy, batch) < 0.8 * before
+    else:
+        assert last < 0.7 * first
+
+
+def test_compute_loss_with_images():
+    policy = make_policy("flow_matching", image=True)
+    action = torch.zeros(3, H, DA)
+    loss, metrics = policy.compute_loss({"obs": obs_batch(3, image=True), "action": action})
+    loss.backward()
+    assert torch.isfinite(loss) and "loss" in metrics
+    assert policy.encoder.cameras["agentview_image"][0].weight.grad is not None
+
+
+# ---------------------------------------------------------------------------- sampling
+
+
+def test_predict_shapes_determinism_and_units():
+    policy = make_policy("ddpm")
+    obs = obs_batch(3)
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    b = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    c = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(2))
+    assert a.shape == (3, H, DA) and torch.equal(a, b) and not torch.equal(a, c)
+    # DDIM clips the normalised sample to [-1, 1]: raw actions stay in the data's range
+    lo, hi = policy.normalizer.fields["action"].min, policy.normalizer.fields["action"].max
+    assert (a >= lo - 1e-4).all() and (a <= hi + 1e-4).all() and (a[..., 0] > 2.5).all()
+
+
+def test_predict_unnormalises_exactly():
+    # u(z1, 0, 1) = z1 makes the one-step MeanFlow sample x = 0, the middle of the range
+    policy = make_policy("meanflow", sampler="meanflow", steps=1)
+    policy.net = EchoNet()
+    out = policy.predict_action_chunk(obs_batch(2))
+    field = policy.normalizer.fields["action"]
+    assert torch.allclose(out, ((field.min + field.max) / 2).expand(2, H, DA), atol=1e-5)
+
+
+def test_hybridflow_calls_the_network_twice_and_steps_follow_the_sampler():
+    policy = make_policy("meanflow")
+    policy.net = CountingNet(policy.net)
+    policy.predict_action_chunk(obs_batch(2))
+    assert policy.sampler == "hybridflow" and policy.net.calls == samplers.nfe("hybridflow") == 2
+    policy = make_policy("meanflow", sampler="meanflow", steps=4)
+    policy.net = CountingNet(policy.net)
+    policy.predict_action_chunk(obs_batch(2))
+    assert policy.net.calls == 4
+    policy.predict_action_chunk(obs_batch(2), sampler="euler")  # euler's own default
+    assert policy.net.calls == 4 + samplers.default_steps("euler")
+
+
+def test_default_samplers_and_invalid_pairing():
+    assert make_policy("flow_matching").sampler == "euler"
+    assert make_policy("shortcut").sampler == "shortcut"
+    with pytest.raises(ValueError, match=r"'hybridflow' does not fit objective 'ddpm'.*'ddim'"):
+        make_policy("ddpm", sampler="hybridflow")
+    with pytest.raises(ValueError, match="alpha"):
+        make_policy("meanflow", alpha=1.5)
+    with pytest.raises(ValueError, match="refine"):
+        make_policy("meanflow", refine="bogus")
+    policy = make_policy("flow_matching")
+    with pytest.raises(ValueError, match=r"valid: \['euler'\]"):
+        policy.predict_action_chunk(obs_batch(1), sampler="meanflow")
+
+
+def test_bad_observations():
+    policy = make_policy("flow_matching")
+    obs = obs_batch(2)
+    with pytest.raises(ValueError, match="lacks keys"):
+        policy.predict_action_chunk({})
+    with pytest.raises(ValueError, match=r"must be \(B, 2, 2\)"):
+        policy.predict_action_chunk({"robot0_eef_pos": obs["robot0_eef_pos"][:, :1]})
+    bad = obs["robot0_eef_pos"].clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        policy.predict_action_chunk({"robot0_eef_pos": bad})
+
+
+# ---------------------------------------------------------------------------- receding horizon
+
+
+def test_select_action_queue_and_history(monkeypatch):
+    policy = make_policy("flow_matching")
+    seen = []
+
+    def fake_predict(obs, generator=None):
+        seen.append(obs["robot0_eef_pos"].clone())
+        base = 100 * len(seen)
+        return (base + torch.arange(H, dtype=torch.float32))[None, :, None].expand(1, H, DA)
+
+    monkeypatch.setattr(policy, "predict_action_chunk", fake_predict)
+    actions = [policy.select_action({"robot0_eef_pos": np.array([t, 0.0])})[0] for t in range(9)]
+    # one chunk per TA steps; executed actions are chunk[TO-1 : TO-1+TA]
+    assert len(seen) == 3
+    assert actions == [101, 102, 103, 104, 201, 202, 203, 204, 301]
+    assert seen[0][0, :, 0].tolist() == [0, 0]  # first observation repeated
+    assert seen[1][0, :, 0].tolist() == [3, 4]  # the last TO observations
+    policy.reset()
+    policy.select_action({"robot0_eef_pos": np.array([7.0, 0.0])})
+    assert len(seen) == 4 and seen[3][0, :, 0].tolist() == [7, 7]
+
+
+def test_select_action_batched_calls_network_once_per_chunk():
+    policy = make_policy("meanflow")
+    policy.net = CountingNet(policy.net)
+    n_env = 3
+    for step in range(2 * TA):
+        obs = {"robot0_eef_pos": np.full((n_env, 2), step, np.float32), "extra": 0}
+        action = policy.select_action(obs)
+        assert action.shape == (n_env, DA) and action.dtype == np.float32
+    assert policy.net.calls == 2 * 2  # two chunks, hybridflow = 2 NFE each
+    with pytest.raises(ValueError, match="reset"):
+        policy.select_action({"robot0_eef_pos": np.zeros((2, 2), np.float32)})
+    policy.reset()
+    assert policy.select_action({"robot0_eef_pos": np.zeros(2, np.float32)}).shape == (DA,)
+
+
+# ---------------------------------------------------------------------------- checkpoints
+
+
+@pytest.mark.parametrize("image", [False, True])
+def test_save_load_round_trip(tmp_path, image):
+    policy = make_policy("meanflow", image=image, alpha=0.2)
+    obs = obs_batch(2, image=image)
+    policy.save(tmp_path / "ckpt")
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
+        "config.json",
+        "model.safetensors",
+    ]
+    loaded = Policy.load(tmp_path / "ckpt")
+    assert loaded.alpha == 0.2 and loaded.sampler == "hybridflow"
+    assert isinstance(loaded.normalizer, Normalizer)
+    for p in (policy, loaded):
+        p.eval()
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)
+    policy.save(tmp_path / "ckpt")  # overwriting an existing checkpoint works
+
+
+def test_load_never_unpickles(tmp_path, monkeypatch):
+    make_policy("ddpm").save(tmp_path)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("unpickling is forbidden")
+
+    for name in ("load", "loads", "Unpickler"):
+        monkeypatch.setattr(pickle, name, forbidden)
+    monkeypatch.setattr(torch, "load", forbidden)
+    assert Policy.load(tmp_path).objective == "ddpm"
+
+
+def test_corrupted_and_mismatched_checkpoints(tmp_path):
+    make_policy("flow_matching").save(tmp_path)
+    weights, config = tmp_path / "model.safetensors", tmp_path / "config.json"
+    good_weights, good_config = weights.read_bytes(), config.read_text()
+
+    weights.write_bytes(good_weights[:-10])
+    with pytest.raises(ValueError, match="sha256"):
+        Policy.load(tmp_path)
+
+    weights.write_bytes(b"\x00" * 64)  # unreadable, checksum updated to match
+    cfg = json.loads(good_config)
+    cfg["weights_sha256"] = hashlib.sha256(b"\x00" * 64).hexdigest()
+    config.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        Policy.load(tmp_path)
+
+    weights.write_bytes(good_weights)
+    cfg = json.loads(good_config)
+    cfg["net"]["width"] = 32  # config no longer describes the stored tensors
+    config.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="shape mismatch"):
+        Policy.load(tmp_path)
+
+    config.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        Policy.load(tmp_path)
+    config.write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(ValueError, match="not a paper_repro.policy"):
+        Policy.load(tmp_path)
+    weights.unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+        Policy.load(tmp_path)
+
+
+def test_default_network_is_used():
+    eps = episodes()
+    policy = Policy.from_dataset(eps, ["robot0_eef_pos"], "flow_matching")
+    assert policy.net.config == nets.default_network(DA, 16, TO * 2).config
+    assert default_encoder({"robot0_eef_pos": (2,)}).config == policy.encoder.config
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda(tmp_path):
+    policy = make_policy("meanflow", image=True).cuda()
+    obs = obs_batch(2, image=True)
+    loss, _ = policy.compute_loss({"obs": obs, "action": torch.zeros(2, H, DA)})
+    out = policy.predict_action_chunk(obs, generator=torch.Generator("cuda").manual_seed(0))
+    assert out.is_cuda and torch.isfinite(loss)
+    policy.save(tmp_path)
+    assert Policy.load(tmp_path, device="cuda").device.type == "cuda"
