@@ -135,7 +135,8 @@ class ConditionalUnet1D(_TimeCondNet):
     def forward(self, z, r, t, cond=None):
         div = 2 ** (self.levels - 1)
         if z.ndim != 3 or z.shape[1] % div:
-            raise ValueError(f"z must be (B, H, Da) with H divisible by {div}, got {tuple(z.shape)}")
+            raise ValueError(f"z must be (B, H, Da) with H divisible by {div}, "
+                             f"got {tuple(z.shape)}")
         emb = self.embed(r, t, cond)
         x = z.transpose(1, 2)  # (B, Da, H)
         skips = []

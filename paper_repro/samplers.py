@@ -90,6 +90,12 @@ def _call(net, z, r: float, t: float, cond):
     return out
 
 
+def _record(trace, label: str, z: torch.Tensor):
+    """Append ``(label, z)`` to ``trace`` when the caller asked for intermediate states."""
+    if trace is not None:
+        trace.append((label, z))
+
+
 def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
     if not torch.isfinite(x).all():
         raise FloatingPointError(f"{name}: the network produced NaN or inf")
@@ -97,7 +103,7 @@ def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
 
 
 # ------------------------------------------------------------------------------ samplers
-def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool):
+def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool, trace=None):
     """``z <- z - (t_k - t_{k+1}) u(z, r_k, t_k)`` on ``t_k = 1 - k / K``.
 
     ``r_k = t_{k+1}`` (average velocity over the step) or ``r_k = t_k`` (instantaneous).
@@ -106,32 +112,37 @@ def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool):
     z = z1
     for t_hi, t_lo in zip(grid[:-1], grid[1:], strict=True):
         z = z - (t_hi - t_lo) * _call(net, z, t_hi if instantaneous else t_lo, t_hi, cond)
+        _record(trace, f"t={t_lo:.4g}", z)
     return z
 
 
 @torch.inference_mode()
-def meanflow(net, z1, cond=None, steps: int = 1):
-    """Multi-step MeanFlow: ``K`` average-velocity jumps on a uniform grid. ``(B, ...)``."""
+def meanflow(net, z1, cond=None, steps: int = 1, trace=None):
+    """Multi-step MeanFlow: ``K`` average-velocity jumps on a uniform grid. ``(B, ...)``.
+
+    ``trace``: optional list that receives ``(label, z)`` after every step (all samplers).
+    """
     _check_inputs(z1, cond)
-    return _finite(_uniform_steps(net, z1, cond, _check_steps(steps), False), "meanflow")
+    z = _uniform_steps(net, z1, cond, _check_steps(steps), False, trace)
+    return _finite(z, "meanflow")
 
 
 @torch.inference_mode()
-def euler(net, z1, cond=None, steps: int = 16):
+def euler(net, z1, cond=None, steps: int = 16, trace=None):
     """Euler integration of ``dz/dt = v(z, t)`` from 1 to 0 with ``v = u(z, t, t)``."""
     _check_inputs(z1, cond)
-    return _finite(_uniform_steps(net, z1, cond, _check_steps(steps), True), "euler")
+    return _finite(_uniform_steps(net, z1, cond, _check_steps(steps), True, trace), "euler")
 
 
 @torch.inference_mode()
-def shortcut(net, z1, cond=None, steps: int = 4):
+def shortcut(net, z1, cond=None, steps: int = 4, trace=None):
     """Shortcut model sampling with step size ``d = 1 / steps`` (a power of two)."""
     _check_inputs(z1, cond)
     steps = _check_steps(steps)
     if steps > SHORTCUT_MAX_STEPS or steps & (steps - 1):
         raise ValueError(f"shortcut steps must be a power of two <= {SHORTCUT_MAX_STEPS} "
                          f"(the dyadic grid it is trained on), got {steps}")
-    return _finite(_uniform_steps(net, z1, cond, steps, False), "shortcut")
+    return _finite(_uniform_steps(net, z1, cond, steps, False, trace), "shortcut")
 
 
 def hybridflow_stages(net, z1, cond=None, alpha: float = 0.15, refine: str = "reflow"):
@@ -152,13 +163,16 @@ def hybridflow_stages(net, z1, cond=None, alpha: float = 0.15, refine: str = "re
     return dict(x_coarse=x_coarse, z_refine=z_refine, x_final=_finite(x_final, "hybridflow"))
 
 
-def hybridflow(net, z1, cond=None, alpha: float = 0.15, refine: str = "reflow"):
+def hybridflow(net, z1, cond=None, alpha: float = 0.15, refine: str = "reflow", trace=None):
     """HybridFlow, 2 NFE: Global Jump, ReNoise, Local Refine (see the module docstring)."""
-    return hybridflow_stages(net, z1, cond, alpha, refine)["x_final"]
+    stages = hybridflow_stages(net, z1, cond, alpha, refine)
+    for label, z in stages.items():
+        _record(trace, label, z)
+    return stages["x_final"]
 
 
 @torch.inference_mode()
-def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True):
+def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True, trace=None):
     """Deterministic DDIM with diffusers' "leading" timestep spacing.
 
     Timesteps ``k_i = i * (100 // K)`` for ``i = K-1 .. 0``; with ``abar`` the cumulative
@@ -182,6 +196,7 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True):
         if clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
         z = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
+        _record(trace, f"k={k}->{max(k - ratio, -1)}", z)  # -1: the clean sample
     return _finite(z, "ddim")
 
 
@@ -230,10 +245,13 @@ def default_steps(name: str) -> int:
 
 
 def sample(name: str, net, z1, cond=None, steps: int | None = None, alpha: float = 0.15,
-           refine: str = "reflow"):
+           refine: str = "reflow", trace: list | None = None):
     """Run sampler ``name``; ``steps`` is ignored by ``hybridflow``, ``alpha``/``refine`` by
-    all others. Returns a tensor shaped like ``z1``."""
+    all others. Returns a tensor shaped like ``z1``. A ``trace`` list receives the
+    intermediate states ``(label, z)``: HybridFlow's ``x_coarse``, ``z_refine``, ``x_final``;
+    the state after every step for the others."""
     spec = _spec(name)
     if name == "hybridflow":
-        return spec.fn(net, z1, cond, alpha=alpha, refine=refine)
-    return spec.fn(net, z1, cond, steps=spec.default_steps if steps is None else steps)
+        return spec.fn(net, z1, cond, alpha=alpha, refine=refine, trace=trace)
+    steps = spec.default_steps if steps is None else steps
+    return spec.fn(net, z1, cond, steps=steps, trace=trace)

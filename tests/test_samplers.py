@@ -147,3 +147,17 @@ def test_bad_input_raises_clear_error(call, match):
 def test_non_finite_network_output_is_an_error():
     with pytest.raises(FloatingPointError, match="NaN"):
         samplers.euler(lambda z, r, t, c: z * math.nan, torch.randn(2, 4, 2), None, steps=2)
+
+
+@pytest.mark.parametrize("name, steps, n", [("hybridflow", None, 3), ("meanflow", 4, 4),
+                                             ("euler", 8, 8), ("ddim", 4, 4),
+                                             ("shortcut", 2, 2)])
+def test_trace_records_every_intermediate_state(name, steps, n):
+    z1 = torch.randn(3, 16, 2)
+    trace = []
+    net = EpsNet()
+    out = samplers.sample(name, net, z1, None, steps=steps, trace=trace)
+    assert len(trace) == n
+    torch.testing.assert_close(trace[-1][1], out)
+    if name == "hybridflow":
+        assert [label for label, _ in trace] == ["x_coarse", "z_refine", "x_final"]
