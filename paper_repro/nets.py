@@ -10,9 +10,12 @@ Shapes (``B`` batch, ``H`` horizon, ``Da`` action dimension, ``Dc`` condition di
   epsilon instead and is called with ``r = t = k / 100``.
 
 Both networks embed ``t`` and the interval ``t - r`` separately with sinusoidal features of
-``TIME_SCALE * t`` (so times that differ by 1e-3 get clearly different embeddings; a raw
-``t`` in ``[0, 1]`` fed into an embedding built for integer steps would be nearly constant),
-and condition every block by FiLM on ``[emb(t), emb(t - r), cond]``.
+``TIME_SCALE * t`` and condition every block by FiLM on ``[emb(t), emb(t - r), cond]``.
+``TIME_SCALE = 100`` makes ``emb(k / 100)`` exactly Diffusion Policy's embedding of the
+integer step ``k`` (a raw ``t`` in ``[0, 1]`` fed into an embedding built for integer steps
+would be nearly constant). A larger scale resolves ``t`` more finely but inflates ``d_t u``
+in the MeanFlow target: on the 2-D toy, ``TIME_SCALE = 1000`` let the target's MSE grow to
+~1e3 within 2000 steps while 100 kept it ~1.
 
 ``ConditionalUnet1D`` follows Diffusion Policy's ``ConditionalUnet1D`` (Chi et al. 2023):
 Conv1d residual blocks with GroupNorm and Mish, FiLM scale and bias, strided down-sampling and
@@ -28,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-TIME_SCALE = 1000.0
+TIME_SCALE = 100.0
 
 
 class SinusoidalTimeEmbedding(nn.Module):

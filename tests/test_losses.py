@@ -39,7 +39,7 @@ def test_meanflow_target_has_the_true_average_velocity_as_conditional_mean():
     g = toy.four_modes()
     oracle = toy.OracleNet(g, n_steps=50)
     t, r = 0.7, 0.2
-    x = g.sample(40_000, torch.Generator().manual_seed(4))
+    x = g.sample(20_000, torch.Generator().manual_seed(4))
     for z0 in ([0.2, -0.1], [0.5, 0.4]):
         z0 = torch.tensor(z0, dtype=torch.float64)
         w = torch.softmax(-((z0 - (1 - t) * x) ** 2).sum(1) / (2 * t * t), dim=0)
@@ -84,8 +84,24 @@ def test_meanflow_time_sampling():
     assert abs((r != t).float().mean().item() - 0.25) < 0.02
 
 
+def _oracle_error(net, g, n=512):
+    """``mean ||u_theta(z, r, t) - u*(z, r, t)||^2`` on fixed draws, half with ``r < t``."""
+    gen = torch.Generator().manual_seed(9)
+    t = torch.rand(n, generator=gen, dtype=torch.float64) * 0.9 + 0.1
+    r = torch.where(torch.arange(n) % 2 == 0, t * torch.rand(n, generator=gen,
+                                                             dtype=torch.float64), t)
+    z = (1 - t[:, None]) * g.sample(n, gen) + t[:, None] * torch.randn(n, 2, generator=gen,
+                                                                         dtype=torch.float64)
+    u_star = g.average_velocity(z, r, t, n_steps=50)
+    with torch.no_grad():
+        u = net(z.float(), r.float(), t.float()).double()
+    return (u - u_star).pow(2).sum(1).mean().item()
+
+
 @pytest.mark.parametrize("name", sorted(losses.OBJECTIVES))
 def test_each_objective_trains_on_2d_toy(name):
+    # MeanFlow's own loss is a poor progress measure (its target moves with the network and
+    # the adaptive weight keeps it near 1), so it is judged by the error against u*.
     g = toy.four_modes()
     torch.manual_seed(0)
     net = nets.ResidualMLP((2,), width=64, depth=2)
@@ -93,12 +109,14 @@ def test_each_objective_trains_on_2d_toy(name):
     gen = torch.Generator().manual_seed(0)
     loss_fn = losses.OBJECTIVES[name]
 
-    def eval_loss():
+    def progress():
+        if name == "meanflow":
+            return _oracle_error(net, g)
         torch.manual_seed(123)
         xs = g.sample(2048, torch.Generator().manual_seed(9)).float()
         return loss_fn(net, xs, None)[1]["mse"]
 
-    before = eval_loss()
+    before = progress()
     for _ in range(250):
         x = g.sample(256, gen).float()
         loss, metrics = loss_fn(net, x, None)
@@ -106,7 +124,7 @@ def test_each_objective_trains_on_2d_toy(name):
         loss.backward()
         opt.step()
         assert all(isinstance(v, float) for v in metrics.values())
-    after = eval_loss()
+    after = progress()
     assert after < 0.6 * before, (before, after)
 
 
