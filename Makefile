@@ -1,0 +1,36 @@
+# paper-repro: `make repro` regenerates the figures, `make test` proves the package works.
+# Both install everything they need from environment.lock into .venv first.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+PROFILE ?= full
+export MUJOCO_GL ?= egl
+
+.PHONY: install test lint repro lock clean
+
+install: $(STAMP)
+
+# Re-run only when the lock or the project metadata changed (idempotent, quick otherwise).
+$(STAMP): environment.lock pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --disable-pip-version-check -r environment.lock
+	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps \
+		--no-build-isolation -e .
+	touch $(STAMP)
+
+lint: install
+	$(BIN)/ruff check .
+
+test: lint
+	$(BIN)/python -m pytest -q
+
+# Execute the notebooks in order (PROFILE=smoke|full); figures -> figures/, tables -> results/.
+repro: install
+	$(BIN)/python notebooks/run.py --profile $(PROFILE)
+
+lock:
+	PY=$(PY) bash scripts/lock.sh
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

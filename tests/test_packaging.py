@@ -1,0 +1,56 @@
+"""The lock, the project metadata and the notebooks agree with what users are promised."""
+
+import json
+import re
+import tomllib
+from pathlib import Path
+
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+from packaging.version import Version
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _lock() -> dict:
+    pins = {}
+    for line in (ROOT / "environment.lock").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        m = re.fullmatch(r"([A-Za-z0-9_.\-]+)==([A-Za-z0-9_.+!\-]+)", line)
+        assert m, f"environment.lock line is not an exact pin: {line!r}"
+        pins[canonicalize_name(m[1])] = Version(m[2])
+    return pins
+
+
+def test_every_dependency_is_pinned_in_the_lock_and_satisfies_pyproject():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = project["dependencies"] + project["optional-dependencies"]["test"]
+    pins = _lock()
+    for spec in reqs:
+        req = Requirement(spec)
+        name = canonicalize_name(req.name)
+        assert name in pins, f"{req.name} (pyproject.toml) is missing from environment.lock"
+        assert req.specifier.contains(pins[name], prereleases=True), (
+            f"environment.lock pins {req.name}=={pins[name]}, outside pyproject's {req.specifier}")
+    assert pins["torch"] == Version("2.13.0")
+    assert "paper-repro" not in pins
+
+
+def test_notebooks_are_committed_without_outputs():
+    notebooks = sorted((ROOT / "notebooks").glob("*.ipynb"))
+    assert notebooks, "no notebooks found"
+    for path in notebooks:
+        nb = json.loads(path.read_text())
+        for cell in nb["cells"]:
+            if cell["cell_type"] == "code":
+                assert not cell.get("outputs") and cell.get("execution_count") is None, (
+                    f"{path.name} has outputs; clear them before committing")
+
+
+def test_readme_starts_with_the_two_commands():
+    head = (ROOT / "README.md").read_text().split("\n## ", 1)[0]
+    assert "make repro" in head and "make test" in head
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make test" in ci
