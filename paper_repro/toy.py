@@ -72,6 +72,13 @@ class GaussianMixture:
         """``log q_t(z)``, ``(N,)`` (``t = 0`` is the data density)."""
         return torch.logsumexp(self._components(z, t)[-1], dim=1)
 
+    def marginal_variance(self, t: float) -> torch.Tensor:
+        """Per-dimension variance of ``q_t``: ``(1 - t)^2 Var(x) + t^2``, ``(D,)``."""
+        w = self.weights[:, None]
+        mean = (w * self.means).sum(0)
+        var_x = (w * (self.stds[:, None] ** 2 + self.means**2)).sum(0) - mean**2
+        return (1 - t) ** 2 * var_x + t**2
+
     # ------------------------------------------------------------------------- velocities
     def velocity(self, z: torch.Tensor, t) -> torch.Tensor:
         """Marginal velocity ``v*(z, t)``, ``(N, D)`` float64."""
@@ -177,3 +184,77 @@ def kl_to_marginal(samples: torch.Tensor, mixture: GaussianMixture, t: float,
     Only ``p`` (known by samples) is estimated; ``q_t`` is the closed-form marginal.
     """
     return -knn_entropy(samples, k) - mixture.log_prob(samples, t).mean().item()
+
+
+# ------------------------------------------------------------------------ toy experiments
+def train_toy(mixture: GaussianMixture, objective: str = "meanflow", steps: int = 3000,
+              batch: int = 256, lr: float = 1e-3, width: int = 128, depth: int = 3,
+              seed: int = 0, **loss_kwargs) -> torch.nn.Module:
+    """Train a ``ResidualMLP`` on the mixture with one of ``losses.OBJECTIVES`` (Adam).
+
+    Returns the network in eval mode; inputs ``(B, D)`` float32.
+    """
+    from . import losses, nets
+
+    torch.manual_seed(seed)
+    net = nets.ResidualMLP((mixture.dim,), width=width, depth=depth)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    gen = torch.Generator().manual_seed(seed)
+    loss_fn = losses.OBJECTIVES[objective]
+    for _ in range(steps):
+        loss, _ = loss_fn(net, mixture.sample(batch, gen).float(), None, **loss_kwargs)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return net.eval()
+
+
+def error_accumulation(net, mixture: GaussianMixture, z1: torch.Tensor, steps: int,
+                       n_steps: int = 100) -> list[dict]:
+    """Per-step error analysis of ``steps``-step MeanFlow against the exact flow.
+
+    With the sampler ``z^{k+1} = z^k - h_k u_theta(z^k, t_{k+1}, t_k)``, the exact step map
+    ``Phi_k = Phi_{t_k -> t_{k+1}}`` and the exact trajectory ``z*^{k+1} = Phi_k(z*^k)``:
+
+    - ``e_k = Phi_k(z^k) - z^{k+1} = h_k (u* - u_theta)(z^k)``: the error of step ``k`` at
+      the current, possibly off-track state (the paper's ``e_k``, which omits ``h_k``);
+    - ``L_k = |Phi_k(z^k) - Phi_k(z*^k)| / |z^k - z*^k|``: the Lipschitz constant of the step
+      map between the two points (the tightest one valid for them);
+    - then ``|delta_{k+1}| <= L_k |delta_k| + |e_k|`` exactly, hence the bound
+      ``|delta_K| <= sum_k prod_{j>k} L_j |e_k|`` (the paper writes ``(1 + L)^(K-1-k)``).
+
+    Returns one dict per step ``k = 0..K-1`` with means over samples: ``t`` (= t_k), ``e``,
+    ``delta`` (after the step), ``lip`` (``L_k``, 1 where ``delta_k = 0``) and ``bound``.
+    """
+    z1 = z1.double()
+    grid = [1.0 - k / steps for k in range(steps)] + [0.0]
+    z, z_star = z1, z1
+    bound = torch.zeros(z1.shape[0], dtype=torch.float64)
+    rows = []
+    for k in range(steps):
+        t_hi, t_lo = grid[k], grid[k + 1]
+        b = z.shape[0]
+        with torch.no_grad():
+            u = net(z.float(), torch.full((b,), t_lo), torch.full((b,), t_hi)).double()
+        z_next = z - (t_hi - t_lo) * u
+        phi_z = mixture.flow(z, t_hi, t_lo, n_steps)
+        z_star_next = mixture.flow(z_star, t_hi, t_lo, n_steps)
+        e = (phi_z - z_next).norm(dim=1)
+        gap = (z - z_star).norm(dim=1)
+        lip = torch.where(gap > 1e-12, (phi_z - z_star_next).norm(dim=1) / gap.clamp_min(1e-12),
+                          torch.ones_like(gap))
+        bound = lip * bound + e
+        z, z_star = z_next, z_star_next
+        rows.append(dict(K=steps, k=k, t=t_hi, e=e.mean().item(),
+                         delta=(z - z_star).norm(dim=1).mean().item(),
+                         lip=lip.mean().item(), bound=bound.mean().item()))
+    return rows
+
+
+def paper_bound(rows: list[dict]) -> float:
+    """The paper's ``sum_k (1 + L)^(K-1-k) |e_k|`` with one constant ``1 + L = max_k L_k``."""
+    one_plus_l = max(r["lip"] for r in rows)
+    n = len(rows)
+    return sum(one_plus_l ** (n - 1 - r["k"]) * r["e"] for r in rows)

@@ -81,3 +81,26 @@ def test_kl_estimator_zero_for_matching_and_positive_for_shifted():
     # entropy of a standard normal in 2-D: log(2 pi e)
     h = toy.knn_entropy(torch.randn(4000, 2, generator=gen, dtype=torch.float64))
     assert abs(h - math.log(2 * math.pi * math.e)) < 0.05
+
+
+def test_marginal_variance_matches_samples():
+    g = toy.four_modes()
+    z = g.sample_marginal(200_000, 0.3, torch.Generator().manual_seed(5))
+    torch.testing.assert_close(z.var(0), g.marginal_variance(0.3), atol=3e-3, rtol=0)
+
+
+def test_error_accumulation_bound_holds_and_k1_is_exact():
+    g = toy.four_modes()
+    net = toy.OracleNet(g, n_steps=50)
+    biased = lambda z, r, t, c=None: net(z, r, t) + 0.05  # noqa: E731  a constant error
+    z1 = torch.randn(64, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    rows = toy.error_accumulation(biased, g, z1, steps=4, n_steps=50)
+    assert len(rows) == 4
+    # each step's displacement error is h * |0.05 (1, 1)|
+    for r in rows:
+        assert abs(r["e"] - 0.25 * 0.05 * 2**0.5) < 1e-4
+    # the bound dominates the realised error (exactly, per sample, hence in the mean)
+    assert all(r["bound"] >= r["delta"] - 1e-12 for r in rows)
+    assert toy.paper_bound(rows) >= rows[-1]["delta"] - 1e-12
+    one = toy.error_accumulation(biased, g, z1, steps=1, n_steps=50)[0]
+    assert abs(one["delta"] - one["e"]) < 1e-6 and toy.paper_bound([one]) == one["e"]

@@ -1,0 +1,96 @@
+"""One matplotlib style for every figure; plotting functions take an ``ax``.
+
+``save_figure(fig, name, meta)`` writes ``<out>/figures/<name>.png`` with byte-stable PNG
+metadata (no software version, no date: only the provenance it is given) and a sidecar
+``<name>.json`` with the full provenance; ``out_root()`` is ``$PAPER_REPRO_OUT`` (the tests
+point it at a temporary directory) or the repository root.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+# One colour per method, shared by every figure (the paper's: DP gray, ReFlow blue,
+# ShortCut orange, HybridFlow red; MeanFlow purple).
+COLORS = {
+    "ddim": "#7f7f7f", "ddpm": "#7f7f7f", "diffusion_policy": "#7f7f7f",
+    "euler": "#1f77b4", "flow_matching": "#1f77b4", "reflow": "#1f77b4",
+    "shortcut": "#ff7f0e",
+    "meanflow": "#9467bd",
+    "hybridflow": "#d62728",
+    "printed": "#8c564b",
+    "oracle": "#2ca02c",
+}
+
+STYLE = {
+    "figure.dpi": 100, "savefig.dpi": 150, "font.size": 9, "axes.titlesize": 10,
+    "axes.labelsize": 9, "legend.fontsize": 8, "axes.grid": True, "grid.alpha": 0.3,
+    "axes.spines.top": False, "axes.spines.right": False, "lines.linewidth": 1.6,
+    "svg.hashsalt": "paper-repro",
+}
+
+
+def use_style() -> None:
+    """Apply the package style (idempotent)."""
+    plt.rcParams.update(STYLE)
+
+
+def out_root() -> Path:
+    return Path(os.environ.get("PAPER_REPRO_OUT", Path(__file__).resolve().parents[2]))
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def save_figure(fig, name: str, meta: dict) -> Path:
+    """Save ``fig`` as ``figures/<name>.png`` (+ ``.json`` provenance); returns the PNG path."""
+    figdir = out_root() / "figures"
+    figdir.mkdir(parents=True, exist_ok=True)
+    path = figdir / f"{name}.png"
+    tmp = path.with_name(path.name + ".tmp.png")
+    short = {k: str(meta[k]) for k in ("git_sha", "profile") if k in meta}
+    fig.savefig(tmp, format="png", bbox_inches="tight",
+                metadata={"Software": None, "Source": json.dumps(short, sort_keys=True)})
+    os.replace(tmp, path)
+    _atomic_write_bytes(path.with_suffix(".json"),
+                        (json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n").encode())
+    return path
+
+
+def save_table(df, name: str, meta: dict) -> Path:
+    """Write ``results/<name>.csv`` with the provenance as extra constant columns."""
+    resdir = out_root() / "results"
+    resdir.mkdir(parents=True, exist_ok=True)
+    df = df.copy()
+    for k, v in meta.items():
+        if k not in df.columns:
+            df[k] = str(v) if isinstance(v, list | dict) else v
+    path = resdir / f"{name}.csv"
+    _atomic_write_bytes(path, df.to_csv(index=False).encode())
+    return path
+
+
+def line_with_band(ax, x, mean, lo=None, hi=None, label=None, color=None, marker="o", **kw):
+    """A line with markers and, if given, a shaded ``[lo, hi]`` band (e.g. a 95% interval)."""
+    (line,) = ax.plot(x, mean, marker=marker, markersize=3.5, label=label, color=color, **kw)
+    if lo is not None and hi is not None:
+        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.18, linewidth=0)
+    return line
+
+
+def scatter2d(ax, pts, label=None, color=None, s=2.0, alpha=0.5):
+    """2-D point cloud ``pts: (N, 2)``."""
+    pts = pts.detach().cpu().numpy() if hasattr(pts, "detach") else pts
+    ax.scatter(pts[:, 0], pts[:, 1], s=s, alpha=alpha, color=color, label=label,
+               linewidths=0)
+    ax.set_aspect("equal")
