@@ -250,6 +250,7 @@ class Policy(nn.Module):
         alpha: float | None = None,
         refine: str | None = None,
         generator: torch.Generator | None = None,
+        trace: list | None = None,
     ) -> torch.Tensor:
         """Sample an action chunk.
 
@@ -260,6 +261,9 @@ class Policy(nn.Module):
                 without ``steps`` runs at its own default).
             generator: source of the noise ``z1 ~ N(0, I)`` (on its own device) for
                 reproducible samples; ``None`` uses the global RNG.
+            trace: optional list that receives the sampler's intermediate states as
+                ``(label, (B, H, Da) raw-unit tensor)`` (``samplers.sample``'s ``trace``:
+                HybridFlow's ``x_coarse``, ``z_refine``, ``x_final``; every step otherwise).
 
         Returns:
             ``(B, H, Da)`` actions in raw units, on the policy's device. Runs in eval mode
@@ -275,6 +279,7 @@ class Policy(nn.Module):
             with torch.inference_mode():
                 cond = self.encoder(self.normalizer.normalize_obs(obs))
                 z1 = torch.randn(shape, generator=generator, device=noise_device).to(self.device)
+                states = None if trace is None else []
                 x = samplers.sample(
                     name,
                     self.net,
@@ -283,7 +288,10 @@ class Policy(nn.Module):
                     steps=steps if steps is not None or name != self.sampler else self.steps,
                     alpha=self.alpha if alpha is None else alpha,
                     refine=self.refine if refine is None else refine,
+                    trace=states,
                 )
+                if trace is not None:
+                    trace.extend((k, self.normalizer.unnormalize("action", z)) for k, z in states)
                 return self.normalizer.unnormalize("action", x)
         finally:
             self.train(was_training)
