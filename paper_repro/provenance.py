@@ -1,0 +1,74 @@
+"""How a result was made: one flat dict every results CSV and figure records.
+
+``collect(**extra)`` returns the git sha (and whether the tree had uncommitted changes), the
+package, Python, torch and MuJoCo versions, the torch thread count, the machine (CPU model,
+core count, platform; no host name), the UTC date, plus whatever the caller adds (profile,
+seeds, episodes, wall time, ...).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _git(*args: str) -> str:
+    try:
+        out = subprocess.run(["git", *args], cwd=_ROOT, capture_output=True, text=True,
+                             timeout=10, check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def git_sha() -> str:
+    """The commit of the working tree, ``"unknown"`` outside a git checkout."""
+    return _git("rev-parse", "HEAD") or "unknown"
+
+
+def git_dirty() -> bool:
+    """Whether tracked files differ from the commit (untracked files are ignored)."""
+    return bool(_git("status", "--porcelain", "--untracked-files=no"))
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def collect(**extra) -> dict:
+    """Provenance dict; keyword arguments are added (and win over the defaults)."""
+    import torch
+
+    try:
+        import mujoco
+        mujoco_version = mujoco.__version__
+    except ImportError:
+        mujoco_version = "absent"
+    from . import __version__
+
+    meta = {
+        "git_sha": git_sha(),
+        "git_dirty": git_dirty(),
+        "package_version": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "mujoco": mujoco_version,
+        "torch_threads": torch.get_num_threads(),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+    meta.update(extra)
+    return meta
