@@ -222,8 +222,17 @@ class Policy(nn.Module):
 
     # ------------------------------------------------------------------ training
 
-    def compute_loss(self, batch: Mapping) -> tuple[torch.Tensor, dict[str, float]]:
-        """Args: batch: ``{"obs": {key: (B, To, ...)}, "action": (B, H, Da)}`` raw units.
+    def compute_loss(
+        self, batch: Mapping, net: nn.Module | None = None, encoder: nn.Module | None = None,
+        **loss_kwargs,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Args:
+            batch: ``{"obs": {key: (B, To, ...)}, "action": (B, H, Da)}`` raw units.
+            net, encoder: modules to call instead of ``self.net`` / ``self.encoder``, e.g.
+                their ``DistributedDataParallel`` wrappers (the objective gets the wrapped
+                network: MeanFlow's JVP runs on ``.module``, the primal through the wrapper).
+            **loss_kwargs: passed to the objective (fixed draws ``t``, ``r``, ``k``,
+                ``noise``, or a ``generator``).
 
         Returns: ``(scalar loss, metrics)`` of ``losses.OBJECTIVES[objective]``.
         """
@@ -236,9 +245,10 @@ class Policy(nn.Module):
             )
         if not torch.isfinite(action).all():
             raise ValueError("batch['action'] contains NaN or inf")
-        cond = self.encoder(self.normalizer.normalize_obs(obs))
+        cond = (self.encoder if encoder is None else encoder)(self.normalizer.normalize_obs(obs))
         x = self.normalizer.normalize("action", action)
-        return losses.OBJECTIVES[self.objective](self.net, x, cond)
+        net = self.net if net is None else net
+        return losses.OBJECTIVES[self.objective](net, x, cond, **loss_kwargs)
 
     # ------------------------------------------------------------------ inference
 
