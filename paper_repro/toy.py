@@ -226,7 +226,8 @@ def error_accumulation(net, mixture: GaussianMixture, z1: torch.Tensor, steps: i
       ``|delta_K| <= sum_k prod_{j>k} L_j |e_k|`` (the paper writes ``(1 + L)^(K-1-k)``).
 
     Returns one dict per step ``k = 0..K-1`` with means over samples: ``t`` (= t_k), ``e``,
-    ``delta`` (after the step), ``lip`` (``L_k``, 1 where ``delta_k = 0``) and ``bound``.
+    ``delta`` (after the step), ``lip`` (``L_k``; NaN at ``k = 0``, where ``delta_0 = 0``) and
+    ``bound``.
     """
     z1 = z1.double()
     grid = [1.0 - k / steps for k in range(steps)] + [0.0]
@@ -243,18 +244,20 @@ def error_accumulation(net, mixture: GaussianMixture, z1: torch.Tensor, steps: i
         z_star_next = mixture.flow(z_star, t_hi, t_lo, n_steps)
         e = (phi_z - z_next).norm(dim=1)
         gap = (z - z_star).norm(dim=1)
-        lip = torch.where(gap > 1e-12, (phi_z - z_star_next).norm(dim=1) / gap.clamp_min(1e-12),
-                          torch.ones_like(gap))
-        bound = lip * bound + e
+        on_track = gap <= 1e-12  # at k = 0 both start at z1: no Lipschitz ratio to take
+        lip = (phi_z - z_star_next).norm(dim=1) / gap.clamp_min(1e-12)
+        bound = torch.where(on_track, 0.0, lip * bound) + e
         z, z_star = z_next, z_star_next
         rows.append(dict(K=steps, k=k, t=t_hi, e=e.mean().item(),
                          delta=(z - z_star).norm(dim=1).mean().item(),
-                         lip=lip.mean().item(), bound=bound.mean().item()))
+                         lip=lip[~on_track].mean().item() if (~on_track).any() else math.nan,
+                         bound=bound.mean().item()))
     return rows
 
 
 def paper_bound(rows: list[dict]) -> float:
     """The paper's ``sum_k (1 + L)^(K-1-k) |e_k|`` with one constant ``1 + L = max_k L_k``."""
-    one_plus_l = max(r["lip"] for r in rows)
+    lips = [r["lip"] for r in rows if not math.isnan(r["lip"])]
+    one_plus_l = max(lips, default=1.0)
     n = len(rows)
     return sum(one_plus_l ** (n - 1 - r["k"]) * r["e"] for r in rows)

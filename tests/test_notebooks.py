@@ -1,0 +1,37 @@
+"""Every notebook runs top to bottom in the smoke profile and writes its outputs.
+
+Outputs go to a temporary directory (``PAPER_REPRO_OUT``), never over the committed
+full-profile figures and results.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+
+# the files each notebook must produce (figures/ and results/ relative to the output root)
+EXPECTED = {
+    "01": ["figures/toy_error_accumulation.png", "figures/toy_hybridflow_stages.png",
+           "figures/toy_kl_shift.png", "figures/toy_lipschitz.png",
+           "results/toy_error_accumulation.csv", "results/toy_refine_erratum.csv",
+           "results/toy_renoise_variance.csv", "results/toy_kl_shift.csv"],
+}
+
+
+@pytest.mark.parametrize("nb", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_runs_in_smoke_profile(nb, tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "notebooks" / "run.py"), "--profile", "smoke",
+         "--only", nb.name[:2], "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for rel in EXPECTED.get(nb.name[:2], []):
+        assert (tmp_path / rel).exists(), f"{nb.name} did not write {rel}"
+    for png in (tmp_path / "figures").glob("*.png"):
+        meta = json.loads(png.with_suffix(".json").read_text())
+        assert meta["profile"] == "smoke" and meta["git_sha"]
