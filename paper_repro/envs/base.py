@@ -11,7 +11,8 @@ Every task is a :class:`ManipulationEnv` (a ``dm_env.Environment``). A task subc
 4. registers itself with ``@register("name")`` and is listed in ``envs._TASK_MODULES``.
 
 Conventions: SI units (m, rad, s, kg, N). The table top is the plane ``z = 0``; ``+x`` points
-away from the agentview camera. Control is 20 Hz over a 500 Hz physics step. One gripper's
+away from the agentview camera. Control is 20 Hz over a 500 Hz physics step (a task may set
+a coarser ``option.timestep`` in ``_build``, e.g. the cloth task). One gripper's
 action is the absolute end-effector target ``(x, y, z, yaw, grip)``: ``x, y, z`` of the grasp
 point between the finger pads (m, world frame), ``yaw`` about ``+z`` (rad), ``grip`` in
 ``[0, 1]`` (0 open, 1 closed). Grippers are driven by position servos on slide/hinge joints
@@ -455,10 +456,16 @@ class ManipulationEnv(dm_env.Environment):
         self._low = np.concatenate([g.low for g in self.grippers]).astype(np.float32)
         self._high = np.concatenate([g.high for g in self.grippers]).astype(np.float32)
         self.horizon = round(self.knobs.time_limit * CONTROL_HZ)
+        # a task may set a coarser root.option.timestep in _build (it must divide 1 / CONTROL_HZ)
+        self.n_substeps = round(1.0 / (CONTROL_HZ * self.model.opt.timestep))
+        if not math.isclose(self.n_substeps * self.model.opt.timestep, 1.0 / CONTROL_HZ):
+            raise ValueError(f"physics timestep {self.model.opt.timestep} s does not divide the "
+                             f"control period {1.0 / CONTROL_HZ} s")
         self._renderer: mujoco.Renderer | None = None
         self._geom_ids: dict[str, tuple[int, ...]] = {}
         self._t = 0
         self._needs_reset = True
+        self._bind()
         mujoco.mj_forward(self.model, self.data)
         self._obs_spec = {k: specs.Array(v.shape, v.dtype, name=k)
                           for k, v in self._observe().items()}
@@ -467,6 +474,10 @@ class ManipulationEnv(dm_env.Environment):
     def _build(self, root: mjcf.RootElement) -> list[GripperSpec]:
         """Add the task's grippers and objects to ``root``; return the gripper specs."""
         raise NotImplementedError
+
+    def _bind(self) -> None:
+        """Optional: look up the model ids the task needs (once, after compiling, before the
+        first observation)."""
 
     def _init_episode(self, rng: np.random.Generator) -> None:
         """Write a random initial object configuration into ``self.data`` (qpos/qvel)."""
@@ -499,13 +510,13 @@ class ManipulationEnv(dm_env.Environment):
         return dm_env.restart(self._observe())
 
     def step(self, action) -> dm_env.TimeStep:
-        """Apply ``action`` (A,) for one control period (25 physics steps)."""
+        """Apply ``action`` (A,) for one control period (``n_substeps`` physics steps)."""
         if self._needs_reset:
             return self.reset()
         a = self.validate_action(action)
         for i, g in enumerate(self.grippers):
             self.data.ctrl[g.act] = g.ctrl(a[5 * i: 5 * i + 5])
-        mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         self._t += 1
         success = self.is_success()
         reward = 1.0 if success else 0.0
@@ -585,11 +596,17 @@ class ManipulationEnv(dm_env.Environment):
             self._renderer.close()
             self._renderer = None
 
+    def episode_info(self) -> dict[str, Any]:
+        """JSON-able facts about the current episode outside the physics state (e.g. colours,
+        lighting), stored per demo by the demo writer; empty for most tasks."""
+        return {}
+
     def env_args(self) -> dict[str, Any]:
         """JSON-able description (robomimic ``env_args``) that rebuilds this env."""
         return {"env_name": self.name, "type": "paper_repro",
                 "env_kwargs": {"obs": self.obs_mode, **dataclasses.asdict(self.knobs)},
-                "control_hz": CONTROL_HZ, "physics_dt": PHYSICS_DT, "seed": self.seed}
+                "control_hz": CONTROL_HZ, "physics_dt": float(self.model.opt.timestep),
+                "seed": self.seed}
 
     # -- helpers for tasks ----------------------------------------------------------------
     def geom_ids(self, prefix: str) -> tuple[int, ...]:
