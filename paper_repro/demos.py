@@ -6,8 +6,10 @@
 Layout (read back by ``paper_repro.data.read_episodes`` or any robomimic reader)::
 
     data/                 attrs: total (samples), env_args (JSON), attempts, successes
-      demo_<i>/           attrs: num_samples, seed (episode seed)
-        obs/<key>         (T, ...) float32; ``*_image`` uint8 (T, 84, 84, 3), chunked + gzip
+      demo_<i>/           attrs: num_samples, seed (episode seed), episode_info (JSON, only
+                          for tasks whose ``env.episode_info()`` is not empty, e.g. colours)
+        obs/<key>         (T, ...) float32; ``*_image`` uint8 (T, 84, 84, 3), gzip, chunks
+                          of 16 frames (readers load whole episodes)
         actions           (T, Da) float32, the expert's commands
         rewards, dones    (T,) float64 / uint8 (dones: 1 on the last step)
         states            (T, Ds) float64, ``env.get_state()`` before each action
@@ -34,6 +36,7 @@ from tqdm import tqdm
 
 VALID_FRACTION = 0.1
 IMAGE_COMPRESSION = ("gzip", 4)
+IMAGE_CHUNK_FRAMES = 16  # frames per HDF5 chunk: ~3x smaller files than one frame per chunk
 
 
 def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
@@ -120,7 +123,8 @@ def _rollout(env, expert, ep_seed: int) -> dict | None:
         return None
     dones = np.zeros(len(actions), np.uint8)
     dones[-1] = 1
-    return {"seed": ep_seed, "obs": {k: np.stack(v) for k, v in obs.items()},
+    return {"seed": ep_seed, "info": env.episode_info(),
+            "obs": {k: np.stack(v) for k, v in obs.items()},
             "actions": np.stack(actions).astype(np.float32),
             "rewards": np.asarray(rewards, np.float64), "dones": dones,
             "states": np.stack(states)}
@@ -130,10 +134,13 @@ def _write_demo(g: h5py.Group, demo: dict) -> None:
     """Write one episode's arrays and attrs into the (new, empty) group ``g``."""
     g.attrs["num_samples"] = len(demo["actions"])
     g.attrs["seed"] = demo["seed"]
+    if demo["info"]:
+        g.attrs["episode_info"] = json.dumps(demo["info"], sort_keys=True)
     for key, value in demo["obs"].items():
         kw = {}
         if value.dtype == np.uint8 and value.ndim == 4:
-            kw = dict(chunks=(1, *value.shape[1:]), compression=IMAGE_COMPRESSION[0],
+            kw = dict(chunks=(min(IMAGE_CHUNK_FRAMES, len(value)), *value.shape[1:]),
+                      compression=IMAGE_COMPRESSION[0],
                       compression_opts=IMAGE_COMPRESSION[1])
         g.create_dataset(f"obs/{key}", data=value, **kw)
     for key in ("actions", "rewards", "dones", "states"):

@@ -77,7 +77,8 @@ def test_image_demos_compressed(tmp_path):
     with h5py.File(path, "r") as f:
         img = f["data/demo_0/obs/agentview_image"]
         assert img.dtype == np.uint8 and img.shape[1:] == (84, 84, 3)
-        assert img.compression == "gzip" and img.chunks == (1, 84, 84, 3)
+        assert img.compression == "gzip"
+        assert img.chunks == (min(demos.IMAGE_CHUNK_FRAMES, len(img)), 84, 84, 3)
 
 
 @pytest.mark.parametrize("argv", [
