@@ -1,0 +1,255 @@
+"""Pick-and-place of a coloured block seen through a wide-angle camera (real-robot stand-in).
+
+Stand-in for the paper's coloured-object pick-and-place on a UMI-style arm (Table 1, Fig. 6):
+trained on black and orange objects, tested on an unseen pink one. A block with a square
+cross-section and a round plate lie at random spots on the table, at least ``MIN_SEPARATION``
+apart. Success: the block rests upright on the plate, its centre within ``PLACE_TOL`` of the
+plate centre, released (no pad touches it) and nearly still. The block is held by contact and
+friction only.
+
+Colour: ``color`` is one of :data:`COLORS` (``black``, ``orange``: training; ``pink``:
+out-of-distribution) or ``"train"`` (default), which draws black or orange per episode. The
+colour draw is made in every mode, so episode seed ``s`` has the same physical scene (block,
+plate, gripper start) and lighting for every ``color``: the pink test runs on the very initial
+states the in-distribution test runs on. Per episode (seeded) the scene's appearance also
+varies: the key light's intensity and position, the ambient light, and the table's texture
+(plain, checker or speckle) and tint (desaturated, so no table looks like an object colour).
+These live in the model, not in the physics state, so :meth:`PickPlaceColor.episode_info`
+records them (the demo writer stores it per demo); they are a pure function of the seed and
+``color``.
+
+Observations: ``obs="image"`` is the stand-in's policy input: ``robot0_eye_in_hand_image``,
+the wrist camera widened to ``FISHEYE_FOVY`` (the fisheye stand-in: UMI's camera rides on the
+gripper), ``agentview_image`` (a fixed third-person view), both 84x84 RGB, and proprioception
+(``robot0_eef_pos``, ``robot0_eef_quat``, ``robot0_gripper_qpos``). It has no object or plate
+pose, so a policy must find the block by looking. ``obs="low_dim"`` is a privileged state
+variant for debugging and state-based baselines: ``"object"`` (12,) = block position (3),
+quaternion (x, y, z, w) (4), eef minus block position (3), plate centre (x, y) (2).
+
+The expert closes across either of the block's two face axes (wrist yaws 90 deg apart: two
+modes) at a random speed and carry height. Phases (:meth:`PickPlaceColor.phase`): ``initial``,
+``grasp``, ``transport``, ``place``.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import dataclasses
+import math
+
+import numpy as np
+
+from paper_repro.envs import base
+
+COLORS = {  # RGB in [0, 1]; pink differs from orange by ~0.8 in blue, from black by > 1
+    "black": (0.06, 0.06, 0.06),
+    "orange": (1.0, 0.45, 0.0),
+    "pink": (1.0, 0.4, 0.8),
+}
+TRAIN_COLORS = ("black", "orange")
+COLOR = "train"  # "train" (black or orange per episode) or a key of COLORS
+BLOCK_HALF = (0.02, 0.02, 0.03)  # m, half extents of the block (square cross-section)
+PLATE_RADIUS = 0.06  # m, outer radius (a white disc in a dark rim, visible on any table)
+PLATE_RIM = 0.008  # m, width of the dark rim
+PLATE_HALF_HEIGHT = 0.004  # m, half height of the white disc (the rim is lower)
+XY_RANGE = (0.1, 0.16)  # m, block and plate centres uniform in [-x, x] x [-y, y]
+MIN_SEPARATION = 0.15  # m, between the block and plate centres
+PLACE_TOL = 0.03  # m, block centre to plate centre (xy) for success
+LIFT_CLEARANCE = 0.03  # m, a held block this far above its resting height is in transport
+REST_SPEED = 0.05  # m/s
+FISHEYE_FOVY = 100.0  # deg, vertical field of view of the wrist camera
+WRIST_POS = (-0.04, 0.0, 0.015)  # m, wrist camera position in the gripper frame (behind the pads)
+WRIST_TARGET = (0.08, 0.0, -0.1)  # m, its look-at point in the gripper frame
+LIGHT_DIFFUSE = (0.25, 0.75)  # key light intensity range (grey)
+LIGHT_OFFSET = 0.6  # m, key light x, y uniform in [-offset, offset] (z in [1.0, 1.8])
+AMBIENT = (0.2, 0.45)  # headlight ambient intensity range
+TABLE_TEXTURES = ("plain", "checker", "speckle")
+TABLE_SATURATION = 0.3  # max HSV saturation of the table tint
+TABLE_VALUE = (0.35, 0.75)  # HSV value range of the table tint
+TIME_LIMIT = 10.0  # s (200 control steps)
+
+PHASES = ("initial", "grasp", "transport", "place")
+
+
+@dataclasses.dataclass(frozen=True)
+class PickPlaceColorKnobs:
+    color: str = COLOR
+    xy_range: tuple[float, float] = XY_RANGE
+    min_separation: float = MIN_SEPARATION
+    place_tol: float = PLACE_TOL
+    time_limit: float = TIME_LIMIT
+
+    def __post_init__(self):
+        valid = ("train", *COLORS)
+        if self.color not in valid:
+            raise ValueError(f"color must be one of {valid}, got {self.color!r}")
+
+
+@base.register("pick_place_color")
+class PickPlaceColor(base.ManipulationEnv):
+    """Coloured block onto a plate with one floating gripper; action (5,)."""
+
+    Knobs = PickPlaceColorKnobs
+    PHASES = PHASES
+    SCENE = {"agentview_pos": (-0.36, 0.0, 0.52), "agentview_target": (0.03, 0.0, 0.0),
+             "agentview_fovy": 50.0}
+
+    def _build(self, root):
+        hx, hy, hz = BLOCK_HALF
+        base.add_free_body(root, "block", [dict(
+            type="box", size=(hx, hy, hz), density=500, rgba=(*COLORS["black"], 1),
+            condim=4, friction=(1.0, 0.01, 0.0005))])
+        plate = root.worldbody.add("body", name="plate", mocap=True, pos=(0, 0, 0))
+        h = PLATE_HALF_HEIGHT
+        plate.add("geom", name="plate_rim", type="cylinder", pos=(0, 0, 0.75 * h),
+                  size=(PLATE_RADIUS, 0.75 * h), rgba=(0.15, 0.15, 0.18, 1))
+        plate.add("geom", name="plate", type="cylinder", pos=(0, 0, h),
+                  size=(PLATE_RADIUS - PLATE_RIM, h), rgba=(0.92, 0.92, 0.92, 1))
+        root.asset.add("texture", name="tex_checker", type="2d", builtin="checker",
+                       rgb1=(1, 1, 1), rgb2=(0.7, 0.7, 0.7), width=64, height=64)
+        root.asset.add("texture", name="tex_speckle", type="2d", builtin="flat", mark="random",
+                       random=0.25, rgb1=(1, 1, 1), markrgb=(0.55, 0.55, 0.55), width=128,
+                       height=128)
+        root.asset.add("material", name="table_plain")
+        for t in ("checker", "speckle"):
+            root.asset.add("material", name=f"table_{t}", texture=f"tex_{t}",
+                           texrepeat=(8, 8), texuniform=True)
+        table = root.find("geom", "table")
+        table.material = "table_plain"
+        table.rgba = None  # the material's colour applies (set per episode)
+        spec = base.GripperSpec("robot0", home=(-0.24, 0.0, 0.18), low=(-0.3, -0.25, 0.015),
+                                high=(0.25, 0.25, 0.35))
+        base.add_gripper(root, spec)
+        wrist = root.find("camera", "robot0_eye_in_hand")  # below the palm, tilted forward
+        wrist.pos = WRIST_POS
+        wrist.xyaxes = base.look_at(WRIST_POS, WRIST_TARGET)
+        wrist.fovy = FISHEYE_FOVY
+        return [spec]
+
+    def _bind(self):
+        m = self.model
+        self._block_geom = m.geom("block_0").id
+        self._table_geom = m.geom("table").id
+        self._light = m.light("top").id
+        self._plate = m.body("plate").mocapid[0]
+        self._materials = {t: m.material(f"table_{t}").id for t in TABLE_TEXTURES}
+        self._info: dict = {}
+
+    # -- episode ------------------------------------------------------------------------
+    def _init_episode(self, rng):
+        k = self.knobs
+        self._randomize_appearance(rng)
+        rx, ry = k.xy_range
+        while True:  # rejection sampling: block and plate apart
+            block, plate = rng.uniform((-rx, -ry), (rx, ry), (2, 2))
+            if np.linalg.norm(block - plate) >= k.min_separation:
+                break
+        base.set_free_pose(self.model, self.data, "block", (*block, BLOCK_HALF[2]),
+                           rng.uniform(-math.pi / 4, math.pi / 4))
+        self.data.mocap_pos[self._plate] = (*plate, 0.0)
+
+    def _randomize_appearance(self, rng) -> None:
+        """Object colour, lighting and table look for this episode (model fields)."""
+        m = self.model
+        k = self.knobs
+        drawn = TRAIN_COLORS[rng.integers(len(TRAIN_COLORS))]  # drawn in every mode
+        color = drawn if k.color == "train" else k.color
+        m.geom_rgba[self._block_geom, :3] = COLORS[color]
+        diffuse = rng.uniform(*LIGHT_DIFFUSE)
+        pos = np.array([*rng.uniform(-LIGHT_OFFSET, LIGHT_OFFSET, 2), rng.uniform(1.0, 1.8)])
+        m.light_diffuse[self._light] = diffuse
+        m.light_pos[self._light] = pos
+        m.light_dir[self._light] = -pos / np.linalg.norm(pos)  # aimed at the table centre
+        ambient = rng.uniform(*AMBIENT)
+        m.vis.headlight.ambient[:] = ambient
+        texture = TABLE_TEXTURES[rng.integers(len(TABLE_TEXTURES))]
+        tint = colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(0, TABLE_SATURATION),
+                                   rng.uniform(*TABLE_VALUE))
+        mat = self._materials[texture]
+        m.geom_matid[self._table_geom] = mat
+        m.mat_rgba[mat] = (*tint, 1.0)
+        self._info = {"color": color, "object_rgb": list(COLORS[color]),
+                      "light_diffuse": round(float(diffuse), 6),
+                      "light_pos": [round(float(x), 6) for x in pos],
+                      "ambient": round(float(ambient), 6), "table_texture": texture,
+                      "table_rgb": [round(float(x), 6) for x in tint]}
+
+    def episode_info(self) -> dict:
+        """The current episode's appearance (JSON-able): colour name and RGB, key light
+        intensity and position (m), ambient intensity, table texture and RGB tint."""
+        return dict(self._info)
+
+    # -- state ----------------------------------------------------------------------------
+    def block_pose(self) -> np.ndarray:
+        return base.free_pose(self.model, self.data, "block")
+
+    def plate_xy(self) -> np.ndarray:
+        return self.data.mocap_pos[self._plate, :2].copy()
+
+    def _object_obs(self):
+        p = self.block_pose()
+        obs = base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return np.concatenate([obs, self.plate_xy()])
+
+    def _observe(self):
+        obs = super()._observe()
+        if self.obs_mode == "image":  # the policy has to see block and plate
+            del obs["object"]
+        return obs
+
+    def _held(self) -> bool:
+        return self.grippers[0].touching(self.data, self.geom_ids("block")) == 2
+
+    def is_success(self) -> bool:
+        p = self.block_pose()
+        on_plate = np.linalg.norm(p[:2] - self.plate_xy()) < self.knobs.place_tol
+        resting = abs(p[2] - 2 * PLATE_HALF_HEIGHT - BLOCK_HALF[2]) < 0.005  # upright on it
+        return bool(on_plate and resting and self.body_speed("block") < REST_SPEED
+                    and self.grippers[0].touching(self.data, self.geom_ids("block")) == 0)
+
+    def phase(self) -> str:
+        """The task phase shown by the current state, one of :data:`PHASES`."""
+        if self.is_success():
+            return "place"
+        if not self._held():
+            return "initial"
+        lifted = self.block_pose()[2] > BLOCK_HALF[2] + LIFT_CLEARANCE
+        return "transport" if lifted else "grasp"
+
+    # -- expert ---------------------------------------------------------------------------
+    def make_expert(self, rng):
+        g = self.grippers[0]
+        p = self.block_pose()
+        yaw0 = base.quat_to_yaw(p[3:])
+        face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
+        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2), key=abs)
+        speed = rng.uniform(0.15, 0.35)
+        start = g.pose(self.data)
+        grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
+                          p[2] + rng.uniform(-0.004, 0.006), yaw])
+        pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.06, 0.12), 0.0]
+        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
+        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
+        yield from base.wait_until_reached(self, 0, grasp, 0.0)
+        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
+        yield from base.hold(grasp, 1.0, 0.2)
+        # carry over the plate at a random height and set the block down near its centre
+        cur = np.array([*g.eef_pos(self.data)[:2], g.yaw(self.data)])
+        p = self.block_pose()
+        block_goal = np.array([*(self.plate_xy() + rng.uniform(-0.008, 0.008, 2)),
+                               base.quat_to_yaw(p[3:]) + rng.uniform(-0.3, 0.3)])
+        goal = base.gripper_goal(cur, np.array([*p[:2], base.quat_to_yaw(p[3:])]), block_goal)
+        dz = g.eef_pos(self.data)[2] - p[2]  # grasp point above the block centre
+        z_carry = rng.uniform(0.1, 0.18)
+        up = np.array([*grasp[:2], z_carry, grasp[3]])
+        above = np.array([*goal[:2], z_carry, goal[2]])
+        place = np.array([*goal[:2], 2 * PLATE_HALF_HEIGHT + BLOCK_HALF[2] + dz
+                          + rng.uniform(0.002, 0.006), goal[2]])
+        for a, b in ((grasp, up), (up, above)):
+            yield from base.move(a, b, 1.0, base.travel_time(a, b, speed))
+        yield from base.move(above, place, 1.0, base.travel_time(above, place, speed * 0.5))
+        yield from base.wait_until_reached(self, 0, place, 1.0, tol=0.006, timeout=0.6)
+        yield from base.grip_to(place, 1.0, 0.0, rng.uniform(0.2, 0.35))
+        retreat = place + [0.0, 0.0, rng.uniform(0.08, 0.14), 0.0]
+        yield from base.move(place, retreat, 0.0, base.travel_time(place, retreat, speed))
+        yield from base.hold(retreat, 0.0, 2.0)
