@@ -28,7 +28,7 @@ from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, registe
 DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episode seeds start here
 
-_TASK_MODULES = ("lift", "can", "square", "transport")
+_TASK_MODULES = ("lift", "can", "square", "transport", "pick_place_color", "fabric_fold")
 for _mod in _TASK_MODULES:
     importlib.import_module(f"{__name__}.{_mod}")
 

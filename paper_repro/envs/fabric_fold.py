@@ -1,0 +1,298 @@
+"""Fabric fold: fold a cloth in half with two grippers (stand-in for the paper's eyepatch folding).
+
+A square cloth (a MuJoCo flex: ``flexcomp`` grid of ``CLOTH_COUNT x CLOTH_COUNT`` point-mass
+vertices with inextensible edges and self-collision) lies flat on the table at a random spot and
+yaw. The cloth's own frame has rows ``i = 0 .. n-1`` along its fold direction (``+x`` of the
+cloth, away from the agentview camera) and columns ``j = 0 .. n-1`` along ``+y`` (the camera's
+left). ``robot0`` works on the left (``+y``), ``robot1`` on the right (``-y``).
+
+The task follows the paper's sequence (Fig. 7): grasp the left end of the near edge (vertex
+``(0, n-1)``) with ``robot0``; grasp its right end (``(0, 0)``) with ``robot1`` while ``robot0``
+holds on; carry the near edge over onto the far edge, pull it taut and let go. Success (measured
+on the cloth vertices ``P[i, j]``): the cloth is folded, i.e. the mean distance between mirrored
+vertices ``P[i, j]`` and ``P[n-1-i, j]`` of the two halves is below ``FOLD_TOL``; it is flat,
+i.e. every vertex is below ``FLAT_HEIGHT``; neither gripper holds it and it is at rest.
+
+Gripping cloth: friction grasps of a thin flex between two rigid pads are unreliable (the pads
+squeeze single vertices out), so a grasp is a documented *contact-activated attachment*. Every
+(gripper, vertex) pair has a ``connect`` equality constraint, inactive by default, that pulls
+the vertex onto the gripper's fingertip point (centre of the pad tips, ``FINGER_HALF[2]`` below
+the grasp point). Before each control step, a gripper whose fingers are closed (both finger
+joints below ``GRIP_CLOSED_GAP``) and that holds nothing activates the constraint of the cloth
+vertex nearest its fingertip point, if that vertex is within ``ATTACH_RADIUS``; a gripper whose
+fingers open releases it. The switch is ``mjData.eq_active``, part of the physics state, so
+``get_state`` / ``set_state`` replay grasps exactly. The grippers' pads do not collide with the
+cloth (only the table does), so a held vertex never fights the fingers. Consequence to know:
+a gripper that is already closed picks up a vertex it comes within ``ATTACH_RADIUS`` of.
+
+Cost: the flex is kept small (49 vertices) and the physics runs at ``PHYSICS_DT`` = 5 ms
+(10 steps per 50 ms control step, Newton solver); a control step takes ~3 ms with the cloth
+flat and ~6 ms folded (self-contacts) on one CPU core.
+
+The expert grasps each corner at a random wrist yaw and point within 3 mm, folds along an arc of
+one of two heights (low or high: two modes) at a random speed, and pulls the edge taut by a
+random amount before releasing. Action (10,): ``(x, y, z, yaw, grip)`` of robot0 then robot1.
+Observation ``"object"`` (24,), ``obs="low_dim"`` only: the positions (m, world frame) of the
+cloth keypoints :data:`KEYPOINTS` (4 corners and 4 edge midpoints, going round from the
+near-right corner). ``obs="image"`` has the cameras and both grippers' proprioception instead.
+Phases (:meth:`FabricFold.phase`): ``initial``, ``left_grasp``, ``right_grasp``, ``fold``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from paper_repro.envs import base
+
+CLOTH_COUNT = 7  # vertices per side (49 vertices, 147 dofs)
+CLOTH_SIZE = 0.18  # m, side length of the square cloth
+CLOTH_RADIUS = 0.003  # m, collision radius (half thickness) of the flex
+CLOTH_MASS = 0.03  # kg, total
+CLOTH_POS_RANGE = 0.03  # m, cloth centre x and y uniform in [-range, range]
+CLOTH_YAW_RANGE = 0.25  # rad, cloth yaw uniform in [-range, range]
+ATTACH_RADIUS = 0.015  # m, fingertip-to-vertex distance within which a closing grip attaches
+GRIP_CLOSED_GAP = 0.008  # m, finger joint opening below which a gripper counts as closed
+FOLD_TOL = 0.02  # m, mean distance between mirrored vertices of the folded halves
+FLAT_HEIGHT = 0.02  # m, every vertex below this counts as lying flat
+REST_SPEED = 0.05  # m/s, max vertex speed at rest
+FOLD_HEIGHTS = (0.08, 0.13)  # m, the expert's two arc heights over the fold line (modes)
+PHYSICS_DT = 0.005  # s, 200 Hz physics (10 steps per control step; the rigid tasks use 2 ms)
+SOLVER_ITERATIONS = 30  # constraint solver iterations (Newton converges in a few)
+TIME_LIMIT = 16.0  # s (320 control steps)
+
+PHASES = ("initial", "left_grasp", "right_grasp", "fold")
+_M = CLOTH_COUNT // 2
+KEYPOINTS = ((0, 0), (0, _M), (0, CLOTH_COUNT - 1), (_M, CLOTH_COUNT - 1),
+             (CLOTH_COUNT - 1, CLOTH_COUNT - 1), (CLOTH_COUNT - 1, _M),
+             (CLOTH_COUNT - 1, 0), (_M, 0))  # (row i, column j) of each keypoint
+
+
+@dataclasses.dataclass(frozen=True)
+class FabricFoldKnobs:
+    cloth_pos_range: float = CLOTH_POS_RANGE
+    cloth_yaw_range: float = CLOTH_YAW_RANGE
+    attach_radius: float = ATTACH_RADIUS
+    fold_tol: float = FOLD_TOL
+    flat_height: float = FLAT_HEIGHT
+    time_limit: float = TIME_LIMIT
+
+
+@base.register("fabric_fold")
+class FabricFold(base.ManipulationEnv):
+    """Two floating grippers fold a flex cloth in half; action (10,)."""
+
+    Knobs = FabricFoldKnobs
+    PHASES = PHASES
+    SCENE = {"agentview_pos": (-0.36, 0.0, 0.55), "agentview_target": (0.03, 0.0, 0.0),
+             "agentview_fovy": 50.0}
+
+    def _bind(self):
+        m = self.model
+        n = CLOTH_COUNT
+        bodies = np.array([m.body(f"cloth_{k}").id for k in range(n * n)])
+        # (n, n) grid of vertex indices from the compiled rest positions (row i along x)
+        rest = m.body_pos[bodies]
+        spacing = CLOTH_SIZE / (n - 1)
+        ij = np.rint((rest[:, :2] - rest[:, :2].min(0)) / spacing).astype(int)
+        self.grid = np.empty((n, n), int)
+        self.grid[ij[:, 0], ij[:, 1]] = np.arange(n * n)
+        self._rest = rest
+        self._qadr = m.body_jntadr[bodies]  # 3 world-axis slides per vertex: x, y, z
+        self._dofadr = m.body_dofadr[bodies]
+        self._tips = [m.site(f"{g.spec.name}_tip").id for g in self.grippers]
+        # connect constraints: gripper anchor = fingertip point, vertex anchor = the vertex
+        self._eq = np.array([[m.equality(f"{g.spec.name}_hold_{k}").id for k in range(n * n)]
+                             for g in self.grippers])
+        m.eq_data[self._eq.ravel(), 3:6] = 0.0
+
+    def _build(self, root):
+        root.option.timestep = PHYSICS_DT
+        root.option.iterations = SOLVER_ITERATIONS
+        root.find("geom", "table").conaffinity = 3  # bit 2: the cloth collides with the table
+        n = CLOTH_COUNT
+        s = CLOTH_SIZE / (n - 1)
+        cloth = root.worldbody.add(
+            "flexcomp", name="cloth", type="grid", dim=2, count=(n, n, 1), spacing=(s, s, s),
+            pos=(0.0, 0.0, CLOTH_RADIUS), radius=CLOTH_RADIUS, mass=CLOTH_MASS,
+            rgba=(0.15, 0.3, 0.7, 1))
+        cloth.contact.contype = 2  # collides with the table and itself, not with the grippers
+        cloth.contact.conaffinity = 2
+        cloth.contact.selfcollide = "auto"
+        cloth.contact.solref = (0.01, 1)
+        cloth.edge.equality = "true"
+        cloth.edge.damping = 0.01
+        tip = (0.0, 0.0, -base.FINGER_HALF[2])
+        specs = [
+            base.GripperSpec("robot0", home=(-0.2, 0.16, 0.2), low=(-0.3, -0.06, 0.015),
+                             high=(0.25, 0.35, 0.3), home_yaw=math.pi / 2),
+            base.GripperSpec("robot1", home=(-0.2, -0.16, 0.2), low=(-0.3, -0.35, 0.015),
+                             high=(0.25, 0.06, 0.3), home_yaw=math.pi / 2),
+        ]
+        for spec, rgba in zip(specs, ((0.2, 0.25, 0.3, 1), (0.3, 0.22, 0.2, 1)), strict=True):
+            base.add_gripper(root, spec, rgba=rgba)
+            root.find("body", spec.name).add("site", name=f"{spec.name}_tip", pos=tip,
+                                             size=(0.003,), group=4)
+            for k in range(n * n):
+                root.equality.add("connect", name=f"{spec.name}_hold_{k}", body1=spec.name,
+                                  body2=f"cloth_{k}", anchor=tip, active="false")
+        return specs
+
+    def _init_episode(self, rng):
+        k = self.knobs
+        c = rng.uniform(-k.cloth_pos_range, k.cloth_pos_range, 2)
+        yaw = rng.uniform(-k.cloth_yaw_range, k.cloth_yaw_range)
+        rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        xy = self._rest[:, :2] @ rot.T + c  # the rest grid is centred on the origin
+        for v in range(len(self._rest)):
+            self.data.qpos[self._qadr[v]: self._qadr[v] + 2] = xy[v] - self._rest[v, :2]
+            self.data.qpos[self._qadr[v] + 2] = 0.0
+            self.data.qvel[self._dofadr[v]: self._dofadr[v] + 3] = 0.0
+
+    # -- cloth state --------------------------------------------------------------------
+    def vertices(self) -> np.ndarray:
+        """Cloth vertex positions ``P[i, j]`` (n, n, 3), m, world frame."""
+        return self.data.flexvert_xpos[self.grid].copy()
+
+    def vertex_speeds(self) -> np.ndarray:
+        """Speed (m/s) of every vertex, (n * n,)."""
+        idx = self._dofadr[:, None] + np.arange(3)
+        return np.linalg.norm(self.data.qvel[idx], axis=1)
+
+    def held_vertex(self, gripper: int) -> int | None:
+        """Index (into the flat vertex list) of the vertex ``gripper`` holds, or None."""
+        on = np.flatnonzero(self.data.eq_active[self._eq[gripper]])
+        return int(on[0]) if len(on) else None
+
+    def fold_error(self) -> float:
+        """Mean distance (m) between mirrored vertices ``P[i, j]``, ``P[n-1-i, j]``."""
+        p = self.vertices()
+        n = CLOTH_COUNT
+        half = n // 2
+        return float(np.linalg.norm(p[:half] - p[n - 1: n - 1 - half: -1], axis=-1).mean())
+
+    def is_success(self) -> bool:
+        k = self.knobs
+        if any(self.held_vertex(i) is not None for i in range(2)):
+            return False
+        if self.data.flexvert_xpos[:, 2].max() > k.flat_height:
+            return False
+        return self.fold_error() < k.fold_tol and self.vertex_speeds().max() < REST_SPEED
+
+    def phase(self) -> str:
+        """The task phase shown by the current state, one of :data:`PHASES`."""
+        if self.is_success():
+            return "fold"
+        held = [self.held_vertex(i) is not None for i in range(2)]
+        if held[0] and held[1]:
+            return "right_grasp"
+        return "left_grasp" if held[0] else "initial"
+
+    def _object_obs(self):
+        p = self.vertices()
+        return np.concatenate([p[i, j] for i, j in KEYPOINTS])
+
+    def _observe(self):
+        obs = super()._observe()
+        if self.obs_mode == "image":  # the policy sees the cloth only through the cameras
+            del obs["object"]
+        return obs
+
+    # -- grasp attachment -----------------------------------------------------------------
+    def step(self, action):
+        if not self._needs_reset:
+            self._update_grasps()
+        return super().step(action)
+
+    def _update_grasps(self) -> None:
+        """Attach / release cloth vertices from the grippers' finger state (see module doc)."""
+        d = self.data
+        verts = d.flexvert_xpos
+        for i, g in enumerate(self.grippers):
+            closed = bool(np.all(d.qpos[g.qpos[4:]] < GRIP_CLOSED_GAP))
+            held = self.held_vertex(i)
+            if not closed and held is not None:
+                d.eq_active[self._eq[i, held]] = 0
+            elif closed and held is None:
+                dist = np.linalg.norm(verts - d.site_xpos[self._tips[i]], axis=1)
+                v = int(np.argmin(dist))
+                if dist[v] < self.knobs.attach_radius:
+                    d.eq_active[self._eq[i, v]] = 1
+
+    # -- expert ---------------------------------------------------------------------------
+    def _cloth_frame(self) -> tuple[np.ndarray, float]:
+        """Unit fold direction (2,) (cloth +x, from row 0 to row n-1) and the cloth yaw."""
+        p = self.vertices()
+        u = (p[-1, :, :2] - p[0, :, :2]).mean(0)
+        u /= np.linalg.norm(u)
+        return u, math.atan2(u[1], u[0])
+
+    def make_expert(self, rng):
+        g0, g1 = self.grippers
+        n = CLOTH_COUNT
+        speed = rng.uniform(0.15, 0.3)
+        z_grasp = CLOTH_RADIUS + base.FINGER_HALF[2]  # fingertip point on the vertex
+        u, yaw_c = self._cloth_frame()
+
+        def grasp(gripper: int, start, j: int, lift: float):
+            """Descend on near-edge vertex (0, j), close, lift by ``lift``."""
+            p = self.vertices()[0, j]
+            yaw = yaw_c + math.pi / 2 + rng.uniform(-0.25, 0.25)
+            at = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
+                           z_grasp + rng.uniform(0.0, 0.003), yaw])
+            pre = at + [0.0, 0.0, rng.uniform(0.06, 0.1), 0.0]
+            yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
+            yield from base.move(pre, at, 0.0, base.travel_time(pre, at, speed * 0.6))
+            yield from base.wait_until_reached(self, gripper, at, 0.0)
+            yield from base.grip_to(at, 0.0, 1.0, rng.uniform(0.25, 0.4))
+            yield from base.hold(at, 1.0, 0.15)
+            up = at + [0.0, 0.0, lift, 0.0]
+            yield from base.move(at, up, 1.0, 0.5)
+
+        s0, s1 = g0.pose(self.data), g1.pose(self.data)
+        lift0, lift1 = rng.uniform(0.03, 0.06, 2)
+        yield from base.parallel(grasp(0, s0, n - 1, lift0), base.hold(s1, 0.0, 0.5))
+        # robot1 takes the right corner while robot0 holds the left one up
+        yield from base.parallel(base.hold(self._last_target(0), 1.0, 0.0),
+                                 grasp(1, s1, 0, lift1))
+        yield from self._fold(rng, speed, u)
+
+    def _last_target(self, gripper: int) -> np.ndarray:
+        """The pose (4,) the gripper's servos currently aim at (its last commanded pose)."""
+        g = self.grippers[gripper]
+        q = self.data.ctrl[g.act[:4]]
+        return np.array([*(q[:3] + g.home), q[3]])
+
+    def _fold(self, rng, speed, u):
+        """Carry both held corners over the fold line onto the far edge, pull taut, release."""
+        n = CLOTH_COUNT
+        p = self.vertices()
+        h = FOLD_HEIGHTS[rng.integers(2)] + rng.uniform(-0.01, 0.01)
+        taut = rng.uniform(0.004, 0.012)  # m, pull past the far edge to flatten the top layer
+        z_place = 3 * CLOTH_RADIUS + base.FINGER_HALF[2] + rng.uniform(0.0, 0.003)
+        plans = []
+        for i, j in ((0, n - 1), (1, 0)):
+            start = self._last_target(i)
+            goal_xy = p[n - 1, j, :2] + taut * u
+            mid = np.array([*(start[:2] + 0.55 * (goal_xy - start[:2])), h, start[3]])
+            above = np.array([*(goal_xy - 0.02 * u), z_place + 0.03, start[3]])
+            place = np.array([*goal_xy, z_place, start[3]])
+            plans.append((start, mid, above, place))
+        t1 = max(base.travel_time(s, m, speed) for s, m, _, _ in plans)
+        t2 = max(base.travel_time(m, a, speed) for _, m, a, _ in plans)
+        t3 = 0.5
+        release = rng.uniform(0.25, 0.4)
+
+        def carry(start, mid, above, place):
+            yield from base.move(start, mid, 1.0, t1)
+            yield from base.move(mid, above, 1.0, t2)
+            yield from base.move(above, place, 1.0, t3)
+            yield from base.hold(place, 1.0, 0.2)
+            yield from base.grip_to(place, 1.0, 0.0, release)
+            retreat = place + [0.0, 0.0, 0.1, 0.0]
+            yield from base.move(place, retreat, 0.0, 0.6)
+            yield from base.hold(retreat, 0.0, 3.0)
+
+        yield from base.parallel(*(carry(*plan) for plan in plans))
