@@ -123,6 +123,24 @@ def test_pink_expert_and_phases():
         assert seen[-1] == "place" and seen[:3] == ["initial", "grasp", "transport"]
 
 
+def test_pick_place_expert_is_multimodal():
+    """The expert closes across either face axis: wrist-vs-block yaw (mod pi) takes 2 values."""
+    from paper_repro.envs import base
+
+    env = envs.make("pick_place_color")
+    modes = set()
+    for seed in range(8):
+        ts = env.reset(seed=seed)
+        block_yaw = base.quat_to_yaw(env.block_pose()[3:])
+        expert = envs.scripted_expert(env, seed=[seed, 1])
+        action = expert(ts)
+        while action[4] < 0.5:  # up to the first closing command: the grasp yaw is set
+            ts = env.step(action)
+            action = expert(ts)
+        modes.add(int(round(((action[3] - block_yaw) % np.pi) / (np.pi / 2))) % 2)
+    assert modes == {0, 1}
+
+
 def test_demo_file_records_episode_info(tmp_path):
     path = tmp_path / "ppc.hdf5"
     demos.collect("pick_place_color", 1, path, obs="image")
