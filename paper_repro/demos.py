@@ -12,7 +12,7 @@ Layout (read back by ``paper_repro.data.read_episodes`` or any robomimic reader)
                           of 16 frames (readers load whole episodes)
         actions           (T, Da) float32, the expert's commands
         rewards, dones    (T,) float64 / uint8 (dones: 1 on the last step)
-        states            (T, Ds) float64, ``env.get_state()`` before each action
+        states            (T, Ds) float64, ``env.get_state()`` before each action, gzip
     mask/train, mask/valid   demo names (bytes), a seeded 90/10 split
 
 Step ``t`` pairs the observation and state seen before action ``t`` with that action, and
@@ -143,8 +143,10 @@ def _write_demo(g: h5py.Group, demo: dict) -> None:
                       compression=IMAGE_COMPRESSION[0],
                       compression_opts=IMAGE_COMPRESSION[1])
         g.create_dataset(f"obs/{key}", data=value, **kw)
-    for key in ("actions", "rewards", "dones", "states"):
+    for key in ("actions", "rewards", "dones"):
         g.create_dataset(key, data=demo[key])
+    g.create_dataset("states", data=demo["states"], compression=IMAGE_COMPRESSION[0],
+                     compression_opts=IMAGE_COMPRESSION[1])  # cloth states: ~1 kB per step
 
 
 @contextlib.contextmanager
