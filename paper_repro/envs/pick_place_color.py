@@ -66,7 +66,7 @@ AMBIENT = (0.2, 0.45)  # headlight ambient intensity range
 TABLE_TEXTURES = ("plain", "checker", "speckle")
 TABLE_SATURATION = 0.3  # max HSV saturation of the table tint
 TABLE_VALUE = (0.35, 0.75)  # HSV value range of the table tint
-TIME_LIMIT = 10.0  # s (200 control steps)
+TIME_LIMIT = 15.0  # s (300 control steps; the expert needs 5.3 s on average, 9.8 s at most)
 
 PHASES = ("initial", "grasp", "transport", "place")
 
