@@ -1,0 +1,179 @@
+"""Latency of ``Policy.predict_action_chunk``: p50 / p95 per (objective, sampler, steps).
+
+    paper-repro bench --policy runs/lift/meanflow/0 --policy runs/lift/ddpm/0 --out lat.csv
+    paper-repro bench --dataset data/lift.hdf5 --out lat.csv   # untrained, every objective
+
+Each case is one policy with one of its valid samplers (``samplers.VALID_SAMPLERS``) at each
+of ``cfg.step_counts`` (``hybridflow`` once: 2 NFE). After ``cfg.warmup`` untimed calls per
+case, the ``cfg.repeats`` timed rounds call every case once, in an order rotated each round,
+so slow phases of a shared machine hit all cases alike; HybridFlow and DDIM-16 in particular
+are measured interleaved in the same run. Latency does not depend on the weights, so
+untrained policies of the training preset's architecture (built from a dataset's shapes)
+measure the same thing as trained ones.
+
+CSV columns: objective, sampler, steps, nfe, batch_size, p50_ms, p95_ms, mean_ms, min_ms,
+repeats, warmup, threads, params, p50_over_hybridflow, then provenance; the printed table
+ends with the DDIM-16 / HybridFlow p50 ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from paper_repro import config as cfgs
+from paper_repro import losses, provenance, samplers
+from paper_repro.config import BenchConfig
+from paper_repro.data import is_image_key
+from paper_repro.evaluate import policy_dir, write_csv
+from paper_repro.policy import Policy
+
+
+def example_obs(policy: Policy, batch_size: int) -> dict[str, torch.Tensor]:
+    """A valid observation batch ``{key: (B, To, *shape)}``: the middle of each low-dim
+    key's training range, mid-grey images."""
+    obs = {}
+    for key, shape in policy.obs_shapes.items():
+        lead = (batch_size, policy.n_obs_steps)
+        if is_image_key(key):
+            obs[key] = torch.full((*lead, *shape), 128, dtype=torch.uint8)
+        else:
+            f = policy.normalizer.fields[key]
+            obs[key] = ((f.min + f.max) / 2).expand(*lead, *shape).clone()
+    return obs
+
+
+def cases(policies: list[Policy], step_counts: tuple[int, ...]) -> list[tuple[Policy, str, int]]:
+    """Every ``(policy, sampler, steps)`` to time; ``hybridflow`` once, shortcut only at
+    powers of two, DDIM at most at 100 steps."""
+    out = []
+    for policy in policies:
+        for name in samplers.VALID_SAMPLERS[policy.objective]:
+            counts = (2,) if name == "hybridflow" else step_counts
+            for k in counts:
+                if name == "shortcut" and (k & (k - 1) or k > samplers.SHORTCUT_MAX_STEPS):
+                    continue
+                if name == "ddim" and k > samplers.DDPM_TRAIN_STEPS:
+                    continue
+                out.append((policy, name, k))
+    return out
+
+
+def bench(policies: list[Policy], cfg: BenchConfig) -> list[dict]:
+    """Time every case of ``cases(policies, cfg.step_counts)``; one result row per case."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        todo = cases(policies, cfg.step_counts)
+        obs = {id(p): example_obs(p, cfg.batch_size) for p in policies}
+        gen = torch.Generator().manual_seed(0)
+
+        def call(case) -> float:
+            policy, name, k = case
+            t0 = time.perf_counter()
+            policy.predict_action_chunk(obs[id(policy)], sampler=name, steps=k, generator=gen)
+            return time.perf_counter() - t0
+
+        for case in todo:
+            for _ in range(cfg.warmup):
+                call(case)
+        times = np.zeros((cfg.repeats, len(todo)))
+        for rep in range(cfg.repeats):
+            for j in np.roll(np.arange(len(todo)), -rep):
+                times[rep, j] = call(todo[j])
+    finally:
+        torch.set_num_threads(threads)
+    ms = times * 1e3
+    rows = []
+    for j, (policy, name, k) in enumerate(todo):
+        rows.append({"objective": policy.objective, "sampler": name, "steps": k,
+                     "nfe": samplers.nfe(name, k), "batch_size": cfg.batch_size,
+                     "p50_ms": float(np.percentile(ms[:, j], 50)),
+                     "p95_ms": float(np.percentile(ms[:, j], 95)),
+                     "mean_ms": float(ms[:, j].mean()), "min_ms": float(ms[:, j].min()),
+                     "repeats": cfg.repeats, "warmup": cfg.warmup, "threads": cfg.threads,
+                     "params": sum(p.numel() for p in policy.parameters())})
+    hybrid = [r["p50_ms"] for r in rows if r["sampler"] == "hybridflow"]
+    for r in rows:
+        r["p50_over_hybridflow"] = r["p50_ms"] / hybrid[0] if hybrid else float("nan")
+    return rows
+
+
+def ddim16_ratio(rows: list[dict]) -> float | None:
+    """p50 latency of DDIM-16 over HybridFlow's, ``None`` if either was not measured."""
+    ddim = [r for r in rows if r["sampler"] == "ddim" and r["steps"] == 16]
+    return ddim[0]["p50_over_hybridflow"] if ddim and "hybridflow" in {
+        r["sampler"] for r in rows} else None
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [f"{'objective':14s} {'sampler':10s} {'steps':>5s} {'nfe':>4s} "
+             f"{'p50 ms':>8s} {'p95 ms':>8s} {'x hybrid':>8s}"]
+    for r in rows:
+        lines.append(f"{r['objective']:14s} {r['sampler']:10s} {r['steps']:5d} {r['nfe']:4d} "
+                     f"{r['p50_ms']:8.2f} {r['p95_ms']:8.2f} {r['p50_over_hybridflow']:8.2f}")
+    ratio = ddim16_ratio(rows)
+    if ratio is not None:
+        lines.append(f"DDIM-16 / HybridFlow p50 latency: {ratio:.2f}x "
+                     f"(batch {rows[0]['batch_size']}, {rows[0]['threads']} thread(s))")
+    return "\n".join(lines)
+
+
+def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy]:
+    """One untrained policy per objective, with ``train_cfg``'s architecture and the
+    dataset's shapes and normaliser."""
+    from paper_repro.train import build_policy, load_splits
+
+    out = []
+    for objective in losses.OBJECTIVES:
+        cfg = cfgs.override(train_cfg, [f"dataset={json.dumps(dataset)}",
+                                        f"objective={json.dumps(objective)}"])
+        train_eps, _, keys = load_splits(cfg)
+        out.append(build_policy(cfg, train_eps, keys))
+    return out
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``paper-repro bench``."""
+    p = subparsers.add_parser("bench", help="per-call latency of every sampler (p50/p95)",
+                              description=__doc__.splitlines()[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--policy", action="append",
+                     help="trained run or policy directory (repeatable)")
+    src.add_argument("--dataset", help="build untrained policies of every objective from it")
+    p.add_argument("--out", required=True, help="output CSV")
+    p.add_argument("--preset", default="full", choices=sorted(cfgs.BENCH),
+                   help="BenchConfig preset and, with --dataset, TrainConfig architecture")
+    p.add_argument("--steps", type=int, nargs="+", help="step counts (default: the preset's)")
+    p.add_argument("--repeats", type=int)
+    p.add_argument("--warmup", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--threads", type=int)
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``paper-repro bench``."""
+    flags = {"step_counts": args.steps, "repeats": args.repeats, "warmup": args.warmup,
+             "batch_size": args.batch_size, "threads": args.threads}
+    cfg = cfgs.override(cfgs.BENCH[args.preset],
+                        [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None])
+    if args.dataset:
+        policies = untrained_policies(args.dataset, cfgs.TRAIN[args.preset])
+    else:
+        policies = [Policy.load(policy_dir(p)) for p in args.policy]
+    start = time.perf_counter()
+    rows = bench(policies, cfg)
+    meta = provenance.collect(wall_time_s=time.perf_counter() - start, torch_threads=cfg.threads)
+    write_csv(Path(args.out), [r | meta for r in rows])
+    print(format_table(rows))
+    return 0

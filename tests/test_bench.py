@@ -1,0 +1,62 @@
+"""Tests of paper_repro.bench: the cases timed, interleaved measurement, CSV and table."""
+
+import csv
+
+import pytest
+import torch
+
+from paper_repro import bench as B
+from paper_repro import cli, demos, samplers
+from paper_repro.config import BenchConfig, NetConfig, TrainConfig
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bench") / "lift.hdf5"
+    demos.collect("lift", episodes=3, out=path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def policies(dataset):
+    cfg = TrainConfig(dataset=dataset, net=NetConfig(kind="mlp", width=32, depth=1, time_dim=8))
+    return B.untrained_policies(dataset, cfg)
+
+
+def test_cases_cover_every_valid_sampler_and_step_count(policies):
+    got = {(p.objective, s, k) for p, s, k in B.cases(policies, (1, 3, 4, 128))}
+    assert ("meanflow", "hybridflow", 2) in got
+    assert not any(s == "hybridflow" and k != 2 for _, s, k in got)
+    assert ("shortcut", "shortcut", 4) in got and ("shortcut", "shortcut", 3) not in got
+    assert ("ddpm", "ddim", 128) not in got and ("ddpm", "ddim", 4) in got
+    for p in policies:
+        assert {s for o, s, _ in got if o == p.objective} == set(
+            samplers.VALID_SAMPLERS[p.objective])
+
+
+def test_bench_rows_and_the_ddim16_over_hybridflow_ratio(policies):
+    threads = torch.get_num_threads()
+    rows = B.bench(policies, BenchConfig(step_counts=(1, 16), repeats=3, warmup=1))
+    assert torch.get_num_threads() == threads
+    by = {(r["objective"], r["sampler"], r["steps"]): r for r in rows}
+    hybrid, ddim16 = by["meanflow", "hybridflow", 2], by["ddpm", "ddim", 16]
+    assert hybrid["nfe"] == 2 and ddim16["nfe"] == 16 and hybrid["p50_over_hybridflow"] == 1
+    assert all(r["min_ms"] <= r["p50_ms"] <= r["p95_ms"] for r in rows)
+    assert ddim16["min_ms"] > hybrid["min_ms"]  # 16 network calls vs 2
+    assert B.ddim16_ratio(rows) == ddim16["p50_ms"] / hybrid["p50_ms"]
+    assert "DDIM-16 / HybridFlow p50 latency" in B.format_table(rows)
+
+
+def test_cli_bench_writes_csv_with_provenance(dataset, tmp_path, capsys):
+    out = tmp_path / "latency.csv"
+    argv = ["bench", "--dataset", dataset, "--preset", "smoke", "--steps", "1", "16",
+            "--repeats", "2", "--warmup", "0", "--out", str(out)]
+    assert cli.main(argv) == 0
+    rows = list(csv.DictReader(open(out)))
+    assert {r["sampler"] for r in rows} == set(samplers.SAMPLERS)
+    assert rows[0]["torch_threads"] == "1" and rows[0]["git_sha"] and rows[0]["batch_size"] == "1"
+    assert "DDIM-16 / HybridFlow" in capsys.readouterr().out
+    assert cli.main(["bench", "--dataset", dataset, "--out", str(tmp_path / "x.csv"),
+                     "--repeats", "0"]) == 2
+    assert "repeats must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
