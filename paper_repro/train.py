@@ -12,8 +12,10 @@
                    ``val_every`` steps (and at steps 0 and ``steps``) ``val_<sampler>_<steps>``
     checkpoints/   ``<step>.safetensors`` + ``<step>.json`` while running; removed at the end
     policy/        ``Policy.save`` of the EMA weights (the artefact evaluation loads)
-    run.json       config, dataset sha256, obs keys, final metrics, provenance; written last,
-                   so it marks a finished run: ``train`` returns at once for the same config
+    run.json       config, dataset sha256, obs keys, final metrics (the last row),
+                   train_time_s (wall time of the training loop, validation and checkpoints
+                   included, summed over resumptions), provenance; written last, so it marks
+                   a finished run: ``train`` returns at once for the same config
 
 Determinism. Every random draw of step ``s`` is a function of ``(seed, s)``. The global batch
 is positions ``[s B, (s + 1) B)`` of an endless stream of per-epoch permutations of the
@@ -49,6 +51,7 @@ import sys
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 import safetensors.torch
 import torch
@@ -164,7 +167,8 @@ def load_splits(cfg: TrainConfig) -> tuple[list[dict], list[dict], list[str]]:
 
     Raises:
         FileNotFoundError: no such file; ValueError: not a readable robomimic file, a split
-        without demos, NaN/inf in the data; KeyError: unknown obs key or split.
+        without demos, NaN/inf in the data, demos recorded on another task than
+        ``cfg.task``; KeyError: unknown obs key or split.
     """
     try:
         train_eps = read_episodes(cfg.dataset, cfg.obs_keys or None, split=cfg.train_split)
@@ -174,6 +178,11 @@ def load_splits(cfg: TrainConfig) -> tuple[list[dict], list[dict], list[str]]:
         raise
     except OSError as err:  # h5py: truncated or corrupted file
         raise ValueError(f"cannot read dataset {cfg.dataset}: {err}") from None
+    with h5py.File(cfg.dataset, "r") as f:
+        env_args = json.loads(f["data"].attrs.get("env_args", "{}"))
+    if env_args.get("env_name", cfg.task) != cfg.task:
+        raise ValueError(f"{cfg.dataset} holds {env_args['env_name']!r} demos but the config's "
+                         f"task is {cfg.task!r} (pass --task {env_args['env_name']})")
     for ep in (*train_eps, *valid_eps):
         arrays = {"actions": ep["actions"]} | {
             f"obs/{k}": v for k, v in ep["obs"].items() if not is_image_key(k)}

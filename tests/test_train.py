@@ -272,7 +272,7 @@ def _write_h5(path, actions, obs):
         f["mask/valid"] = np.array([b"demo_1"])
 
 
-def test_bad_datasets_are_refused_before_anything_is_written(tmp_path):
+def test_bad_datasets_are_refused_before_anything_is_written(dataset, tmp_path):
     good = np.zeros((30, 5), np.float32)
     nan = good.copy()
     nan[3, 1] = np.nan
@@ -290,6 +290,10 @@ def test_bad_datasets_are_refused_before_anything_is_written(tmp_path):
         with pytest.raises(err, match=match):
             T.train(TrainConfig(dataset=str(tmp_path / name), net=TINY_NET, steps=2), out)
         assert not out.exists()
+    with pytest.raises(ValueError, match="holds 'lift' demos but the config's task is 'can'"):
+        T.train(TrainConfig(dataset=dataset, task="can", net=TINY_NET, steps=2),
+                tmp_path / "out_task")
+    assert not (tmp_path / "out_task").exists()
     with pytest.raises(KeyError, match="no obs key"):
         T.train(TrainConfig(dataset=str(tmp_path / "nan.hdf5"), obs_keys=("eef",), steps=2),
                 tmp_path / "out_key")
