@@ -87,7 +87,7 @@ class FabricFold(base.ManipulationEnv):
     Knobs = FabricFoldKnobs
     PHASES = PHASES
     SCENE = {"agentview_pos": (-0.36, 0.0, 0.55), "agentview_target": (0.03, 0.0, 0.0),
-             "agentview_fovy": 50.0}
+             "agentview_fovy": 50.0, "table_half": (1.0, 1.0)}  # no horizon in agentview
 
     def _bind(self):
         m = self.model

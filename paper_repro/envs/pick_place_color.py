@@ -4,8 +4,8 @@ Stand-in for the paper's coloured-object pick-and-place on a UMI-style arm (Tabl
 trained on black and orange objects, tested on an unseen pink one. A block with a square
 cross-section and a round plate lie at random spots on the table, at least ``MIN_SEPARATION``
 apart. Success: the block rests upright on the plate, its centre within ``PLACE_TOL`` of the
-plate centre, released (no pad touches it) and nearly still. The block is held by contact and
-friction only.
+plate centre, nearly still, released (no pad touches it) and the gripper withdrawn (grasp point
+``CLEARANCE`` above the block top). The block is held by contact and friction only.
 
 Colour: ``color`` is one of :data:`COLORS` (``black``, ``orange``: training; ``pink``:
 out-of-distribution) or ``"train"`` (default), which draws black or orange per episode. The
@@ -57,6 +57,7 @@ MIN_SEPARATION = 0.15  # m, between the block and plate centres
 PLACE_TOL = 0.03  # m, block centre to plate centre (xy) for success
 LIFT_CLEARANCE = 0.03  # m, a held block this far above its resting height is in transport
 REST_SPEED = 0.05  # m/s
+CLEARANCE = 0.04  # m, the grasp point must be this far above the block top after placing
 FISHEYE_FOVY = 100.0  # deg, vertical field of view of the wrist camera
 WRIST_POS = (-0.04, 0.0, 0.015)  # m, wrist camera position in the gripper frame (behind the pads)
 WRIST_TARGET = (0.08, 0.0, -0.1)  # m, its look-at point in the gripper frame
@@ -66,7 +67,7 @@ AMBIENT = (0.2, 0.45)  # headlight ambient intensity range
 TABLE_TEXTURES = ("plain", "checker", "speckle")
 TABLE_SATURATION = 0.3  # max HSV saturation of the table tint
 TABLE_VALUE = (0.35, 0.75)  # HSV value range of the table tint
-TIME_LIMIT = 15.0  # s (300 control steps; the expert needs 5.3 s on average, 9.8 s at most)
+TIME_LIMIT = 15.0  # s (300 control steps; the expert needs 5.7 s on average, 10.3 s at most)
 
 PHASES = ("initial", "grasp", "transport", "place")
 
@@ -91,8 +92,8 @@ class PickPlaceColor(base.ManipulationEnv):
 
     Knobs = PickPlaceColorKnobs
     PHASES = PHASES
-    SCENE = {"agentview_pos": (-0.36, 0.0, 0.52), "agentview_target": (0.03, 0.0, 0.0),
-             "agentview_fovy": 50.0}
+    SCENE = {"agentview_pos": (-0.3, -0.3, 0.5), "agentview_target": (0.02, 0.02, 0.0),
+             "agentview_fovy": 50.0, "table_half": (1.0, 1.0)}  # no horizon in agentview
 
     def _build(self, root):
         hx, hy, hz = BLOCK_HALF
@@ -204,7 +205,8 @@ class PickPlaceColor(base.ManipulationEnv):
         p = self.block_pose()
         on_plate = np.linalg.norm(p[:2] - self.plate_xy()) < self.knobs.place_tol
         resting = abs(p[2] - 2 * PLATE_HALF_HEIGHT - BLOCK_HALF[2]) < 0.005  # upright on it
-        return bool(on_plate and resting and self.body_speed("block") < REST_SPEED
+        clear = self.grippers[0].eef_pos(self.data)[2] > p[2] + BLOCK_HALF[2] + CLEARANCE
+        return bool(on_plate and resting and clear and self.body_speed("block") < REST_SPEED
                     and self.grippers[0].touching(self.data, self.geom_ids("block")) == 0)
 
     def phase(self) -> str:
