@@ -16,6 +16,8 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 
 # the files each notebook must produce (figures/ and results/ relative to the output root)
 EXPECTED = {
+    "00": ["figures/quickstart_training.png", "figures/quickstart_rollout.png",
+           "results/quickstart_eval.csv", "runs/quickstart_rollout.rrd"],
     "01": ["figures/toy_error_accumulation.png", "figures/toy_hybridflow_stages.png",
            "figures/toy_kl_shift.png", "figures/toy_lipschitz.png",
            "results/toy_error_accumulation.csv", "results/toy_refine_erratum.csv",
