@@ -25,9 +25,10 @@ fingers open releases it. The switch is ``mjData.eq_active``, part of the physic
 cloth (only the table does), so a held vertex never fights the fingers. Consequence to know:
 a gripper that is already closed picks up a vertex it comes within ``ATTACH_RADIUS`` of.
 
-Cost: the flex is kept small (49 vertices) and the physics runs at ``PHYSICS_DT`` = 5 ms
-(10 steps per 50 ms control step, Newton solver); a control step takes ~3 ms with the cloth
-flat and ~6 ms folded (self-contacts) on one CPU core.
+Cost: the flex is kept small (5 x 5 vertices: self-collision of the folded layers dominates,
+a 7 x 7 cloth costs ~19 ms per control step once folded) and the physics runs at
+``PHYSICS_DT`` = 5 ms (10 steps per 50 ms control step, Newton solver). A control step takes
+~1.5 ms CPU with the cloth flat, ~2 ms averaged over an expert episode, ~5.5 ms folded.
 
 The expert grasps each corner at a random wrist yaw and point within 3 mm, folds along an arc of
 one of two heights (low or high: two modes) at a random speed, and pulls the edge taut by a
@@ -47,7 +48,7 @@ import numpy as np
 
 from paper_repro.envs import base
 
-CLOTH_COUNT = 7  # vertices per side (49 vertices, 147 dofs)
+CLOTH_COUNT = 5  # vertices per side (25 vertices, 75 dofs)
 CLOTH_SIZE = 0.18  # m, side length of the square cloth
 CLOTH_RADIUS = 0.003  # m, collision radius (half thickness) of the flex
 CLOTH_MASS = 0.03  # kg, total
