@@ -468,44 +468,53 @@ def summarize_eval(path: Path) -> dict:
 
 
 def calibrate(profile: str | ReproProfile, tasks=None, progress: bool = True) -> pd.DataFrame:
-    """Train and evaluate Diffusion Policy DDIM-16 (only) on each simulated task and append
-    one row per task to ``results/calibration.csv`` (every attempt is kept: a row per
-    distinct knob setting and run). Returns the table."""
+    """Train and evaluate Diffusion Policy DDIM-16 (only) on each simulated task; after each
+    task append its row to ``results/calibration.csv`` (every attempt is kept: one row per
+    distinct task, knobs, policy and episode count). Returns the whole table."""
     from paper_repro import train
 
     profile = get_profile(profile)
     objective, sampler, steps = CALIBRATION
-    rows = []
-    for task in tqdm(tasks or profile.sim_tasks, desc="calibrate", disable=not progress):
+    tasks = tuple(tasks or profile.sim_tasks)
+    for task in tasks:
         if task not in profile.sim_tasks:
             raise ValueError(f"calibration is for the simulated tasks {profile.sim_tasks}, "
                              f"got {task!r}")
+    table = None
+    for task in tqdm(tasks, desc="calibrate", disable=not progress):
         seed = profile.seeds[0]
         path = ensure_eval(profile, task, objective, sampler, steps, seed=seed)
         run = json.loads((run_dir(profile, task, objective, seed) / train.RUN_FILE).read_text())
         s = summarize_eval(path)
         low, high = profile.calibration_range
-        rows.append(s | {"knobs": json.dumps(profile.knobs_of(task), sort_keys=True),
-                         "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
-                         "point_in_range": bool(low <= s["success_rate"] <= high),
-                         "demos": profile.sim_demos, "train_preset": profile.train_preset,
-                         "train_overrides": json.dumps(profile.train_overrides),
-                         "train_steps": run["config"]["steps"],
-                         "batch_size": run["config"]["batch_size"],
-                         "train_time_s": run["train_time_s"],
-                         "val_ddim_16": run["final"]["val_ddim_16"]})
-    name = _table_name(profile, "calibration")
-    new = pd.DataFrame(rows)
-    old = plots.out_root() / "results" / f"{name}.csv"
-    if old.is_file():
-        prev = pd.read_csv(old)
-        new["knobs"] = new["knobs"].astype(str)
-        key = ["task", "knobs", "policy_sha256", "episodes"]
-        prev = prev[~prev.set_index(key).index.isin(new.set_index(key).index)]
-        new = pd.concat([prev, new], ignore_index=True)
-    meta = provenance.collect(profile=profile.name, seeds=list(profile.seeds),
-                              episodes=profile.eval_episodes)
-    plots.save_table(new, name, meta)
+        row = s | {"knobs": json.dumps(profile.knobs_of(task), sort_keys=True),
+                   "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
+                   "point_in_range": bool(low <= s["success_rate"] <= high),
+                   "demos": profile.sim_demos, "train_preset": profile.train_preset,
+                   "train_overrides": json.dumps(profile.train_overrides),
+                   "train_steps": run["config"]["steps"],
+                   "batch_size": run["config"]["batch_size"],
+                   "train_time_s": run["train_time_s"],
+                   "val_ddim_16": run["final"]["val_ddim_16"]}
+        meta = provenance.collect(profile=profile.name, seeds=[seed],
+                                  episodes=profile.eval_episodes,
+                                  wall_time_s=round(run["train_time_s"]
+                                                    + float(s["eval_wall_time_s"]), 1))
+        table = _append_row(_table_name(profile, "calibration"), row | meta,
+                            ["task", "knobs", "policy_sha256", "episodes"])
+    return table
+
+
+def _append_row(name: str, row: dict, key: list[str]) -> pd.DataFrame:
+    """Append ``row`` to ``results/<name>.csv``, replacing an earlier row with the same
+    ``key`` values; returns the table."""
+    new = pd.DataFrame([row])
+    path = plots.out_root() / "results" / f"{name}.csv"
+    if path.is_file():
+        prev = pd.read_csv(path, dtype={k: str for k in key})
+        same = (prev[key] == new[key].astype(str).iloc[0]).all(axis=1)
+        new = pd.concat([prev[~same], new.astype({k: str for k in key})], ignore_index=True)
+    plots.save_table(new, name, {})
     return new
 
 

@@ -1,0 +1,140 @@
+"""The reproduction driver: profiles validate, every stage caches, the CLI reports bad input."""
+
+import dataclasses
+
+import pandas as pd
+import pytest
+
+from paper_repro import cli, demos, evaluate, repro, train
+
+
+def tiny(**changes) -> repro.ReproProfile:
+    """One task, two objectives, a few steps: every path of the driver in seconds."""
+    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
+                  objectives=("ddpm", "meanflow"), seeds=(0,), sim_demos=3,
+                  train_overrides=("steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
+                                   "val_windows=16"),
+                  eval_episodes=2, eval_batch=2, step_counts=(1, 16), alphas=(0.1, 0.15),
+                  success_alphas=(0.15,), success_tasks=("lift",))
+    return dataclasses.replace(repro.PROFILES["smoke"], **fields | changes)
+
+
+@pytest.fixture(autouse=True)
+def _isolated(tmp_path, monkeypatch):
+    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+    monkeypatch.delenv("RECOMPUTE", raising=False)
+
+
+def _forbid(monkeypatch, module, name):
+    def fail(*args, **kwargs):
+        raise AssertionError(f"{module.__name__}.{name} called on a cache hit")
+    monkeypatch.setattr(module, name, fail)
+
+
+def test_presets_are_valid_and_fair():
+    for name, p in repro.PROFILES.items():
+        assert p.name == name
+        assert p.sim_tasks == repro.SIM_TASKS and p.objectives == repro.OBJECTIVES
+        assert 0.02 in p.alphas or name == "smoke"
+    full = repro.PROFILES["full"]
+    assert (full.sim_demos, full.real_demos, full.eval_episodes) == (200, 300, 100)
+    assert full.step_counts == (1, 2, 4, 8, 16, 32)
+    assert min(full.alphas) <= 0.02 and max(full.alphas) >= 0.7
+    assert sum(0.1 <= a <= 0.3 for a in full.alphas) >= 6  # dense around 0.1-0.3
+    # the same training config for every objective but the objective itself
+    cfgs = {o: repro.train_config(full, "lift", o, 0) for o in full.objectives}
+    assert len({dataclasses.replace(c, objective="ddpm") for c in cfgs.values()}) == 1
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(sim_tasks=("lift", "nope")), "unknown 'nope'"),
+    (dict(objectives=("ddpm", "ddpm")), "duplicates"),
+    (dict(seeds=(-1,)), "seeds"),
+    (dict(sim_demos=1), "held-out"),
+    (dict(alphas=(0.1, 1.0)), r"\(0, 1\)"),
+    (dict(alphas=(0.1, 0.2)), "default 0.15"),
+    (dict(step_counts=(0,)), "step_counts"),
+    (dict(train_preset="huge"), "train_preset"),
+    (dict(train_overrides=("stepz=3",)), "stepz"),
+    (dict(success_tasks=("can",)), "success_tasks"),
+    (dict(knobs={"lift": {"cube_size": 1.0}}), "unknown knob"),
+    (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
+    (dict(name="no spaces"), "identifier"),
+])
+def test_bad_profile_raises(changes, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        tiny(**changes)
+
+
+def test_knobs_change_the_cache_names():
+    p = tiny(knobs={"lift": {"time_limit": 6.0}})
+    assert repro.task_dir(p, "lift").startswith("lift-")
+    assert repro.task_dir(tiny(), "lift") == "lift"
+    with pytest.raises(TypeError):
+        p.knobs["lift"]["time_limit"] = 1.0  # frozen all the way down
+
+
+def test_every_stage_caches(monkeypatch):
+    p = tiny()
+    demo = repro.ensure_demos(p, "lift")
+    run = repro.ensure_run(p, "lift", "meanflow", 0)
+    ev = repro.ensure_eval(p, "lift", "meanflow", "hybridflow", 2)
+    val = repro.ensure_alpha_validation(p, "lift", 0)
+    for module, name in ((demos, "collect"), (train, "load_splits"),
+                         (evaluate, "rollout_batch"), (train, "validation_batch")):
+        _forbid(monkeypatch, module, name)
+    assert repro.ensure_demos(p, "lift") == demo
+    assert repro.ensure_run(p, "lift", "meanflow", 0) == run
+    assert repro.ensure_eval(p, "lift", "meanflow", "hybridflow", 2) == ev
+    assert repro.ensure_alpha_validation(p, "lift", 0) == val
+    assert ev.name == "hybridflow-2-a0.15-reflow-seed0.csv"
+    assert run.relative_to(repro.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
+
+
+def test_alpha_validation_reproduces_the_logged_loss():
+    p = tiny()
+    df = pd.read_csv(repro.ensure_alpha_validation(p, "lift", 0)).set_index("alpha")
+    logged = pd.read_csv(repro.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
+    assert df.loc[0.15, "val_loss"] == pytest.approx(logged["val_hybridflow_2"].iloc[-1],
+                                                     rel=1e-5)
+
+
+def test_recompute_rebuilds_once(monkeypatch):
+    p = tiny()
+    repro.ensure_demos(p, "lift")
+    calls = []
+    real = demos.collect
+    monkeypatch.setattr(demos, "collect", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setenv("RECOMPUTE", "1")
+    repro.ensure_demos(p, "lift")
+    repro.ensure_demos(p, "lift")
+    assert len(calls) == 1
+
+
+def test_eval_points_and_calibration():
+    p = tiny()
+    points = repro.eval_points(p)
+    assert len(points) == len(set(points))
+    assert ("lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) in points
+    assert {pt[5] for pt in points if pt[2] == "hybridflow"} == {"reflow", "meanflow", "printed"}
+    table = repro.calibrate(p, progress=False)
+    assert list(table["task"]) == ["lift"] and set(table["objective"]) == {"ddpm"}
+    assert table.loc[0, "episodes"] == 2 and "git_sha" in table
+    again = repro.calibrate(p, progress=False)  # the same attempt is not recorded twice
+    assert len(again) == 1
+    with pytest.raises(ValueError, match="simulated"):
+        repro.calibrate(tiny(real_tasks=("fabric_fold",)), ["fabric_fold"], progress=False)
+
+
+def test_cli_demos_stage(monkeypatch, tmp_path):
+    monkeypatch.setitem(repro.PROFILES, "smoke", tiny(name="smoke"))
+    assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
+    assert (tmp_path / "cache" / "smoke" / "demos" / "lift.hdf5").is_file()
+
+
+@pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"],
+                                  ["--tasks", "nope"], ["--threads", "0"]])
+def test_cli_bad_input_exits_2(argv, capsys):
+    assert cli.main(["repro", *argv]) == 2
+    assert "paper-repro repro: error:" in capsys.readouterr().err
