@@ -13,8 +13,9 @@ on the cloth vertices ``P[i, j]``): the cloth is folded, i.e. the mean distance 
 vertices ``P[i, j]`` and ``P[n-1-i, j]`` of the two halves is below ``FOLD_TOL``; it is flat,
 i.e. every vertex is below ``FLAT_HEIGHT``; neither gripper holds it and it is at rest.
 
-Gripping cloth: friction grasps of a thin flex between two rigid pads are unreliable (the pads
-squeeze single vertices out), so a grasp is a documented *contact-activated attachment*. Every
+Gripping cloth: friction grasps of a thin flex between two rigid pads are unreliable (a pinch
+holds a few millimetre-sized vertex spheres by contact alone; this was not attempted here), so a
+grasp is a documented *contact-activated attachment*. Every
 (gripper, vertex) pair has a ``connect`` equality constraint, inactive by default, that pulls
 the vertex onto the gripper's fingertip point (centre of the pad tips, ``FINGER_HALF[2]`` below
 the grasp point). Before each control step, a gripper whose fingers are closed (both finger
@@ -36,6 +37,7 @@ random amount before releasing. Action (10,): ``(x, y, z, yaw, grip)`` of robot0
 Observation ``"object"`` (24,), ``obs="low_dim"`` only: the positions (m, world frame) of the
 cloth keypoints :data:`KEYPOINTS` (4 corners and 4 edge midpoints, going round from the
 near-right corner). ``obs="image"`` has the cameras and both grippers' proprioception instead.
+The scene's look is fixed (no colour or lighting randomisation, unlike ``pick_place_color``).
 Phases (:meth:`FabricFold.phase`): ``initial``, ``left_grasp``, ``right_grasp``, ``fold``.
 """
 
