@@ -164,7 +164,8 @@ class TrainConfig:
         n_action_steps: actions executed per chunk at evaluation.
         net: the generative network.
         encoder_hidden: hidden widths of an MLP after the low-dim concatenation (``()``
-            for the plain concatenation, Diffusion Policy's low-dim setting).
+            for the plain concatenation, Diffusion Policy's low-dim setting); low-dim
+            datasets only (camera datasets get ``encoders.ImageEncoder``'s defaults).
         train_split, val_split: ``mask/<split>`` names of the training and held-out demos.
         batch_size: global batch (split evenly across DDP processes).
         steps: optimiser steps.

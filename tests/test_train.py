@@ -163,6 +163,25 @@ def test_train_writes_metrics_policy_and_run_json(dataset, tmp_path, objective):
     assert policy.objective == objective and policy.obs_shapes["object"] == (10,)
 
 
+def test_image_observations_train_the_encoder_too(tmp_path):
+    rng = np.random.default_rng(0)
+    with h5py.File(tmp_path / "img.hdf5", "w") as f:
+        for i in range(2):
+            g = f.create_group(f"data/demo_{i}")
+            g["actions"] = rng.uniform(-1, 1, (24, 5)).astype(np.float32)
+            g["obs/object"] = rng.normal(size=(24, 10)).astype(np.float32)
+            g["obs/agentview_image"] = rng.integers(0, 255, (24, 16, 16, 3), dtype=np.uint8)
+        f["mask/train"], f["mask/valid"] = np.array([b"demo_0"]), np.array([b"demo_1"])
+    cfg = TrainConfig(dataset=str(tmp_path / "img.hdf5"), objective="ddpm", net=TINY_NET,
+                      batch_size=8, steps=2, lr=1e-2, log_every=1, val_every=2, val_windows=4)
+    T.train(cfg, tmp_path / "run")
+    policy = Policy.load(tmp_path / "run" / T.POLICY_DIR)
+    init = T.build_policy(cfg, *T.load_splits(cfg)[::2])
+    assert policy.obs_shapes["agentview_image"] == (16, 16, 3)
+    enc, enc0 = policy.encoder.state_dict(), init.encoder.state_dict()
+    assert enc and any(not torch.equal(enc[k], enc0[k]) for k in enc)
+
+
 def test_finished_run_is_cached_and_a_different_config_refused(dataset, tmp_path):
     cfg = tiny(dataset, objective="flow_matching", steps=5, log_every=5, val_every=5)
     T.train(cfg, tmp_path)
