@@ -22,6 +22,10 @@ EXPECTED = {
            "figures/toy_kl_shift.png", "figures/toy_lipschitz.png",
            "results/toy_error_accumulation.csv", "results/toy_refine_erratum.csv",
            "results/toy_renoise_variance.csv", "results/toy_kl_shift.csv"],
+    "02": ["figures/fig1_validation_loss.png", "results/validation_loss.csv",
+           "results/validation_loss_claims.csv"],
+    "03": ["figures/fig4_alpha_ablation.png", "results/alpha_ablation_val.csv",
+           "results/alpha_ablation_success.csv"],
 }
 
 
