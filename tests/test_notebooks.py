@@ -26,6 +26,8 @@ EXPECTED = {
            "results/validation_loss_claims.csv"],
     "03": ["figures/fig4_alpha_ablation.png", "results/alpha_ablation_val.csv",
            "results/alpha_ablation_success.csv"],
+    "04": ["figures/fig5_success_vs_steps.png", "results/success_vs_steps.csv",
+           "results/success_vs_steps_claim.csv"],
     "06": ["figures/latency_vs_nfe.png", "figures/latency_encoder_split.png",
            "results/latency.csv", "results/latency_split.csv", "results/latency_summary.csv"],
 }
