@@ -28,6 +28,8 @@ EXPECTED = {
            "results/alpha_ablation_success.csv"],
     "04": ["figures/fig5_success_vs_steps.png", "results/success_vs_steps.csv",
            "results/success_vs_steps_claim.csv"],
+    "05": ["figures/fig6_pick_place_filmstrip.png", "figures/fig7_fabric_filmstrip.png",
+           "results/table1_real_robot.csv", "results/table1_real_robot.md"],
     "06": ["figures/latency_vs_nfe.png", "figures/latency_encoder_split.png",
            "results/latency.csv", "results/latency_split.csv", "results/latency_summary.csv"],
 }
