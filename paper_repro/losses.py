@@ -61,9 +61,13 @@ def sample_meanflow_times(n: int, ratio_r_neq_t: float = 0.25, mean: float = -0.
 def meanflow_dudt(net, z, r, t, cond, v) -> torch.Tensor:
     """Total derivative ``du/dt = J_z u . v + d_t u`` along the path, exact forward-mode JVP.
 
-    Computed without grad on the module inside any DDP wrapper. Rows with ``r == t`` are
-    skipped (their ``du/dt`` is multiplied by ``t - r = 0`` in the target), which is exact for
-    networks that treat batch rows independently (no BatchNorm). Returns ``(B, ...)``.
+    The JVP with tangents ``(v, 0, 1)`` for ``(z, r, t)``: the network's own tangent-carrying
+    forward ``net.jvp(z, r, t, cond, dz, dr, dt) -> (u, du)`` where it has one (both
+    ``nets`` networks; the same derivative at ~2x a forward pass instead of ``torch.func.jvp``'s
+    4-6x on a CPU), else ``torch.func.jvp``. Computed without grad on the module inside any
+    DDP wrapper. Rows with ``r == t`` are skipped (their ``du/dt`` is multiplied by
+    ``t - r = 0`` in the target), which is exact for networks that treat batch rows
+    independently (no BatchNorm). Returns ``(B, ...)``.
     """
     inner = _unwrap(net)
     dudt = torch.zeros_like(z)
@@ -71,13 +75,13 @@ def meanflow_dudt(net, z, r, t, cond, v) -> torch.Tensor:
     if idx.numel() == 0:
         return dudt
     c = None if cond is None else cond[idx].detach()
-
-    def u(z_, r_, t_):
-        return inner(z_, r_, t_, c)
-
+    primals = (z[idx], r[idx], t[idx])
+    tangents = (v[idx], torch.zeros_like(primals[1]), torch.ones_like(primals[2]))
     with torch.no_grad():
-        _, jvp = torch.func.jvp(u, (z[idx], r[idx], t[idx]),
-                                (v[idx], torch.zeros_like(r[idx]), torch.ones_like(t[idx])))
+        if hasattr(inner, "jvp"):
+            _, jvp = inner.jvp(*primals, c, *tangents)
+        else:
+            _, jvp = torch.func.jvp(lambda z_, r_, t_: inner(z_, r_, t_, c), primals, tangents)
     dudt[idx] = jvp
     return dudt
 

@@ -21,6 +21,12 @@ in the MeanFlow target: on the 2-D toy, ``TIME_SCALE = 1000`` let the target's M
 Conv1d residual blocks with GroupNorm and Mish, FiLM scale and bias, strided down-sampling and
 transposed-convolution up-sampling over the horizon. Every network keeps a JSON-able
 ``config`` dict; ``make_network(net.config)`` rebuilds it.
+
+Both networks also have ``net.jvp(z, r, t, cond, dz, dr, dt) -> (u, du)``: the forward pass
+carrying a tangent layer by layer, ``du = J_z u dz + d_r u dr + d_t u dt`` (``cond`` has no
+tangent), for MeanFlow's ``du/dt``. It is the exact derivative (``torch.func.jvp``'s, up to
+rounding; ``tests/test_perf_equivalence.py`` checks it in float64) at a fraction of
+``torch.func.jvp``'s cost on a CPU (``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -32,6 +38,75 @@ import torch.nn.functional as F
 from torch import nn
 
 TIME_SCALE = 100.0
+_MISH_EXP_MAX = 20.0  # beyond x = 20, tanh(softplus(x)) = 1 - 8e-18 is 1 in float64
+
+
+# ------------------------------------------------------------------ tangent rules (JVPs)
+# Each rule maps a primal/tangent pair ``(x, dx)`` of equal shapes to ``(f(x), J_f(x) dx)``.
+def _mish_jvp(x: torch.Tensor, dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mish(x) = x q``, ``q = tanh(softplus(x)) = m / (m + 2)`` with ``m = n (n + 2)``,
+    ``n = e^x``; ``mish'(x) = q + x (1 - q^2) sigmoid(x)`` with ``1 - q^2 = (1 + q) s``,
+    ``s = 1 - q = 2 / (m + 2)`` (``q`` and ``s`` without cancellation) and
+    ``sigmoid(x) = n / (n + 1)``. ``x`` is clamped to 20 inside ``q`` and the derivative's
+    second term, which changes neither beyond float64 rounding (float32 and float64 only).
+    One ``exp``: on this CPU ``F.mish`` and its derivative cost several times more."""
+    xc = x.clamp(max=_MISH_EXP_MAX)
+    n = xc.exp()
+    m = n * (n + 2)
+    inv = 1 / (m + 2)
+    q, s = m * inv, 2 * inv
+    return x * q, dx * (q + xc * s * (1 + q) * n / (n + 1))
+
+
+def _group_norm_jvp(norm: nn.GroupNorm, x, dx):
+    """GroupNorm on ``(B, C, *)``: per sample and group ``xh = (x - mean x) rstd``,
+    ``rstd = (var x + eps)^(-1/2)``, ``y = w xh + b`` (per channel);
+    ``dy = w rstd (dx - mean dx - xh mean(xh dx))``."""
+    shape = (x.shape[0], norm.num_groups, -1)
+    xg, dxg = x.reshape(shape), dx.reshape(shape)
+    var, mean = torch.var_mean(xg, dim=-1, correction=0, keepdim=True)
+    rstd = (var + norm.eps).rsqrt()
+    xh = (xg - mean) * rstd
+    dxh = rstd * (dxg - dxg.mean(-1, keepdim=True) - xh * (xh * dxg).mean(-1, keepdim=True))
+    w = norm.weight.view(1, -1, *([1] * (x.ndim - 2)))
+    return xh.view_as(x) * w + norm.bias.view_as(w), dxh.view_as(x) * w
+
+
+def _layer_norm_jvp(norm: nn.LayerNorm, x, dx):
+    """LayerNorm over the last dimension: the GroupNorm rule with one group per row."""
+    var, mean = torch.var_mean(x, dim=-1, correction=0, keepdim=True)
+    rstd = (var + norm.eps).rsqrt()
+    xh = (x - mean) * rstd
+    dxh = rstd * (dx - dx.mean(-1, keepdim=True) - xh * (xh * dx).mean(-1, keepdim=True))
+    return xh * norm.weight + norm.bias, dxh * norm.weight
+
+
+def _jvp(module: nn.Module, x: torch.Tensor, dx: torch.Tensor):
+    """``(module(x), J dx)`` for the layers our networks are made of (and ``nn.Sequential``
+    of them). The linear layers (Linear, Conv1d, ConvTranspose1d) map ``dx -> W dx``."""
+    if isinstance(module, nn.Sequential):
+        for m in module:
+            x, dx = _jvp(m, x, dx)
+        return x, dx
+    if isinstance(module, nn.Identity):
+        return x, dx
+    if isinstance(module, nn.Linear):
+        return module(x), F.linear(dx, module.weight)
+    if isinstance(module, nn.Conv1d) and module.padding_mode == "zeros":
+        return module(x), F.conv1d(dx, module.weight, None, module.stride, module.padding,
+                                   module.dilation, module.groups)
+    if isinstance(module, nn.ConvTranspose1d):
+        return module(x), F.conv_transpose1d(dx, module.weight, None, module.stride,
+                                             module.padding, module.output_padding,
+                                             module.groups, module.dilation)
+    if isinstance(module, nn.GroupNorm) and module.affine:
+        return _group_norm_jvp(module, x, dx)
+    if (isinstance(module, nn.LayerNorm) and module.bias is not None
+            and len(module.normalized_shape) == 1):
+        return _layer_norm_jvp(module, x, dx)
+    if isinstance(module, nn.Mish):
+        return _mish_jvp(x, dx)
+    raise TypeError(f"no tangent rule for {module!r}")
 
 
 class SinusoidalTimeEmbedding(nn.Module):
@@ -49,6 +124,15 @@ class SinusoidalTimeEmbedding(nn.Module):
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         arg = (TIME_SCALE * t)[:, None] * self.freqs[None, :]
         return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))
+
+    def jvp(self, t: torch.Tensor, dt: torch.Tensor):
+        """``(emb(t), J dt)``, each ``(B, dim)``: with ``a = TIME_SCALE t freqs``,
+        ``d[sin a, cos a] = [cos a, -sin a] TIME_SCALE freqs dt``, then the MLP's rule."""
+        arg = (TIME_SCALE * t)[:, None] * self.freqs[None, :]
+        darg = (TIME_SCALE * dt)[:, None] * self.freqs[None, :]
+        sin, cos = arg.sin(), arg.cos()
+        return _jvp(self.mlp, torch.cat([sin, cos], dim=-1),
+                    torch.cat([cos * darg, -sin * darg], dim=-1))
 
 
 class Conv1dBlock(nn.Sequential):
@@ -77,6 +161,17 @@ class ConditionalResidualBlock1D(nn.Module):
         h = self.block1(x) * scale + bias
         return self.block2(h) + self.skip(x)
 
+    def jvp(self, x, dx, emb, demb):
+        """Tangent of ``forward`` (``x, dx: (B, C, H)``, ``emb, demb: (B, E)``), FiLM by the
+        product rule ``d(a scale + bias) = da scale + a dscale + dbias``."""
+        film, dfilm = _jvp(self.film, emb, demb)
+        scale, bias = film[:, :, None].chunk(2, dim=1)
+        dscale, dbias = dfilm[:, :, None].chunk(2, dim=1)
+        a, da = _jvp(self.block1, x, dx)
+        h, dh = _jvp(self.block2, a * scale + bias, da * scale + a * dscale + dbias)
+        s, ds = _jvp(self.skip, x, dx)
+        return h + s, dh + ds
+
 
 class _TimeCondNet(nn.Module):
     """Shared part: embeddings of ``t`` and ``t - r`` concatenated with ``cond``."""
@@ -95,6 +190,18 @@ class _TimeCondNet(nn.Module):
                 raise ValueError(f"this network expects cond of shape (B, {self.cond_dim})")
             parts.append(cond)
         return torch.cat(parts, dim=-1)
+
+    def embed_jvp(self, r, t, cond, dr, dt):
+        """``(embed(r, t, cond), its tangent)``, each ``(B, emb_dim)``; ``cond`` has none."""
+        e_t, de_t = self.emb_t.jvp(t, dt)
+        e_d, de_d = self.emb_d.jvp(t - r, dt - dr)
+        emb, demb = [e_t, e_d], [de_t, de_d]
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"this network expects cond of shape (B, {self.cond_dim})")
+            emb.append(cond)
+            demb.append(torch.zeros_like(cond))
+        return torch.cat(emb, dim=-1), torch.cat(demb, dim=-1)
 
 
 class ConditionalUnet1D(_TimeCondNet):
@@ -135,11 +242,14 @@ class ConditionalUnet1D(_TimeCondNet):
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))
 
-    def forward(self, z, r, t, cond=None):
+    def _check(self, z):
         div = 2 ** (self.levels - 1)
         if z.ndim != 3 or z.shape[1] % div:
             raise ValueError(f"z must be (B, H, Da) with H divisible by {div}, "
                              f"got {tuple(z.shape)}")
+
+    def forward(self, z, r, t, cond=None):
+        self._check(z)
         emb = self.embed(r, t, cond)
         x = z.transpose(1, 2)  # (B, Da, H)
         skips = []
@@ -153,6 +263,27 @@ class ConditionalUnet1D(_TimeCondNet):
             x = torch.cat([x, skips.pop()], dim=1)  # as Diffusion Policy: the top skip is unused
             x = upsample(res2(res1(x, emb), emb))
         return self.final(x).transpose(1, 2)
+
+    def jvp(self, z, r, t, cond, dz, dr, dt):
+        """``(u, du)``, each ``(B, H, Da)``: ``forward`` and its tangent
+        ``du = J_z u dz + d_r u dr + d_t u dt`` for ``dz: (B, H, Da)``, ``dr, dt: (B,)``."""
+        self._check(z)
+        emb, demb = self.embed_jvp(r, t, cond, dr, dt)
+        x, dx = z.transpose(1, 2), dz.transpose(1, 2)
+        skips = []
+        for res1, res2, downsample in self.down:
+            x, dx = res2.jvp(*res1.jvp(x, dx, emb, demb), emb, demb)
+            skips.append((x, dx))
+            x, dx = _jvp(downsample, x, dx)
+        for res in self.mid:
+            x, dx = res.jvp(x, dx, emb, demb)
+        for res1, res2, upsample in self.up:
+            s, ds = skips.pop()
+            x, dx = res2.jvp(*res1.jvp(torch.cat([x, s], dim=1), torch.cat([dx, ds], dim=1),
+                                       emb, demb), emb, demb)
+            x, dx = _jvp(upsample, x, dx)
+        u, du = _jvp(self.final, x, dx)
+        return u.transpose(1, 2), du.transpose(1, 2)
 
 
 class ResidualMLP(_TimeCondNet):
@@ -177,15 +308,34 @@ class ResidualMLP(_TimeCondNet):
         self.films = nn.ModuleList([nn.Linear(self.emb_dim, 2 * width) for _ in range(depth)])
         self.out = nn.Linear(width, n)
 
-    def forward(self, z, r, t, cond=None):
+    def _check(self, z):
         if tuple(z.shape[1:]) != self.shape:
             raise ValueError(f"z must be (B, {self.shape}), got {tuple(z.shape)}")
+
+    def forward(self, z, r, t, cond=None):
+        self._check(z)
         emb = F.mish(self.embed(r, t, cond))
         h = self.inp(z.flatten(1))
         for norm, fc1, fc2, film in zip(self.norms, self.fc1, self.fc2, self.films, strict=True):
             scale, bias = film(emb).chunk(2, dim=-1)
             h = h + fc2(F.mish(fc1(norm(h)) * (1 + scale) + bias))
         return self.out(h).view_as(z)
+
+    def jvp(self, z, r, t, cond, dz, dr, dt):
+        """``(u, du)``, each ``(B, *shape)``: ``forward`` and its tangent
+        ``du = J_z u dz + d_r u dr + d_t u dt`` (FiLM by the product rule)."""
+        self._check(z)
+        emb, demb = _mish_jvp(*self.embed_jvp(r, t, cond, dr, dt))
+        h, dh = _jvp(self.inp, z.flatten(1), dz.flatten(1))
+        for norm, fc1, fc2, film in zip(self.norms, self.fc1, self.fc2, self.films, strict=True):
+            f, df = _jvp(film, emb, demb)
+            (scale, bias), (dscale, dbias) = f.chunk(2, dim=-1), df.chunk(2, dim=-1)
+            a, da = _jvp(fc1, *_jvp(norm, h, dh))
+            g, dg = _mish_jvp(a * (1 + scale) + bias, da * (1 + scale) + a * dscale + dbias)
+            o, do = _jvp(fc2, g, dg)
+            h, dh = h + o, dh + do
+        u, du = _jvp(self.out, h, dh)
+        return u.view_as(z), du.view_as(z)
 
 
 _KINDS = {"unet1d": ConditionalUnet1D, "mlp": ResidualMLP}
