@@ -1,0 +1,133 @@
+"""Closed-loop evaluation throughput: HybridFlow in the loop against bare physics (issue 8).
+
+The ``full`` evaluation preset's setting: 100 ``lift`` episodes (seeds from
+``envs.EVAL_SEED_OFFSET``), 50 environments stepped together. Three ways to run the same
+episodes, interleaved batch by batch (order rotated) and compared in env-steps per second:
+
+- ``batched policy``: ``evaluate.rollout_batch`` with HybridFlow, one policy call per chunk
+  for all 50 environments (what ``paper-repro eval`` does);
+- ``bare physics``: the same environments and seeds stepped with zero actions until each
+  episode ends (the cost of the simulation alone);
+- ``one by one``: ``rollout_batch`` on one environment at a time, for the first
+  ``--single`` episodes of each batch.
+
+Target: policy cost <= physics cost, i.e. ``batched policy`` at >= 0.5x the bare env-steps/s.
+By default the policy is an untrained MeanFlow policy of the ``full`` training preset's
+architecture (the residual MLP; ``--net unet`` for ``nets.default_network``) built from two
+scripted demonstrations: its cost does not depend on the weights, and its episodes run to the
+time limit like the zero-action ones. ``--policy DIR`` evaluates a trained policy instead.
+
+    .venv/bin/python benchmarks/bench_eval.py
+    .venv/bin/python benchmarks/bench_eval.py --net unet --single 5 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+import torch
+from _timing import write_json
+
+from paper_repro import config, data, demos, envs, nets
+from paper_repro.evaluate import policy_dir, rollout_batch
+from paper_repro.policy import Policy
+
+TASK = "lift"
+
+
+def untrained_policy(net: str) -> Policy:
+    cfg = config.TRAIN["full"]
+    with tempfile.TemporaryDirectory() as tmp:
+        demos.collect(TASK, 2, f"{tmp}/demos.hdf5")
+        episodes = data.read_episodes(f"{tmp}/demos.hdf5")
+    keys = sorted(episodes[0]["obs"])
+    make_net = cfg.net.build if net == "mlp" else nets.default_network
+    torch.manual_seed(0)
+    return Policy.from_dataset(episodes, keys, "meanflow", horizon=cfg.horizon,
+                               n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
+                               make_net=make_net, sampler="hybridflow")
+
+
+def bare_physics(environments, seeds) -> int:
+    """Step each environment from its seed with zero actions until the episode ends."""
+    steps = 0
+    for env, seed in zip(environments, seeds, strict=True):
+        ts = env.reset(seed=seed)
+        zero = np.zeros(env.action_spec().shape, np.float32)
+        while not ts.last():
+            ts = env.step(zero)
+            steps += 1
+    return steps
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--batch-size", type=int, default=50)
+    ap.add_argument("--single", type=int, default=10,
+                    help="episodes per batch also run one by one (default 10)")
+    ap.add_argument("--net", choices=["mlp", "unet"], default="mlp")
+    ap.add_argument("--policy", help="a trained policy (run or policy directory) instead")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", help="also write the results (with provenance) to this file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    policy = Policy.load(policy_dir(args.policy)) if args.policy else untrained_policy(args.net)
+    policy.sampler = "hybridflow"
+    environments = [envs.make(TASK) for _ in range(args.batch_size)]
+    gen = torch.Generator().manual_seed(0)
+    totals = {name: {"env_steps": 0, "seconds": 0.0}
+              for name in ("batched policy", "bare physics", "one by one")}
+    chunk_ms = []
+    for b, first in enumerate(range(0, args.episodes, args.batch_size)):
+        seeds = [envs.EVAL_SEED_OFFSET + i
+                 for i in range(first, min(first + args.batch_size, args.episodes))]
+        envs_b = environments[:len(seeds)]
+
+        def batched(seeds=seeds, envs_b=envs_b):
+            rows = rollout_batch(policy, envs_b, seeds, gen)
+            chunk_ms.append(float(np.mean([r["policy_ms_per_call"] for r in rows])))
+            return sum(r["episode_length"] for r in rows)
+
+        def single(seeds=seeds):
+            return sum(rollout_batch(policy, environments[:1], [s], gen)[0]["episode_length"]
+                       for s in seeds[:args.single])
+
+        runs = {"batched policy": batched,
+                "bare physics": lambda seeds=seeds, envs_b=envs_b: bare_physics(envs_b, seeds),
+                "one by one": single}
+        names = list(runs)
+        for name in names[b % 3:] + names[:b % 3]:
+            t0 = time.perf_counter()
+            totals[name]["env_steps"] += runs[name]()
+            totals[name]["seconds"] += time.perf_counter() - t0
+    for env in environments:
+        env.close()
+    for t in totals.values():
+        t["env_steps_per_s"] = t["env_steps"] / t["seconds"]
+    rate = {k: v["env_steps_per_s"] for k, v in totals.items()}
+    params = sum(p.numel() for p in policy.net.parameters())
+    result = {"task": TASK, "episodes": args.episodes, "batch_size": args.batch_size,
+              "single_per_batch": args.single, "threads": args.threads,
+              "net": policy.net.config["kind"], "params": params,
+              "policy": args.policy or "untrained", "totals": totals,
+              "batched_over_bare": rate["batched policy"] / rate["bare physics"],
+              "batched_over_one_by_one": rate["batched policy"] / rate["one by one"],
+              "chunk_ms_batched": float(np.mean(chunk_ms))}
+    print(f"\n{TASK}: {args.episodes} episodes, batch {args.batch_size}, HybridFlow, "
+          f"{result['net']} ({result['params']} params), {args.threads} thread(s)")
+    for name, t in totals.items():
+        print(f"  {name:<16} {t['env_steps']:>7} env-steps in {t['seconds']:7.1f} s = "
+              f"{t['env_steps_per_s']:8.0f} env-steps/s")
+    print(f"  batched policy / bare physics = {result['batched_over_bare']:.2f}x "
+          f"(target >= 0.5); batched / one by one = {result['batched_over_one_by_one']:.1f}x; "
+          f"chunk prediction at batch {args.batch_size}: {result['chunk_ms_batched']:.1f} ms")
+    write_json(args.json, result, benchmark="bench_eval")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,142 @@
+"""Inference latency at batch 1: HybridFlow (2 NFE) against DDIM-16 (16 NFE) (issue 8).
+
+Three interleaved comparisons, each at every requested torch thread count:
+
+1. the generator alone: ``samplers.hybridflow`` vs ``samplers.ddim(steps=16)`` on the same
+   ``nets.default_network`` (low-dim sizes ``Da = 7``, ``H = 16``, cond ``2 x 19``), plus one
+   bare network call; the ideal ratio is 16 / 2 = 8x;
+2. the samplers' own cost: the same samplers around a network that costs nothing
+   (``u = z``), i.e. what a sampler adds per chunk besides its network calls;
+3. the whole policy, ``Policy.predict_action_chunk`` (normalisation, encoder, noise, sampler,
+   unnormalisation) for a low-dim and an image ``lift`` policy built with
+   ``Policy.from_dataset`` on a few scripted demonstrations (MeanFlow objective with
+   HybridFlow vs DDPM objective with DDIM-16: the same encoder and network architecture).
+
+Control rate = 1 / latency per chunk (one chunk per control step at batch 1). ``--compile``
+adds ``torch.compile``-d networks to comparison 1.
+
+    .venv/bin/python benchmarks/bench_inference.py
+    .venv/bin/python benchmarks/bench_inference.py --threads 1 2 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import torch
+from _timing import interleave, print_table, summarize, write_json
+
+from paper_repro import data, demos, nets, samplers
+from paper_repro.policy import Policy
+
+DA, H, COND = 7, 16, 38
+LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
+IMAGE_KEYS = ["agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos",
+              "robot0_eef_quat", "robot0_gripper_qpos"]
+
+
+def generator_variants(compile_: bool) -> tuple[dict, dict]:
+    torch.manual_seed(0)
+    net = nets.default_network(DA, H, COND).eval()
+    z1, cond = torch.randn(1, H, DA), torch.randn(1, COND)
+    r, t = torch.zeros(1), torch.ones(1)
+    nets_ = {"": net}
+    info = {}
+    if compile_:
+        t0 = time.perf_counter()
+        nets_[" [compiled]"] = compiled = torch.compile(net, dynamic=False)
+        with torch.inference_mode():  # compile the (only) shapes the samplers use
+            samplers.hybridflow(compiled, z1, cond)
+        info["compile_s"] = time.perf_counter() - t0
+        with torch.inference_mode():
+            diff = samplers.hybridflow(compiled, z1, cond) - samplers.hybridflow(net, z1, cond)
+        info["compiled_max_abs_diff"] = diff.abs().max().item()
+    variants = {}
+    for tag, m in nets_.items():
+        variants[f"hybridflow{tag}"] = lambda m=m: samplers.hybridflow(m, z1, cond)
+        variants[f"ddim-16{tag}"] = lambda m=m: samplers.ddim(m, z1, cond, steps=16)
+        variants[f"network call{tag}"] = torch.inference_mode()(lambda m=m: m(z1, r, t, cond))
+    return variants, info
+
+
+def overhead_variants() -> dict:
+    z1, cond = torch.randn(1, H, DA), torch.randn(1, COND)
+
+    def free(z, r, t, c):
+        return z
+
+    return {"hybridflow": lambda: samplers.hybridflow(free, z1, cond),
+            "ddim-16": lambda: samplers.ddim(free, z1, cond, steps=16)}
+
+
+def policy_variants(tmp: str) -> dict[str, tuple[dict, int]]:
+    """``{obs kind: (variants, cond_dim)}``: ``predict_action_chunk`` of a low-dim and an
+    image lift policy (untrained weights: the latency does not depend on them)."""
+    groups = {}
+    for obs_kind, keys in (("low_dim", LOWDIM_KEYS), ("image", IMAGE_KEYS)):
+        variants = {}
+        path = f"{tmp}/lift_{obs_kind}.hdf5"
+        demos.collect("lift", 2, path, obs=obs_kind)
+        episodes = data.read_episodes(path, keys)
+        obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in keys}  # (1, To, ..)
+        for objective, sampler in (("meanflow", "hybridflow"), ("ddpm", "ddim")):
+            torch.manual_seed(0)
+            policy = Policy.from_dataset(episodes, keys, objective, horizon=H, n_obs_steps=2)
+            name = sampler + ("-16" if sampler == "ddim" else "")
+            variants[name] = (lambda p=policy, s=sampler, o=obs:
+                              p.predict_action_chunk(o, sampler=s, steps=16))
+        variants["encoder only"] = torch.inference_mode()(
+            lambda p=policy, o=obs: p.encoder(p.normalizer.normalize_obs(o)))
+        groups[obs_kind] = (variants, policy.encoder.cond_dim)
+    return groups
+
+
+def hz(summary: dict, name: str) -> float:
+    return 1e3 / summary[name]["median_ms"]
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--threads", type=int, nargs="+", default=[1])
+    ap.add_argument("--reps", type=int, default=60)
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile-d networks")
+    ap.add_argument("--no-policy", action="store_true", help="skip comparison 3 (MuJoCo demos)")
+    ap.add_argument("--json", help="also write the results (with provenance) to this file")
+    args = ap.parse_args(argv)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        policies = {} if args.no_policy else policy_variants(tmp)
+        for threads in args.threads:
+            torch.set_num_threads(threads)
+            gen, info = generator_variants(args.compile)
+            res = {"threads": threads, "reps": args.reps, **info}
+            res["generator"] = summarize(interleave(gen, args.reps), "hybridflow")
+            res["sampler_overhead"] = summarize(interleave(overhead_variants(), 5 * args.reps),
+                                                "hybridflow")
+            head = f"batch 1, {threads} thread(s), {args.reps} reps"
+            print_table(f"generator (default_network, Da={DA}, H={H}, cond {COND}), {head}",
+                        res["generator"], "hybridflow")
+            print_table(f"sampler overhead (a free network), {head}", res["sampler_overhead"],
+                        "hybridflow")
+            for kind, (variants, cond_dim) in policies.items():
+                p = res[f"policy {kind}"] = summarize(interleave(variants, args.reps),
+                                                     "hybridflow")
+                print_table(f"Policy.predict_action_chunk, lift {kind} (cond {cond_dim}), "
+                            f"{head}", p, "hybridflow")
+                print(f"  {kind} policy: hybridflow {hz(p, 'hybridflow'):.1f} Hz, ddim-16 "
+                      f"{hz(p, 'ddim-16'):.1f} Hz")
+            g = res["generator"]
+            print(f"  generator: hybridflow {hz(g, 'hybridflow'):.1f} Hz, ddim-16 "
+                  f"{hz(g, 'ddim-16'):.1f} Hz (paper: 52 Hz on an NVIDIA Jetson AGX Thor)")
+            for key in ("compile_s", "compiled_max_abs_diff"):
+                if key in res:
+                    print(f"  {key}: {res[key]:.3g}")
+            results.append(res)
+    write_json(args.json, results, benchmark="bench_inference")
+    return results
+
+
+if __name__ == "__main__":
+    main()
