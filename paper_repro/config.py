@@ -9,9 +9,10 @@ with ``override(cfg, ["steps=100", "net.width=32"])``.
 ``to_dict`` / ``from_dict`` round-trip a config through JSON (``run.json`` records the
 training config; a run is cached under the exact dict).
 
-Sizing of the ``full`` training preset. Step times, ms per optimiser step (loss, backward,
-AdamW), one torch thread, ``lift`` low-dim (``Da = 5``, ``H = 16``, cond 38), dev machine (a
-2-core AMD EPYC VM shared with other jobs, so these are upper-ish bounds), batch 64 / 256:
+Sizing of the ``full`` training preset. Network step times, ms per optimiser step (loss,
+backward, AdamW on the bare network), one torch thread, ``lift`` low-dim (``Da = 5``,
+``H = 16``, cond 38), dev machine (a 2-core AMD EPYC VM shared with other jobs, so these
+are upper-ish bounds), batch 64 / 256:
 
 ==================  ======  ==========  ==========  ===========  ==========
 network             params  FM          DDPM        shortcut     MeanFlow
@@ -21,15 +22,22 @@ U-Net 32-64-128     1.16M   174 / 452   -           -            347 / 609
 MLP 256 x 4         0.98M   26 / 63     -           -            49 / 95
 ==================  ======  ==========  ==========  ===========  ==========
 
+The whole ``full`` policy step (data gather, encoder, loss, backward, clipping, AdamW; all
+four objectives interleaved in one process so they share the machine's load; median ms at
+batch 64 / 256): flow matching 69 / 69, DDPM 74 / 83, shortcut 85 / 100, MeanFlow 81 / 82.
+At this size Python overhead dominates, so batch 256 costs what 64 does. The two 5,000-step
+``full`` runs on lift took 543 s (DDPM) and 719 s (MeanFlow) of wall time with validation,
+under a load average of 2-6 from other jobs.
+
 The reproduction budget is ~3 h of this machine for ~20 trainings, ~9 min each. In that time
 even a quarter-width Diffusion Policy U-Net gets ~1,000 steps of batch 64, far from
-converged, while the residual MLP gets 5,000 steps of batch 256 for MeanFlow (the costliest
-objective: one JVP per step) and more for the others. ``full`` therefore trains the residual
-MLP (the same backbone for every objective) for 5,000 steps of batch 256 (~125 epochs of
-200 lift demos); the U-Net stays available as ``net.kind = "unet1d"``. Its learning rate is
-1e-3 instead of Diffusion Policy's 1e-4, chosen on the *baseline* only: Diffusion Policy
-(DDPM) on lift, 200 demos, 1,000-step pilot runs reached a DDIM-16 validation loss of 0.289
-(lr 1e-4), 0.163 (3e-4) and 0.079 (1e-3). Diffusion Policy's 1e-4 assumes ~10^5 steps.
+converged, while the residual MLP gets 5,000 steps of batch 256 (~140 epochs of 200 lift
+demos) for every objective, MeanFlow (one JVP per step) included. ``full`` therefore trains
+the residual MLP (the same backbone for every objective); the U-Net stays available as
+``net.kind = "unet1d"``. Its learning rate is 1e-3 instead of Diffusion Policy's 1e-4,
+chosen on the *baseline* only: Diffusion Policy (DDPM) on lift, 200 demos, 1,000-step pilot
+runs reached a DDIM-16 validation loss of 0.289 (lr 1e-4), 0.163 (3e-4) and 0.079 (1e-3);
+Diffusion Policy's 1e-4 assumes ~10^5 steps.
 """
 
 from __future__ import annotations
