@@ -288,6 +288,8 @@ class EvalConfig:
         refine: HybridFlow's Local Refine mode (``samplers.REFINE_MODES``).
         seed: noise seed; batch ``b`` draws its chunks' noise from a generator seeded by
             ``(seed, first episode of the batch)``.
+        knobs: task difficulty knobs passed to ``envs.make`` (fields of the task's
+            ``Knobs``, e.g. ``{"time_limit": 10.0}``); ``{}`` for the task's defaults.
     """
 
     task: str = "lift"
@@ -298,9 +300,19 @@ class EvalConfig:
     alpha: float = 0.15
     refine: str = "reflow"
     seed: int = 0
+    knobs: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         _choice("task", self.task, _tasks())
+        if not isinstance(self.knobs, Mapping):
+            raise TypeError(f"knobs must be a mapping of knob name to value, got {self.knobs!r}")
+        object.__setattr__(self, "knobs", dict(self.knobs))
+        from paper_repro import envs
+
+        known = [f.name for f in dataclasses.fields(envs.REGISTRY[self.task].Knobs)]
+        unknown = sorted(set(self.knobs) - set(known))
+        if unknown:
+            raise ValueError(f"unknown knob(s) {unknown} for task {self.task!r}; known: {known}")
         _int("episodes", self.episodes, 1)
         _int("batch_size", self.batch_size, 1)
         if self.sampler is not None:

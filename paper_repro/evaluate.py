@@ -10,8 +10,9 @@ from every demonstration seed; batch ``b`` draws its noise from a generator seed
 ``(cfg.seed, first episode of b)``, so the same config gives the same outcomes. A finished
 episode's environment is not stepped again; it stays in the batch until the batch ends.
 
-The CSV (written to a temporary file and renamed) has one row per episode: task, objective,
-sampler, steps, nfe, alpha, refine, seed, batch_size, policy_sha256, episode, episode_seed,
+Environments render cameras when the policy has image keys. The CSV (written to a temporary
+file and renamed) has one row per episode: task, knobs (JSON), objective, sampler, steps,
+nfe, alpha, refine, seed, batch_size, policy_sha256, episode, episode_seed,
 success, episode_length, policy_ms_per_call (mean wall time of the batched chunk predictions
 while the episode ran), then the provenance columns. It doubles as the cache: an existing CSV
 whose config columns match and which has ``cfg.episodes`` rows is returned without rolling
@@ -37,11 +38,12 @@ from tqdm import tqdm
 from paper_repro import config as cfgs
 from paper_repro import provenance, samplers
 from paper_repro.config import EvalConfig
+from paper_repro.data import is_image_key
 from paper_repro.policy import Policy, check_sampler
 from paper_repro.train import derive_seed
 
-CONFIG_COLUMNS = ("task", "objective", "sampler", "steps", "nfe", "alpha", "refine", "seed",
-                  "batch_size", "policy_sha256")
+CONFIG_COLUMNS = ("task", "knobs", "objective", "sampler", "steps", "nfe", "alpha", "refine",
+                  "seed", "batch_size", "policy_sha256")
 EPISODE_COLUMNS = ("episode", "episode_seed", "success", "episode_length",
                    "policy_ms_per_call")
 
@@ -180,7 +182,8 @@ def evaluate(policy_dir: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.P
     policy.sampler, policy.steps, policy.alpha, policy.refine = (
         sampler, steps, cfg.alpha, cfg.refine)
     weights = json.loads((Path(policy_dir) / "config.json").read_text())["weights_sha256"]
-    expected = {"task": cfg.task, "objective": policy.objective, "sampler": sampler,
+    expected = {"task": cfg.task, "knobs": json.dumps(cfg.knobs, sort_keys=True),
+                "objective": policy.objective, "sampler": sampler,
                 "steps": steps, "nfe": samplers.nfe(sampler, steps), "alpha": cfg.alpha,
                 "refine": cfg.refine, "seed": cfg.seed, "batch_size": cfg.batch_size,
                 "policy_sha256": weights}
@@ -189,7 +192,9 @@ def evaluate(policy_dir: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.P
     if cached is not None:
         return summarize(cached) | {"cached": True}
 
-    environments = [envs.make(cfg.task) for _ in range(min(cfg.batch_size, cfg.episodes))]
+    obs_mode = "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
+    environments = [envs.make(cfg.task, obs=obs_mode, **cfg.knobs)
+                    for _ in range(min(cfg.batch_size, cfg.episodes))]
     rows = []
     start = time.perf_counter()
     bar = tqdm(total=cfg.episodes, desc=f"eval {sampler}", unit="ep",
@@ -234,10 +239,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--alpha", type=float, help="HybridFlow ReNoise ratio")
     p.add_argument("--refine", help=f"HybridFlow refine mode: {', '.join(samplers.REFINE_MODES)}")
     p.add_argument("--seed", type=int, help="noise seed")
+    p.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
+                   help="task difficulty knob, e.g. --knob time_limit=10 (repeatable)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
     return p
+
+
+def _parse_knobs(items: list[str]) -> dict:
+    """``["time_limit=10", "color=\"pink\""]`` -> ``{"time_limit": 10, "color": "pink"}``
+    (values parsed as JSON where they parse, else kept as strings)."""
+    knobs = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--knob expects NAME=VALUE, got {item!r}")
+        try:
+            knobs[name] = json.loads(raw)
+        except json.JSONDecodeError:
+            knobs[name] = raw
+    return knobs
 
 
 def main(args: argparse.Namespace) -> int:
@@ -248,9 +270,10 @@ def main(args: argparse.Namespace) -> int:
     policy_dir, task = resolve_policy(args.policy, args.task)
     flags = {"task": task, "episodes": args.episodes, "batch_size": args.batch_size,
              "sampler": args.sampler, "steps": args.steps, "alpha": args.alpha,
-             "refine": args.refine, "seed": args.seed}
+             "refine": args.refine, "seed": args.seed, "knobs": _parse_knobs(args.knob)}
     cfg = cfgs.override(cfgs.EVAL[args.preset],
-                        [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None])
+                        [f"{k}={json.dumps(v)}" for k, v in flags.items()
+                         if v is not None and v != {}])
     s = evaluate(policy_dir, cfg, args.out, quiet=args.quiet)
     speed = "cached" if s["cached"] else (f"{s['wall_s']:.1f} s, "
                                           f"{s['env_steps_per_s']:.0f} env-steps/s")

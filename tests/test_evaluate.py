@@ -18,8 +18,9 @@ TINY_NET = NetConfig(kind="mlp", width=32, depth=1, time_dim=8)
 
 
 def _train(dataset, out, objective="meanflow", **kw):
-    cfg = TrainConfig(dataset=str(dataset), objective=objective, net=TINY_NET, batch_size=16,
-                      steps=4, log_every=2, val_every=2, val_windows=8, **kw)
+    cfg = TrainConfig(**(dict(dataset=str(dataset), objective=objective, net=TINY_NET,
+                              batch_size=16, steps=4, log_every=2, val_every=2,
+                              val_windows=8) | kw))
     T.train(cfg, out, quiet=True)
     return out
 
@@ -104,6 +105,19 @@ def test_cli_eval_takes_the_task_from_the_run(run_dir, tmp_path, capsys):
     assert {r["task"] for r in rows} == {"lift"} and rows[0]["sampler"] == "hybridflow"
 
 
+def test_knobs_reach_the_environments_and_cameras_follow_the_policy(tmp_path):
+    demos.collect("lift", episodes=2, out=tmp_path / "img.hdf5", obs="image")
+    run = _train(tmp_path / "img.hdf5", tmp_path / "run", objective="ddpm", batch_size=8,
+                 steps=1, obs_keys=("agentview_image", "object"))
+    cfg = EvalConfig(episodes=2, batch_size=2, knobs={"time_limit": 0.5}, seed=3)
+    summary = E.evaluate(run / "policy", cfg, tmp_path / "e.csv")
+    rows = list(csv.DictReader(open(tmp_path / "e.csv")))
+    assert summary["env_steps"] == 20 and {r["episode_length"] for r in rows} == {"10"}
+    assert rows[0]["knobs"] == '{"time_limit": 0.5}'
+    with pytest.raises(ValueError, match=r"unknown knob\(s\) \['speed'\]"):
+        EvalConfig(knobs={"speed": 2})
+
+
 # --------------------------------------------------------------------------- bad input
 
 
@@ -132,6 +146,8 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
         ([str(run_dir), "--sampler", "warp"], "unknown sampler 'warp'"),
         ([str(run_dir), "--task", "juggle"], "unknown task 'juggle'"),
         ([str(run_dir), "--alpha", "1.5"], "alpha must be in"),
+        ([str(run_dir), "--knob", "gravity=2"], "unknown knob(s) ['gravity']"),
+        ([str(run_dir), "--knob", "time_limit"], "--knob expects NAME=VALUE"),
         ([str(tmp_path / "nowhere")], "policy not found"),
         ([str(run_dir / "policy")], "give --task"),
         ([str(wrong_shape)], "obs['object'] must be (B, 3), got (2, 10)"),
