@@ -236,6 +236,23 @@ def get_profile(profile: str | ReproProfile) -> ReproProfile:
     return PROFILES[profile]
 
 
+def with_knobs(profile: ReproProfile, assignments) -> ReproProfile:
+    """A copy of ``profile`` with ``"task.knob=value"`` knob overrides (values parsed as JSON
+    when they parse, e.g. ``square.clearance=0.004``, ``square.nut_x_range=[-0.15, -0.1]``)."""
+    knobs = {t: dict(k) for t, k in profile.knobs.items()}
+    for item in assignments:
+        key, sep, raw = item.partition("=")
+        task, dot, name = key.partition(".")
+        if not sep or not dot or not task or not name:
+            raise ValueError(f"expected TASK.KNOB=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        knobs.setdefault(task, {})[name] = tuple(value) if isinstance(value, list) else value
+    return dataclasses.replace(profile, knobs=knobs) if assignments else profile
+
+
 # --------------------------------------------------------------------------- cache
 
 
@@ -356,18 +373,56 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
     from paper_repro import evaluate
 
     profile = get_profile(profile)
-    if profile.knobs_of(task):
-        raise ValueError(f"profile {profile.name!r} sets knobs for {task!r}, but "
-                         "evaluate() builds envs.make(task) with the default knobs: it "
-                         "needs a knobs field in EvalConfig first")
     run = ensure_run(profile, task, objective, seed)
     cfg = cfgs.EvalConfig(task=task, episodes=profile.eval_episodes,
                           batch_size=profile.eval_batch, sampler=sampler, steps=steps,
                           alpha=alpha, refine=refine, seed=seed)
     path = eval_path(profile, task, objective, sampler, steps, alpha, refine, seed)
     _recompute(path)
-    evaluate.evaluate(run / "policy", cfg, path, quiet=quiet)
+    if profile.knobs_of(task):
+        _evaluate_with_knobs(run / "policy", cfg, profile.knobs_of(task), path)
+    else:
+        evaluate.evaluate(run / "policy", cfg, path, quiet=quiet)
     return path
+
+
+def _evaluate_with_knobs(policy_dir: Path, cfg: cfgs.EvalConfig, knobs: dict,
+                         out_csv: Path) -> None:
+    """``evaluate.evaluate`` on environments built with ``knobs``: the same rollouts, episode
+    seeds, noise seeds and CSV, plus a ``knobs`` column. Interim, until ``EvalConfig`` carries
+    the knobs (``evaluate`` builds ``envs.make(task)`` with the module defaults)."""
+    from paper_repro import envs, evaluate
+    from paper_repro.policy import Policy, check_sampler
+    from paper_repro.train import derive_seed
+
+    policy = Policy.load(policy_dir)
+    sampler = check_sampler(policy.objective, cfg.sampler)
+    policy.sampler, policy.steps, policy.alpha, policy.refine = (
+        sampler, cfg.steps, cfg.alpha, cfg.refine)
+    weights = json.loads((policy_dir / "config.json").read_text())["weights_sha256"]
+    expected = {"task": cfg.task, "objective": policy.objective, "sampler": sampler,
+                "steps": cfg.steps, "nfe": samplers.nfe(sampler, cfg.steps),
+                "alpha": cfg.alpha, "refine": cfg.refine, "seed": cfg.seed,
+                "batch_size": cfg.batch_size, "policy_sha256": weights,
+                "knobs": json.dumps(knobs, sort_keys=True)}
+    if evaluate._read_cached(out_csv, expected, cfg.episodes) is not None:
+        return
+    environments = [envs.make(cfg.task, **knobs)
+                    for _ in range(min(cfg.batch_size, cfg.episodes))]
+    rows, start = [], time.perf_counter()
+    for first in range(0, cfg.episodes, cfg.batch_size):
+        ids = list(range(first, min(first + cfg.batch_size, cfg.episodes)))
+        seeds = [envs.EVAL_SEED_OFFSET + i for i in ids]
+        results = evaluate.rollout_batch(
+            policy, environments[:len(ids)], seeds,
+            torch.Generator().manual_seed(derive_seed(cfg.seed, first)))
+        rows += [expected | {"episode": i, "episode_seed": s} | r
+                 for i, s, r in zip(ids, seeds, results, strict=True)]
+    for env in environments:
+        env.close()
+    meta = provenance.collect(wall_time_s=time.perf_counter() - start)
+    columns = (*evaluate.CONFIG_COLUMNS, "knobs", *evaluate.EPISODE_COLUMNS)
+    evaluate.write_csv(out_csv, [{k: r[k] for k in columns} | meta for r in rows])
 
 
 def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
@@ -588,6 +643,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--profile", default="full", help=f"one of {', '.join(PROFILES)}")
     p.add_argument("--stage", default="all", help=f"one of {', '.join(STAGES)}")
     p.add_argument("--tasks", nargs="*", help="only these tasks (default: the profile's)")
+    p.add_argument("--knob", action="append", default=[], metavar="TASK.KNOB=VALUE",
+                   help="override a task's difficulty knob (a calibration attempt; its cache "
+                        "and results are kept apart by the knobs' hash), repeatable")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
@@ -599,7 +657,7 @@ def main(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    profile = get_profile(args.profile)
+    profile = with_knobs(get_profile(args.profile), args.knob)
     times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet)
     print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
           + f"; cache {cache_root(profile)}")

@@ -138,3 +138,21 @@ def test_cli_demos_stage(monkeypatch, tmp_path):
 def test_cli_bad_input_exits_2(argv, capsys):
     assert cli.main(["repro", *argv]) == 2
     assert "paper-repro repro: error:" in capsys.readouterr().err
+
+
+def test_knobs_reach_demos_and_evaluation(monkeypatch):
+    p = tiny(knobs={"lift": {"time_limit": 2.0}})  # 40 control steps
+    path = repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
+    df = pd.read_csv(path)
+    assert (df["episode_length"] <= 40).all() and set(df["knobs"]) == {'{"time_limit": 2.0}'}
+    assert path.parent.parent.name == repro.task_dir(p, "lift") != "lift"
+    _forbid(monkeypatch, evaluate, "rollout_batch")
+    assert repro.ensure_eval(p, "lift", "ddpm", "ddim", 16) == path
+
+
+def test_with_knobs():
+    p = repro.with_knobs(tiny(), ["lift.time_limit=5", "lift.cube_range=0.05"])
+    assert p.knobs_of("lift") == {"time_limit": 5, "cube_range": 0.05}
+    for bad in (["lift"], ["lift=3"], [".x=1"]):
+        with pytest.raises(ValueError, match="TASK.KNOB"):
+            repro.with_knobs(tiny(), bad)
