@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -562,14 +563,22 @@ def calibrate(profile: str | ReproProfile, tasks=None, progress: bool = True) ->
 
 def _append_row(name: str, row: dict, key: list[str]) -> pd.DataFrame:
     """Append ``row`` to ``results/<name>.csv``, replacing an earlier row with the same
-    ``key`` values; returns the table."""
+    ``key`` values; returns the table. Holds a lock on the directory, so concurrent
+    calibration attempts never drop each other's rows."""
     new = pd.DataFrame([row])
     path = plots.out_root() / "results" / f"{name}.csv"
-    if path.is_file():
-        prev = pd.read_csv(path, dtype={k: str for k in key})
-        same = (prev[key] == new[key].astype(str).iloc[0]).all(axis=1)
-        new = pd.concat([prev[~same], new.astype({k: str for k in key})], ignore_index=True)
-    plots.save_table(new, name, {})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = os.open(path.parent, os.O_RDONLY)  # flock on the directory: no lock file left
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            prev = pd.read_csv(path, dtype={k: str for k in key})
+            same = (prev[key] == new[key].astype(str).iloc[0]).all(axis=1)
+            new = pd.concat([prev[~same], new.astype({k: str for k in key})],
+                            ignore_index=True)
+        plots.save_table(new, name, {})
+    finally:
+        os.close(lock)
     return new
 
 
