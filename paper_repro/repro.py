@@ -34,6 +34,14 @@ Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the simulated tasks: ap
 ``results/calibration.csv``), ``demos``, ``train``, ``eval`` (then aggregates
 ``results/success_rates.csv`` and ``results/train_runs.csv``), ``all``. Results tables of a
 profile other than ``full`` get the suffix ``_<profile>``.
+
+Cost of ``full`` on the dev machine (2 shared cores, one torch thread per process, measured
+during calibration with up to three processes running): 200 low-dim demos 20-30 s per task;
+a Diffusion Policy run (5,000 steps of batch 256) 8.5-19 min; 100 DDIM-16 episodes 10-170 s.
+Estimated from those and the per-objective step times in ``config``: train stage (16
+simulated runs) 3-6 h, eval stage (114 simulated points) 0.5-3 h. The image-based runs of the
+real-robot stand-ins take ~7.4 s per step at batch 256 (measured on ``pick_place_color``),
+~10 h per run under this preset: not feasible on this machine.
 """
 
 from __future__ import annotations
