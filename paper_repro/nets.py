@@ -351,10 +351,11 @@ def make_network(config: dict) -> nn.Module:
 
 
 def default_network(action_dim: int, horizon: int, cond_dim: int) -> nn.Module:
-    """The network of the full profile for low-dimensional tasks.
+    """Diffusion Policy's temporal U-Net at a quarter of its width, for low-dim tasks.
 
-    A 3-level ``ConditionalUnet1D`` with channels (64, 128, 256) (about 2.6M parameters at
-    ``Da = 7``): a quarter of Diffusion Policy's width so that it trains on a 2-core CPU.
+    A 3-level ``ConditionalUnet1D`` with channels (64, 128, 256), 4.5M parameters at
+    ``Da = 7``. On the 2-core CPU it costs 390-540 ms per training step at batch 64, so the
+    ``full`` CPU profile trains ``ResidualMLP`` for every objective instead (``config.py``).
     """
     if horizon % 4:
         raise ValueError(f"horizon must be divisible by 4 for the default U-Net, got {horizon}")
