@@ -2,20 +2,20 @@
 
 The ``full`` evaluation preset's setting: 100 ``lift`` episodes (seeds from
 ``envs.EVAL_SEED_OFFSET``), 50 environments stepped together. Three ways to run the same
-episodes, interleaved batch by batch (order rotated) and compared in env-steps per second:
+episodes, batch by batch, compared in env-steps per second:
 
 - ``batched policy``: ``evaluate.rollout_batch`` with HybridFlow, one policy call per chunk
-  for all 50 environments (what ``paper-repro eval`` does);
-- ``bare physics``: the same environments and seeds stepped with zero actions until each
-  episode ends (the cost of the simulation alone);
+  for all 50 environments (what ``paper-repro eval`` does); the actions are recorded;
+- ``bare physics``: the same environments reset to the same seeds and stepped with the
+  recorded actions (the same trajectories, contacts and lengths without the policy);
 - ``one by one``: ``rollout_batch`` on one environment at a time, for the first
-  ``--single`` episodes of each batch.
+  ``--single`` episodes of each batch (run before or after the replay, alternately).
 
 Target: policy cost <= physics cost, i.e. ``batched policy`` at >= 0.5x the bare env-steps/s.
 By default the policy is an untrained MeanFlow policy of the ``full`` training preset's
 architecture (the residual MLP; ``--net unet`` for ``nets.default_network``) built from two
-scripted demonstrations: its cost does not depend on the weights, and its episodes run to the
-time limit like the zero-action ones. ``--policy DIR`` evaluates a trained policy instead.
+scripted demonstrations (its cost does not depend on the weights; its episodes mostly run to
+the time limit). ``--policy DIR`` evaluates a trained policy instead.
 
     .venv/bin/python benchmarks/bench_eval.py
     .venv/bin/python benchmarks/bench_eval.py --net unet --single 5 --json out.json
@@ -51,16 +51,35 @@ def untrained_policy(net: str) -> Policy:
                                make_net=make_net, sampler="hybridflow")
 
 
-def bare_physics(environments, seeds) -> int:
-    """Step each environment from its seed with zero actions until the episode ends."""
-    steps = 0
-    for env, seed in zip(environments, seeds, strict=True):
-        ts = env.reset(seed=seed)
-        zero = np.zeros(env.action_spec().shape, np.float32)
-        while not ts.last():
-            ts = env.step(zero)
-            steps += 1
-    return steps
+class Recorder:
+    """An environment that keeps the actions of its current episode in ``actions``."""
+
+    def __init__(self, env):
+        self.env, self.actions = env, []
+
+    def reset(self, seed=None):
+        self.actions = []
+        return self.env.reset(seed=seed)
+
+    def step(self, action):
+        self.actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+def replay(recorders, seeds) -> tuple[int, int]:
+    """Reset each recorder's environment to its seed and step it with the recorded actions.
+    Returns ``(env steps, successes)``."""
+    steps = successes = 0
+    for rec, seed in zip(recorders, seeds, strict=True):
+        rec.env.reset(seed=seed)
+        for action in rec.actions:
+            rec.env.step(action)
+        steps += len(rec.actions)
+        successes += int(rec.env.is_success())
+    return steps, successes
 
 
 def main(argv=None) -> dict:
@@ -77,35 +96,41 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     policy = Policy.load(policy_dir(args.policy)) if args.policy else untrained_policy(args.net)
     policy.sampler = "hybridflow"
-    environments = [envs.make(TASK) for _ in range(args.batch_size)]
+    environments = [Recorder(envs.make(TASK)) for _ in range(args.batch_size)]
     gen = torch.Generator().manual_seed(0)
-    totals = {name: {"env_steps": 0, "seconds": 0.0}
+    totals = {name: {"env_steps": 0, "seconds": 0.0, "successes": 0}
               for name in ("batched policy", "bare physics", "one by one")}
     chunk_ms = []
+
+    def timed(name, run):
+        t0 = time.perf_counter()
+        steps, successes = run()
+        totals[name]["seconds"] += time.perf_counter() - t0
+        totals[name]["env_steps"] += steps
+        totals[name]["successes"] += successes
+
     for b, first in enumerate(range(0, args.episodes, args.batch_size)):
         seeds = [envs.EVAL_SEED_OFFSET + i
                  for i in range(first, min(first + args.batch_size, args.episodes))]
-        envs_b = environments[:len(seeds)]
+        recorders = environments[:len(seeds)]
 
-        def batched(seeds=seeds, envs_b=envs_b):
-            rows = rollout_batch(policy, envs_b, seeds, gen)
+        def batched(seeds=seeds, recorders=recorders):
+            rows = rollout_batch(policy, recorders, seeds, gen)
             chunk_ms.append(float(np.mean([r["policy_ms_per_call"] for r in rows])))
-            return sum(r["episode_length"] for r in rows)
+            return sum(r["episode_length"] for r in rows), sum(r["success"] for r in rows)
 
         def single(seeds=seeds):
-            return sum(rollout_batch(policy, environments[:1], [s], gen)[0]["episode_length"]
-                       for s in seeds[:args.single])
+            rows = [rollout_batch(policy, [environments[-1].env], [s], gen)[0]
+                    for s in seeds[:args.single]]
+            return sum(r["episode_length"] for r in rows), sum(r["success"] for r in rows)
 
-        runs = {"batched policy": batched,
-                "bare physics": lambda seeds=seeds, envs_b=envs_b: bare_physics(envs_b, seeds),
-                "one by one": single}
-        names = list(runs)
-        for name in names[b % 3:] + names[:b % 3]:
-            t0 = time.perf_counter()
-            totals[name]["env_steps"] += runs[name]()
-            totals[name]["seconds"] += time.perf_counter() - t0
-    for env in environments:
-        env.close()
+        timed("batched policy", batched)
+        later = [("bare physics", lambda seeds=seeds, recs=recorders: replay(recs, seeds)),
+                 ("one by one", single)]
+        for name, run in later[b % 2:] + later[:b % 2]:
+            timed(name, run)
+    for rec in environments:
+        rec.env.close()
     for t in totals.values():
         t["env_steps_per_s"] = t["env_steps"] / t["seconds"]
     rate = {k: v["env_steps_per_s"] for k, v in totals.items()}
@@ -121,7 +146,7 @@ def main(argv=None) -> dict:
           f"{result['net']} ({result['params']} params), {args.threads} thread(s)")
     for name, t in totals.items():
         print(f"  {name:<16} {t['env_steps']:>7} env-steps in {t['seconds']:7.1f} s = "
-              f"{t['env_steps_per_s']:8.0f} env-steps/s")
+              f"{t['env_steps_per_s']:8.0f} env-steps/s ({t['successes']} successes)")
     print(f"  batched policy / bare physics = {result['batched_over_bare']:.2f}x "
           f"(target >= 0.5); batched / one by one = {result['batched_over_one_by_one']:.1f}x; "
           f"chunk prediction at batch {args.batch_size}: {result['chunk_ms_batched']:.1f} ms")
