@@ -11,6 +11,8 @@ episodes, batch by batch, compared in env-steps per second:
 - ``one by one``: ``rollout_batch`` on one environment at a time, for the first
   ``--single`` episodes of each batch (run before or after the replay, alternately).
 
+``--rounds`` passes over all episodes (default 2) average out the load of a shared machine.
+
 Target: policy cost <= physics cost, i.e. ``batched policy`` at >= 0.5x the bare env-steps/s.
 By default the policy is an untrained MeanFlow policy of the ``full`` training preset's
 architecture (the residual MLP; ``--net unet`` for ``nets.default_network``) built from two
@@ -69,6 +71,20 @@ class Recorder:
         return getattr(self.env, name)
 
 
+def time_chunks(policy: Policy) -> list[float]:
+    """Make ``policy.predict_action_chunk`` append its wall time (s) to the returned list."""
+    seconds, predict = [], policy.predict_action_chunk
+
+    def timed_predict(*args, **kwargs):
+        t0 = time.perf_counter()
+        out = predict(*args, **kwargs)
+        seconds.append(time.perf_counter() - t0)
+        return out
+
+    policy.predict_action_chunk = timed_predict
+    return seconds
+
+
 def replay(recorders, seeds) -> tuple[int, int]:
     """Reset each recorder's environment to its seed and step it with the recorded actions.
     Returns ``(env steps, successes)``."""
@@ -88,6 +104,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch-size", type=int, default=50)
     ap.add_argument("--single", type=int, default=10,
                     help="episodes per batch also run one by one (default 10)")
+    ap.add_argument("--rounds", type=int, default=2, help="passes over all episodes")
     ap.add_argument("--net", choices=["mlp", "unet"], default="mlp")
     ap.add_argument("--policy", help="a trained policy (run or policy directory) instead")
     ap.add_argument("--threads", type=int, default=1)
@@ -100,7 +117,8 @@ def main(argv=None) -> dict:
     gen = torch.Generator().manual_seed(0)
     totals = {name: {"env_steps": 0, "seconds": 0.0, "successes": 0}
               for name in ("batched policy", "bare physics", "one by one")}
-    chunk_ms = []
+    chunk_seconds = time_chunks(policy)
+    batched_chunks = []
 
     def timed(name, run):
         t0 = time.perf_counter()
@@ -109,14 +127,16 @@ def main(argv=None) -> dict:
         totals[name]["env_steps"] += steps
         totals[name]["successes"] += successes
 
-    for b, first in enumerate(range(0, args.episodes, args.batch_size)):
+    firsts = list(range(0, args.episodes, args.batch_size)) * args.rounds
+    for b, first in enumerate(firsts):
         seeds = [envs.EVAL_SEED_OFFSET + i
                  for i in range(first, min(first + args.batch_size, args.episodes))]
         recorders = environments[:len(seeds)]
 
         def batched(seeds=seeds, recorders=recorders):
+            n = len(chunk_seconds)
             rows = rollout_batch(policy, recorders, seeds, gen)
-            chunk_ms.append(float(np.mean([r["policy_ms_per_call"] for r in rows])))
+            batched_chunks.extend(chunk_seconds[n:])
             return sum(r["episode_length"] for r in rows), sum(r["success"] for r in rows)
 
         def single(seeds=seeds):
@@ -136,20 +156,23 @@ def main(argv=None) -> dict:
     rate = {k: v["env_steps_per_s"] for k, v in totals.items()}
     params = sum(p.numel() for p in policy.net.parameters())
     result = {"task": TASK, "episodes": args.episodes, "batch_size": args.batch_size,
-              "single_per_batch": args.single, "threads": args.threads,
+              "rounds": args.rounds, "single_per_batch": args.single, "threads": args.threads,
               "net": policy.net.config["kind"], "params": params,
               "policy": args.policy or "untrained", "totals": totals,
               "batched_over_bare": rate["batched policy"] / rate["bare physics"],
               "batched_over_one_by_one": rate["batched policy"] / rate["one by one"],
-              "chunk_ms_batched": float(np.mean(chunk_ms))}
-    print(f"\n{TASK}: {args.episodes} episodes, batch {args.batch_size}, HybridFlow, "
+              "chunk_ms_batched": 1e3 * float(np.median(batched_chunks)),
+              "policy_share_batched": sum(batched_chunks) / totals["batched policy"]["seconds"]}
+    print(f"\n{TASK}: {args.episodes} episodes x {args.rounds} rounds, batch {args.batch_size}, "
+          "HybridFlow, "
           f"{result['net']} ({result['params']} params), {args.threads} thread(s)")
     for name, t in totals.items():
         print(f"  {name:<16} {t['env_steps']:>7} env-steps in {t['seconds']:7.1f} s = "
               f"{t['env_steps_per_s']:8.0f} env-steps/s ({t['successes']} successes)")
     print(f"  batched policy / bare physics = {result['batched_over_bare']:.2f}x "
           f"(target >= 0.5); batched / one by one = {result['batched_over_one_by_one']:.1f}x; "
-          f"chunk prediction at batch {args.batch_size}: {result['chunk_ms_batched']:.1f} ms")
+          f"chunk prediction at batch {args.batch_size}: {result['chunk_ms_batched']:.1f} ms "
+          f"(median), {100 * result['policy_share_batched']:.1f}% of the batched wall time")
     write_json(args.json, result, benchmark="bench_eval")
     return result
 
