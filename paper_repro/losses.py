@@ -6,8 +6,9 @@ convention: ``z_t = (1 - t) x + t e``, ``e ~ N(0, I)``, conditional velocity ``v
 and comparing a DDP run with a single process on the same global batch).
 
 - ``meanflow_loss`` (Geng et al. 2025): ``u_tgt = v - (t - r) du/dt`` with
-  ``du/dt = J_z u . v + d_t u`` from an exact forward-mode JVP (``torch.func.jvp``, tangents
-  ``(v, 0, 1)`` for ``(z, r, t)``), stop-gradient on the target, adaptive weight
+  ``du/dt = J_z u . v + d_t u`` from an exact forward-mode JVP (the network's own
+  ``net.jvp`` where it has one, else ``torch.func.jvp``; tangents ``(v, 0, 1)`` for
+  ``(z, r, t)``), stop-gradient on the target, adaptive weight
   ``w = 1 / sg(||u - u_tgt||^2 + c)^p``.
 - ``flow_matching_loss`` (ReFlow): ``||u(z_t, t, t) - v||^2``, ``t ~ U(0, 1)``.
 - ``ddpm_loss`` (Diffusion Policy): epsilon prediction on the 100-step ``squaredcos_cap_v2``
