@@ -367,8 +367,8 @@ class Policy(nn.Module):
         tensors = {k: v.detach().to("cpu", copy=True) for k, v in self.state_dict().items()}
         blob = safetensors.torch.save(tensors, metadata={"format": CHECKPOINT_FORMAT})
         config = self.config | {"weights_sha256": hashlib.sha256(blob).hexdigest()}
-        _atomic_write(directory / WEIGHTS_FILE, blob)
-        _atomic_write(directory / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
+        atomic_write(directory / WEIGHTS_FILE, blob)
+        atomic_write(directory / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
         return directory
 
     @classmethod
@@ -465,7 +465,8 @@ def _check_tensors(expected: Mapping, found: Mapping, path: Path) -> None:
         raise ValueError(f"{path} does not fit its config: " + "; ".join(problems))
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a fsynced temporary file and ``os.replace``."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:

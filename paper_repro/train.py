@@ -63,7 +63,7 @@ from paper_repro import config as cfgs
 from paper_repro import losses, provenance, samplers
 from paper_repro.config import TrainConfig
 from paper_repro.data import SequenceDataset, is_image_key, read_episodes
-from paper_repro.policy import Policy
+from paper_repro.policy import Policy, atomic_write
 
 # (sampler, steps) whose validation loss is logged, per objective
 VAL_SAMPLERS: dict[str, tuple[tuple[str, int], ...]] = {
@@ -225,19 +225,6 @@ def validation_losses(policy: Policy, batch: dict, seed: int) -> dict[str, float
 # --------------------------------------------------------------------------- files
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory + ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def _json_bytes(obj) -> bytes:
     return (json.dumps(obj, indent=1) + "\n").encode()
 
@@ -253,7 +240,7 @@ class MetricsLog:
             with open(path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
         lines = [",".join(columns)] + [",".join(r.get(c, "") for c in columns) for r in rows]
-        _atomic_write(path, ("\n".join(lines) + "\n").encode())
+        atomic_write(path, ("\n".join(lines) + "\n").encode())
         self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, columns)
 
@@ -306,8 +293,8 @@ def save_checkpoint(directory: Path, step: int, policy, ema, optimizer, meta: di
         "rng": _rng_state(),
     }
     stem = f"{step:09d}"
-    _atomic_write(directory / f"{stem}.safetensors", blob)
-    _atomic_write(directory / f"{stem}.json", _json_bytes(record))
+    atomic_write(directory / f"{stem}.safetensors", blob)
+    atomic_write(directory / f"{stem}.json", _json_bytes(record))
     for old in directory.glob("*.json"):
         if old.stem != stem:
             old.unlink()
@@ -504,7 +491,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
     if rank == 0:
         log.close()
         ema.save(out / POLICY_DIR)
-        _atomic_write(out / RUN_FILE, _json_bytes(run))
+        atomic_write(out / RUN_FILE, _json_bytes(run))
         shutil.rmtree(out / CKPT_DIR, ignore_errors=True)
     if world > 1:
         dist.barrier()
