@@ -385,53 +385,11 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
     run = ensure_run(profile, task, objective, seed)
     cfg = cfgs.EvalConfig(task=task, episodes=profile.eval_episodes,
                           batch_size=profile.eval_batch, sampler=sampler, steps=steps,
-                          alpha=alpha, refine=refine, seed=seed)
+                          alpha=alpha, refine=refine, seed=seed, knobs=profile.knobs_of(task))
     path = eval_path(profile, task, objective, sampler, steps, alpha, refine, seed)
     _recompute(path)
-    if profile.knobs_of(task):
-        _evaluate_with_knobs(run / "policy", cfg, profile.knobs_of(task), path)
-    else:
-        evaluate.evaluate(run / "policy", cfg, path, quiet=quiet)
+    evaluate.evaluate(run / "policy", cfg, path, quiet=quiet)
     return path
-
-
-def _evaluate_with_knobs(policy_dir: Path, cfg: cfgs.EvalConfig, knobs: dict,
-                         out_csv: Path) -> None:
-    """``evaluate.evaluate`` on environments built with ``knobs``: the same rollouts, episode
-    seeds, noise seeds and CSV, plus a ``knobs`` column. Interim, until ``EvalConfig`` carries
-    the knobs (``evaluate`` builds ``envs.make(task)`` with the module defaults)."""
-    from paper_repro import envs, evaluate
-    from paper_repro.policy import Policy, check_sampler
-    from paper_repro.train import derive_seed
-
-    policy = Policy.load(policy_dir)
-    sampler = check_sampler(policy.objective, cfg.sampler)
-    policy.sampler, policy.steps, policy.alpha, policy.refine = (
-        sampler, cfg.steps, cfg.alpha, cfg.refine)
-    weights = json.loads((policy_dir / "config.json").read_text())["weights_sha256"]
-    expected = {"task": cfg.task, "objective": policy.objective, "sampler": sampler,
-                "steps": cfg.steps, "nfe": samplers.nfe(sampler, cfg.steps),
-                "alpha": cfg.alpha, "refine": cfg.refine, "seed": cfg.seed,
-                "batch_size": cfg.batch_size, "policy_sha256": weights,
-                "knobs": json.dumps(knobs, sort_keys=True)}
-    if evaluate._read_cached(out_csv, expected, cfg.episodes) is not None:
-        return
-    environments = [envs.make(cfg.task, **knobs)
-                    for _ in range(min(cfg.batch_size, cfg.episodes))]
-    rows, start = [], time.perf_counter()
-    for first in range(0, cfg.episodes, cfg.batch_size):
-        ids = list(range(first, min(first + cfg.batch_size, cfg.episodes)))
-        seeds = [envs.EVAL_SEED_OFFSET + i for i in ids]
-        results = evaluate.rollout_batch(
-            policy, environments[:len(ids)], seeds,
-            torch.Generator().manual_seed(derive_seed(cfg.seed, first)))
-        rows += [expected | {"episode": i, "episode_seed": s} | r
-                 for i, s, r in zip(ids, seeds, results, strict=True)]
-    for env in environments:
-        env.close()
-    meta = provenance.collect(wall_time_s=time.perf_counter() - start)
-    columns = (*evaluate.CONFIG_COLUMNS, "knobs", *evaluate.EPISODE_COLUMNS)
-    evaluate.write_csv(out_csv, [{k: r[k] for k in columns} | meta for r in rows])
 
 
 def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
