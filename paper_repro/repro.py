@@ -123,6 +123,10 @@ class ReproProfile:
         alphas: ReNoise ratios of the validation-loss ablation (Fig. 4).
         success_alphas: ReNoise ratios of the success-rate ablation.
         success_tasks: tasks of the success-rate ablation.
+        sweep_tasks: simulated tasks on which every objective is evaluated at every step
+            count (Fig. 5); ``None``: all of them. On the others only Diffusion Policy
+            DDIM-16 and HybridFlow are evaluated (tasks where calibration left the baseline
+            near 0% under the profile's budget, so a sweep would only measure zeros).
         knobs: ``{task: {knob: value}}`` difficulty knobs (others keep the module defaults).
         calibration_range: target Diffusion Policy DDIM-16 success range of calibration.
     """
@@ -146,6 +150,7 @@ class ReproProfile:
     success_tasks: tuple[str, ...]
     knobs: Mapping[str, Mapping[str, object]] = dataclasses.field(default_factory=dict)
     calibration_range: tuple[float, float] = (0.4, 0.9)
+    sweep_tasks: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -179,7 +184,9 @@ class ReproProfile:
                 raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
         if DEFAULT_ALPHA not in self.alphas:
             raise ValueError(f"alphas must contain the default {DEFAULT_ALPHA}")
-        _check_tuple(self, "success_tasks", self.sim_tasks)
+        if self.sweep_tasks is not None:
+            _check_tuple(self, "sweep_tasks", self.sim_tasks)
+        _check_tuple(self, "success_tasks", self.swept_tasks)
         if not isinstance(self.knobs, Mapping):
             raise TypeError(f"knobs must be a mapping task -> knobs, got {self.knobs!r}")
         from paper_repro import envs
@@ -198,6 +205,11 @@ class ReproProfile:
     @property
     def tasks(self) -> tuple[str, ...]:
         return self.sim_tasks + self.real_tasks
+
+    @property
+    def swept_tasks(self) -> tuple[str, ...]:
+        """The simulated tasks with the full step sweep (``sweep_tasks``, or all)."""
+        return self.sim_tasks if self.sweep_tasks is None else self.sweep_tasks
 
     def objectives_of(self, task: str) -> tuple[str, ...]:
         return self.real_objectives if task in self.real_tasks else self.objectives
@@ -232,7 +244,10 @@ PROFILES: dict[str, ReproProfile] = {
         real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
         real_obs="image", train_preset="full", train_overrides=(),
         eval_episodes=100, eval_batch=50, step_counts=(1, 2, 4, 8, 16, 32), alphas=_ALPHAS,
-        success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "square")),
+        success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "can"),
+        # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only): square 0-1%
+        # and transport 0% under this budget whatever the knobs tried, so no step sweep there
+        sweep_tasks=("lift", "can")),
 }
 
 
@@ -446,9 +461,10 @@ def _weights_sha(run: Path) -> str:
 
 def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:
     """Every ``(task, objective, sampler, steps, alpha, refine, seed)`` of the eval stage:
-    each objective's multi-step sampler at every step count, HybridFlow (alpha 0.15) on the
-    MeanFlow runs, DDIM-16 and HybridFlow on the real-robot stand-ins, and the success-rate
-    alpha ablation (plus the ``meanflow``/``printed`` Local Refine variants at 0.15)."""
+    each objective's multi-step sampler at every step count (on the profile's ``sweep_tasks``;
+    elsewhere Diffusion Policy DDIM-16 only), HybridFlow (alpha 0.15) on the MeanFlow runs,
+    DDIM-16 and HybridFlow on the real-robot stand-ins, and the success-rate alpha ablation
+    (plus the ``meanflow``/``printed`` Local Refine variants at 0.15)."""
     profile = get_profile(profile)
     points = []
     for task in tasks or profile.tasks:
@@ -460,8 +476,10 @@ def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:
                 points += [hybrid] if "meanflow" in profile.real_objectives else []
                 continue
             for objective in profile.objectives:
+                counts = (profile.step_counts if task in profile.swept_tasks
+                          else (CALIBRATION[2],) if objective == CALIBRATION[0] else ())
                 points += [(task, objective, MULTI_STEP_SAMPLER[objective], k, DEFAULT_ALPHA,
-                            DEFAULT_REFINE, seed) for k in profile.step_counts]
+                            DEFAULT_REFINE, seed) for k in counts]
             if "meanflow" not in profile.objectives:
                 continue
             points.append(hybrid)
