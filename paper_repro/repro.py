@@ -16,6 +16,7 @@ Cache (``<root>/<profile>/``, ``<root>`` = ``$PAPER_REPRO_CACHE`` or ``<out_root
     runs/<task>/<objective>/seed<k>/                        ensure_run (train's out_dir)
     evals/<task>/<objective>/<sampler>-<steps>-a<alpha>-<refine>-seed<k>.csv   ensure_eval
     evals/<task>/meanflow/val-alpha-<refine>-seed<k>.csv    ensure_alpha_validation
+    evals/<task>/<objective>/val-windows-seed<k>.csv        ensure_final_validation
 
 ``<task>`` is the task name, or ``<task>-<8 hex>`` (a hash of the knobs) when the profile sets
 non-default knobs for it, so a knob change never reuses demos, runs or evaluations. Each
@@ -407,14 +408,61 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
     return path
 
 
+def _held_out(run: Path):
+    """The run's policy and train.py's held-out validation batch (the logged windows)."""
+    from paper_repro import train
+    from paper_repro.policy import Policy
+
+    record = json.loads((run / train.RUN_FILE).read_text())
+    cfg = cfgs.from_dict(cfgs.TrainConfig, record["config"])
+    _, valid_eps, keys = train.load_splits(cfg)
+    return Policy.load(run / train.POLICY_DIR), train.validation_batch(valid_eps, keys, cfg)
+
+
+def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pd.DataFrame([r | meta for r in rows]).to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
+                            seed: int) -> Path:
+    """``val-windows-seed<k>.csv``: the finished run's per-window validation MSE (one row per
+    held-out window and logged sampler column, e.g. ``val_ddim_16``), with train.py's windows
+    and noise, so each column's mean is the run's logged final value. The samples behind the
+    intervals of Fig. 1's claims (windows are the same for every objective of a task)."""
+    from paper_repro import train
+
+    profile = get_profile(profile)
+    run = ensure_run(profile, task, objective, seed)
+    path = (cache_root(profile) / "evals" / task_dir(profile, task) / objective
+            / f"val-windows-seed{seed}.csv")
+    _recompute(path)
+    if path.is_file() and set(pd.read_csv(path)["policy_sha256"]) == {_weights_sha(run)}:
+        return path
+    t0 = time.perf_counter()
+    policy, batch = _held_out(run)
+    losses_ = train.validation_losses(policy, batch, seed, per_window=True)
+    rows = [{"task": task, "objective": objective, "seed": seed, "column": col,
+             "window": w, "val_loss": v, "policy_sha256": _weights_sha(run)}
+            for col, per in losses_.items() for w, v in enumerate(per.tolist())]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
+    return path
+
+
 def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
                             refine: str = DEFAULT_REFINE) -> Path:
     """``val-alpha-<refine>-seed<k>.csv``: HybridFlow's validation loss of the trained
     MeanFlow run at every alpha of the profile (no retraining: alpha is an inference
     parameter). The held-out windows and the noise are train.py's, so the row
-    ``alpha = 0.15, refine = reflow`` equals the run's logged final ``val_hybridflow_2``."""
+    ``alpha = 0.15, refine = reflow`` equals the run's logged final ``val_hybridflow_2``.
+
+    Columns per alpha: ``val_loss`` (mean over the W windows), ``val_loss_se`` (its standard
+    error), ``minus_best`` (the mean per-window difference to the alpha with the lowest loss:
+    the same windows and noise, so paired) and ``minus_best_se``."""
     from paper_repro import train
-    from paper_repro.policy import Policy
 
     profile = get_profile(profile)
     if refine not in samplers.REFINE_MODES:
@@ -423,32 +471,33 @@ def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
     path = (cache_root(profile) / "evals" / task_dir(profile, task) / "meanflow"
             / f"val-alpha-{refine}-seed{seed}.csv")
     _recompute(path)
-    record = json.loads((run / train.RUN_FILE).read_text())
     if path.is_file():
         cached = pd.read_csv(path)
-        if (sorted(cached["alpha"]) == sorted(profile.alphas)
+        if (sorted(cached["alpha"]) == sorted(profile.alphas) and "minus_best_se" in cached
                 and set(cached["policy_sha256"]) == {_weights_sha(run)}):
             return path
-    cfg = cfgs.from_dict(cfgs.TrainConfig, record["config"])
-    _, valid_eps, keys = train.load_splits(cfg)
-    batch = train.validation_batch(valid_eps, keys, cfg)
-    policy = Policy.load(run / train.POLICY_DIR)
+    t0 = time.perf_counter()
+    policy, batch = _held_out(run)
     target = policy.normalizer.normalize("action", batch["action"])
-    rows, t0 = [], time.perf_counter()
+    per_window = []  # (A, W)
     for alpha in profile.alphas:
         pred = policy.predict_action_chunk(
             batch["obs"], sampler="hybridflow", alpha=alpha, refine=refine,
             generator=torch.Generator().manual_seed(train.derive_seed(seed, train._VAL)))
         err = policy.normalizer.normalize("action", pred) - target
-        rows.append({"task": task, "objective": "meanflow", "sampler": "hybridflow",
-                     "alpha": alpha, "refine": refine, "seed": seed,
-                     "val_windows": len(target), "val_loss": err.pow(2).mean().item(),
-                     "policy_sha256": _weights_sha(run)})
-    meta = provenance.collect(profile=profile.name, wall_time_s=time.perf_counter() - t0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pd.DataFrame([r | meta for r in rows]).to_csv(tmp, index=False)
-    os.replace(tmp, path)
+        per_window.append(err.pow(2).mean(dim=(1, 2)).double())
+    per_window = torch.stack(per_window)
+    n = per_window.shape[1]
+    diff = per_window - per_window[per_window.mean(dim=1).argmin()]
+    rows = [{"task": task, "objective": "meanflow", "sampler": "hybridflow", "alpha": alpha,
+             "refine": refine, "seed": seed, "val_windows": n,
+             "val_loss": per_window[i].mean().item(),
+             "val_loss_se": (per_window[i].std() / n ** 0.5).item(),
+             "minus_best": diff[i].mean().item(),
+             "minus_best_se": (diff[i].std() / n ** 0.5).item(),
+             "policy_sha256": _weights_sha(run)} for i, alpha in enumerate(profile.alphas)]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
     return path
 
 
@@ -576,7 +625,7 @@ def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
                               episodes=profile.eval_episodes)
     out = {}
     evals = [summarize_eval(p) for p in sorted((root / "evals").glob("*/*/*-seed*.csv"))
-             if not p.name.startswith("val-alpha")]
+             if not p.name.startswith("val-")]
     if evals:
         out["success_rates"] = plots.save_table(pd.DataFrame(evals),
                                                 _table_name(profile, "success_rates"), meta)

@@ -210,15 +210,19 @@ def validation_batch(episodes: list[dict], keys: list[str], cfg: TrainConfig) ->
 
 
 @torch.no_grad()
-def validation_losses(policy: Policy, batch: dict, seed: int) -> dict[str, float]:
-    """``{"val_<sampler>_<steps>": MSE}`` of sampled vs demonstrated chunks, normalised."""
+def validation_losses(policy: Policy, batch: dict, seed: int,
+                      per_window: bool = False) -> dict[str, float] | dict[str, torch.Tensor]:
+    """``{"val_<sampler>_<steps>": MSE}`` of sampled vs demonstrated chunks, normalised.
+
+    ``per_window``: each value is instead the (B,) tensor of per-window MSEs (mean over the
+    horizon and action dimensions), whose mean is the MSE: the samples behind an interval."""
     target = policy.normalizer.normalize("action", batch["action"])
     out = {}
     for name, steps in VAL_SAMPLERS[policy.objective]:
         pred = policy.predict_action_chunk(batch["obs"], sampler=name, steps=steps,
                                            generator=_generator(seed, _VAL))
-        err = policy.normalizer.normalize("action", pred) - target
-        out[f"val_{name}_{steps}"] = err.pow(2).mean().item()
+        err = (policy.normalizer.normalize("action", pred) - target).pow(2).mean(dim=(1, 2))
+        out[f"val_{name}_{steps}"] = err if per_window else err.mean().item()
     return out
 
 

@@ -169,3 +169,23 @@ def test_with_knobs():
     for bad in (["lift"], ["lift=3"], [".x=1"]):
         with pytest.raises(ValueError, match="TASK.KNOB"):
             repro.with_knobs(tiny(), bad)
+
+
+def test_final_validation_windows_average_to_the_logged_loss():
+    p = tiny()
+    df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))
+    logged = pd.read_csv(repro.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
+    means = df.groupby("column")["val_loss"].mean()
+    assert set(means.index) == {f"val_{s}_{k}" for s, k in train.VAL_SAMPLERS["ddpm"]}
+    for col, mean in means.items():
+        assert mean == pytest.approx(logged[col], rel=1e-5)
+    assert df.groupby("column")["window"].nunique().nunique() == 1  # same windows per column
+
+
+def test_alpha_validation_paired_differences():
+    df = pd.read_csv(repro.ensure_alpha_validation(tiny(), "lift", 0))
+    best = df.loc[df["val_loss"].idxmin()]
+    assert best["minus_best"] == 0 and best["minus_best_se"] == 0
+    assert (df["minus_best"] >= 0).all() and (df["val_loss_se"] > 0).all()
+    assert df["minus_best"].to_numpy() == pytest.approx(
+        (df["val_loss"] - best["val_loss"]).to_numpy(), rel=1e-6, abs=1e-9)
