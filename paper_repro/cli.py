@@ -13,7 +13,7 @@ import importlib
 import sys
 
 # module -> subcommands it registers (imported lazily so `--help` stays fast)
-_COMMAND_MODULES = ("demos", "train", "evaluate", "bench", "repro", "viz.rerun")
+_COMMAND_MODULES = ("demos", "train", "evaluate", "bench", "repro", "claims", "viz.rerun")
 
 
 def build_parser() -> argparse.ArgumentParser:
