@@ -25,9 +25,11 @@ lint: install
 test: lint
 	$(BIN)/python -m pytest -q
 
-# Execute the notebooks in order (PROFILE=smoke|full); figures -> figures/, tables -> results/.
+# Execute the notebooks in order (PROFILE=smoke|full); figures -> figures/, tables -> results/;
+# then the claims table (results/claims.*; the full profile also rewrites README's block).
 repro: install
 	$(BIN)/python notebooks/run.py --profile $(PROFILE)
+	$(BIN)/paper-repro claims $(if $(filter full,$(PROFILE)),--readme)
 
 lock:
 	PY=$(PY) bash scripts/lock.sh

@@ -55,8 +55,8 @@ def _row(claim, setting, paper, ours, low, high, verdict, rule, evidence) -> dic
                     strict=True))
 
 
-def _missing(claim: str, paper: str, rule: str, table: str) -> dict:
-    return _row(claim, "-", paper, "not run", None, None, INCONCLUSIVE, rule,
+def _missing(claim: str, paper: str, rule: str, table: str, setting: str = "-") -> dict:
+    return _row(claim, setting, paper, "not run", None, None, INCONCLUSIVE, rule,
                 f"results/{table}.csv missing")
 
 
@@ -140,8 +140,8 @@ def gain_over_dp(tables: dict) -> list[dict]:
     rows, pairs = [], []
     t1 = tables.get("table1_success_rates")
     if t1 is None:
-        rows.append(_missing(claim + " (real-robot stand-ins)", paper, rule,
-                             "table1_success_rates"))
+        rows.append(_missing(claim, paper, rule, "table1_success_rates",
+                             "real-robot stand-ins"))
     else:
         for cond in ("in_distribution", "fabric_fold"):
             d = t1[t1["condition"] == cond]
