@@ -12,7 +12,7 @@ training config; a run is cached under the exact dict).
 Sizing of the ``full`` training preset. Network step times, ms per optimiser step (loss,
 backward, AdamW on the bare network), one torch thread, ``lift`` low-dim (``Da = 5``,
 ``H = 16``, cond 38), dev machine (a 2-core AMD EPYC VM shared with other jobs, so these
-are upper-ish bounds), batch 64 / 256:
+are upper-ish bounds), batch 64 / 256, measured when MeanFlow's JVP was ``torch.func.jvp``:
 
 ==================  ======  ==========  ==========  ===========  ==========
 network             params  FM          DDPM        shortcut     MeanFlow
@@ -22,12 +22,16 @@ U-Net 32-64-128     1.16M   174 / 452   -           -            347 / 609
 MLP 256 x 4         0.98M   26 / 63     -           -            49 / 95
 ==================  ======  ==========  ==========  ===========  ==========
 
+Since then the MeanFlow JVP is the networks' tangent forward ``net.jvp``: a MeanFlow step now
+costs 1.19x a flow-matching step for the MLP and 1.16x for the U-Net at batch 256
+(``benchmarks/README.md``, measured side by side), instead of the 1.5x / 1.9x above.
+
 The whole ``full`` policy step (data gather, encoder, loss, backward, clipping, AdamW; all
 four objectives interleaved in one process so they share the machine's load; median ms at
 batch 64 / 256): flow matching 69 / 69, DDPM 74 / 83, shortcut 85 / 100, MeanFlow 81 / 82.
-At this size Python overhead dominates, so batch 256 costs what 64 does. The two 5,000-step
-``full`` runs on lift took 543 s (DDPM) and 719 s (MeanFlow) of wall time with validation,
-under a load average of 2-6 from other jobs.
+At this size Python overhead dominates, so batch 256 costs what 64 does. The 5,000-step
+``full`` runs on lift took 543-790 s (DDPM) and 629-719 s (MeanFlow) of wall time with
+validation, under a load average of 2-6 from other jobs.
 
 The reproduction budget is ~3 h of this machine for ~20 trainings, ~9 min each. In that time
 even a quarter-width Diffusion Policy U-Net gets ~1,000 steps of batch 64, far from
