@@ -50,6 +50,10 @@ def newcombe(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
     return d, d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
 
 
+def _verdict(reproduced: bool, refuted: bool) -> str:
+    return REPRODUCED if reproduced else NOT_REPRODUCED if refuted else INCONCLUSIVE
+
+
 def _row(claim, setting, paper, ours, low, high, verdict, rule, evidence) -> dict:
     return dict(zip(COLUMNS, (claim, setting, paper, ours, low, high, verdict, rule, evidence),
                     strict=True))
@@ -87,7 +91,7 @@ def speedup(tables: dict) -> list[dict]:
         ratio = r.ratio_ddim16_over_hybridflow
         rows.append(_row(claim, f"{r.obs}, {r.backbone} ({r.ddim16_p50_ms:.1f} -> "
                          f"{r.hybridflow_p50_ms:.1f} ms)", paper, f"{ratio:.2f}x", None, None,
-                         REPRODUCED if ratio >= 0.8 * 8 else NOT_REPRODUCED, rule,
+                         _verdict(ratio >= 0.8 * 8, ratio < 0.8 * 8), rule,
                          "results/latency_summary.csv (notebook 06)"))
     return rows
 
@@ -97,9 +101,9 @@ def matches_16_step(tables: dict) -> list[dict]:
     rule = ("Newcombe 95% interval of HybridFlow minus baseline: reproduced if its low end "
             ">= -10 pts (non-inferior by a 10-point margin), not reproduced if its high end "
             "< 0, inconclusive otherwise")
-    s = tables.get("success_rates")
+    s = tables.get("success_vs_steps")
     if s is None:
-        return [_missing(claim, paper, rule, "success_rates")]
+        return [_missing(claim, paper, rule, "success_vs_steps")]
     rows = []
     for task in s["task"].unique():
         hyb = _rates(s, task=task, sampler="hybridflow", alpha=0.15, refine="reflow")
@@ -109,12 +113,11 @@ def matches_16_step(tables: dict) -> list[dict]:
             if hyb is None or base is None:
                 continue
             d, lo, hi = newcombe(*hyb, *base)
-            verdict = (REPRODUCED if lo >= -0.10 else NOT_REPRODUCED if hi < 0
-                       else INCONCLUSIVE)
+            verdict = _verdict(lo >= -0.10, hi < 0)
             rows.append(_row(claim, f"{task}: vs {label}-16 ({_pct(hyb[0] / hyb[1])} vs "
                              f"{_pct(base[0] / base[1])}, n={hyb[1]})", paper,
                              f"{100 * d:+.0f} pts", lo, hi, verdict, rule,
-                             "results/success_rates.csv (repro eval stage)"))
+                             "results/success_vs_steps.csv (notebook 04)"))
     return rows
 
 
@@ -134,8 +137,7 @@ def gain_over_dp(tables: dict) -> list[dict]:
             "+15 pts, not reproduced if high < +15 pts, inconclusive otherwise")
 
     def verdict(lo, hi):
-        return REPRODUCED if lo > 0 and hi >= 0.15 else NOT_REPRODUCED if hi < 0.15 \
-            else INCONCLUSIVE
+        return _verdict(lo > 0 and hi >= 0.15, hi < 0.15)
 
     rows, pairs = [], []
     t1 = tables.get("table1_success_rates")
@@ -148,7 +150,7 @@ def gain_over_dp(tables: dict) -> list[dict]:
             d = d[d["episodes"] == d["episodes"].max()]
             hyb, dp = (_rates(d, method=m) for m in ("HybridFlow", "Diffusion Policy"))
             pairs.append((f"{cond} (stand-in)", hyb, dp))
-    s = tables.get("success_rates")
+    s = tables.get("success_vs_steps")
     if s is not None:
         for task in s["task"].unique():
             hyb = _rates(s, task=task, sampler="hybridflow", alpha=0.15, refine="reflow")
@@ -156,7 +158,7 @@ def gain_over_dp(tables: dict) -> list[dict]:
             if hyb and dp:
                 pairs.append((task, hyb, dp))
     return rows + _gain_rows(claim, paper, rule, verdict, pairs,
-                             "results/table1_success_rates.csv, results/success_rates.csv")
+                             "results/table1_success_rates.csv, results/success_vs_steps.csv")
 
 
 def ood_gain(tables: dict) -> list[dict]:
@@ -169,8 +171,7 @@ def ood_gain(tables: dict) -> list[dict]:
     d = t1[t1["condition"] == "ood_pink"]
     d = d[d["episodes"] == d["episodes"].max()]
     hyb, dp = (_rates(d, method=m) for m in ("HybridFlow", "Diffusion Policy"))
-    return _gain_rows(claim, paper, rule, lambda lo, hi: REPRODUCED if lo > 0 else
-                      NOT_REPRODUCED if hi <= 0 else INCONCLUSIVE,
+    return _gain_rows(claim, paper, rule, lambda lo, hi: _verdict(lo > 0, hi <= 0),
                       [("pick_place_color, pink", hyb, dp)], "results/table1_success_rates.csv")
 
 
@@ -222,8 +223,7 @@ def meanflow_plateau(tables: dict) -> list[dict]:
         return [_missing(claim, paper, rule, "validation_loss_claims")]
     return [_row(claim, f"{r.task} ({r.meanflow_1:.1e} vs {r.plateau_reference:.1e})", paper,
                  f"{r.plateau_ratio:.2f}x", r.plateau_ratio_low, r.plateau_ratio_high,
-                 REPRODUCED if r.plateau_ratio_low >= 3 else NOT_REPRODUCED
-                 if r.plateau_ratio_high < 3 else INCONCLUSIVE, rule,
+                 _verdict(r.plateau_ratio_low >= 3, r.plateau_ratio_high < 3), rule,
                  "results/validation_loss_claims.csv (notebook 02)") for r in v.itertuples()]
 
 
@@ -245,10 +245,10 @@ def multistep_meanflow(tables: dict) -> list[dict]:
                 ratio, lo, hi = (getattr(r, f"meanflow_{k}_over_1{s}") for s in
                                  ("", "_low", "_high"))
                 rows.append(_row(claim, f"{r.task}: validation loss, {k} steps", paper,
-                                 f"{ratio:.2f}x", lo, hi, REPRODUCED if lo >= 0.9 else
-                                 NOT_REPRODUCED if hi < 0.9 else INCONCLUSIVE, rule_loss,
+                                 f"{ratio:.2f}x", lo, hi, _verdict(lo >= 0.9, hi < 0.9),
+                                 rule_loss,
                                  "results/validation_loss_claims.csv (notebook 02)"))
-    s = tables.get("success_rates")
+    s = tables.get("success_vs_steps")
     if s is not None:
         for task in s["task"].unique():
             one = _rates(s, task=task, sampler="meanflow", steps=1)
@@ -259,8 +259,8 @@ def multistep_meanflow(tables: dict) -> list[dict]:
                 d, lo, hi = newcombe(*many, *one)
                 rows.append(_row(claim, f"{task}: success, {k} steps ({_pct(many[0] / many[1])}"
                                  f" vs {_pct(one[0] / one[1])})", paper, f"{100 * d:+.0f} pts",
-                                 lo, hi, REPRODUCED if hi < 0.10 else NOT_REPRODUCED if lo > 0
-                                 else INCONCLUSIVE, rule_succ, "results/success_rates.csv"))
+                                 lo, hi, _verdict(hi < 0.10, lo > 0), rule_succ,
+                                 "results/success_vs_steps.csv (notebook 04)"))
     toy = tables.get("toy_refine_erratum")
     if toy is not None:
         err = toy[toy["network"] == "trained"].set_index("sampler")["err"]
@@ -268,7 +268,7 @@ def multistep_meanflow(tables: dict) -> list[dict]:
             ratio = err[f"meanflow K={k}"] / err["meanflow K=1"]
             rows.append(_row(claim, f"toy mixture (trained): error to the exact map, {k} steps",
                              paper, f"{ratio:.2f}x", None, None,
-                             REPRODUCED if ratio >= 0.9 else NOT_REPRODUCED, rule_toy,
+                             _verdict(ratio >= 0.9, ratio < 0.9), rule_toy,
                              "results/toy_refine_erratum.csv (notebook 01)"))
     return rows
 
@@ -292,8 +292,8 @@ def erratum(tables: dict) -> list[dict]:
             err = d.set_index("sampler")["err"]
             ratio = err["hybridflow refine=printed"] / err["hybridflow refine=reflow"]
             rows.append(_row(claim, f"toy mixture ({net}): error to the exact map", paper,
-                             f"{ratio:.1f}x", None, None, REPRODUCED if ratio > 1.1 else
-                             NOT_REPRODUCED if ratio < 0.9 else INCONCLUSIVE, rule_toy,
+                             f"{ratio:.1f}x", None, None, _verdict(ratio > 1.1, ratio < 0.9),
+                             rule_toy,
                              "results/toy_refine_erratum.csv (notebook 01)"))
     val = tables.get("alpha_ablation_val")
     if val is not None and "val_loss_se" in val:
@@ -305,8 +305,7 @@ def erratum(tables: dict) -> list[dict]:
             rel = math.hypot(p["val_loss_se"] / p["val_loss"], c["val_loss_se"] / c["val_loss"])
             lo, hi = ratio * math.exp(-1.96 * rel), ratio * math.exp(1.96 * rel)
             rows.append(_row(claim, f"{task}: validation loss at alpha 0.15", paper,
-                             f"{ratio:.2f}x", lo, hi, REPRODUCED if lo > 1 else NOT_REPRODUCED
-                             if hi < 1 else INCONCLUSIVE, rule_val,
+                             f"{ratio:.2f}x", lo, hi, _verdict(lo > 1, hi < 1), rule_val,
                              "results/alpha_ablation_val.csv (notebook 03)"))
     succ = tables.get("alpha_ablation_success")
     if succ is not None:
@@ -318,8 +317,7 @@ def erratum(tables: dict) -> list[dict]:
             diff, lo, hi = newcombe(*printed, *correct)
             rows.append(_row(claim, f"{task}: success ({_pct(printed[0] / printed[1])} vs "
                              f"{_pct(correct[0] / correct[1])})", paper, f"{100 * diff:+.0f} pts",
-                             lo, hi, REPRODUCED if hi < 0 else NOT_REPRODUCED if lo > 0
-                             else INCONCLUSIVE, rule_succ,
+                             lo, hi, _verdict(hi < 0, lo > 0), rule_succ,
                              "results/alpha_ablation_success.csv (notebook 03)"))
     return rows
 
@@ -327,7 +325,7 @@ def erratum(tables: dict) -> list[dict]:
 CLAIMS: tuple[Callable[[dict], list[dict]], ...] = (
     speedup, matches_16_step, gain_over_dp, ood_gain, alpha_optimum, meanflow_plateau,
     multistep_meanflow, erratum)
-TABLES = ("latency_summary", "success_rates", "table1_success_rates", "alpha_ablation_val",
+TABLES = ("latency_summary", "success_vs_steps", "table1_success_rates", "alpha_ablation_val",
           "alpha_ablation_success", "validation_loss_claims", "toy_refine_erratum")
 
 

@@ -40,7 +40,7 @@ def test_success_verdicts_follow_the_intervals(tmp_path):
                        ("meanflow", "meanflow", 4, 102, n)]),
         _success("b", [("meanflow", "hybridflow", 2, 100, n), ("ddpm", "ddim", 16, 300, n)]),
     ])
-    _table(tmp_path, "success_rates", s)
+    _table(tmp_path, "success_vs_steps", s)
     tables = claims.load_tables(tmp_path)
     match = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.matches_16_step(tables)}
     assert match["a: vs Diffusion Policy DDIM-16"] == claims.REPRODUCED
