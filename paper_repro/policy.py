@@ -284,7 +284,8 @@ class Policy(nn.Module):
         shape = (b, self.horizon, self.action_dim)
         noise_device = self.device if generator is None else generator.device
         was_training = self.training
-        self.eval()
+        if was_training:  # a mode switch walks every submodule: skip it when already eval
+            self.eval()
         try:
             with torch.inference_mode():
                 cond = self.encoder(self.normalizer.normalize_obs(obs))
@@ -304,7 +305,8 @@ class Policy(nn.Module):
                     trace.extend((k, self.normalizer.unnormalize("action", z)) for k, z in states)
                 return self.normalizer.unnormalize("action", x)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
     def reset(self) -> None:
         """Forget the observation history and the action queue (call at episode start)."""
