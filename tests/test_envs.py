@@ -197,3 +197,13 @@ def test_lift_expert_is_multimodal():
         rel = (action[3] - cube_yaw) % np.pi
         modes.add(int(round(rel / (np.pi / 2))) % 2)
     assert modes == {0, 1}
+
+
+def test_can_upside_down_with_a_drifted_quaternion_is_a_failure_not_a_crash():
+    # a can lying upside down whose quaternion drifted past unit norm: 1 - 2 (x^2 + y^2) < -1
+    env = envs.make("can")
+    env.reset(seed=0)
+    adr = env.model.joint("can").qposadr[0]
+    env.data.qpos[adr + 3: adr + 7] = (0.0, 1.0 + 1e-7, 0.0, 0.0)
+    assert env.is_success() is False
+    env.close()

@@ -82,7 +82,8 @@ class Can(base.ManipulationEnv):
         k = self.knobs
         p = self.can_pose()
         w, x, y, _ = p[3:]
-        tilt = math.acos(min(1.0, 1 - 2 * (x * x + y * y)))  # angle of the can axis to +z
+        # angle of the can axis to +z; clipped: a drifting unnormalised quaternion can give < -1
+        tilt = math.acos(min(1.0, max(-1.0, 1 - 2 * (x * x + y * y))))
         inside = bool(np.all(np.abs(p[:2] - TARGET_BIN) < k.target_half)) and \
             p[2] < k.wall_height
         return (inside and tilt < k.upright_tol and self.body_speed("can") < REST_SPEED
