@@ -246,8 +246,11 @@ PROFILES: dict[str, ReproProfile] = {
         real_obs="image", train_preset="full", train_overrides=(),
         eval_episodes=100, eval_batch=50, step_counts=(1, 2, 4, 8, 16, 32), alphas=_ALPHAS,
         success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "can"),
-        # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only): square 0-1%
-        # and transport 0% under this budget whatever the knobs tried, so no step sweep there
+        # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only, 100 episodes):
+        # lift 80% at the defaults; can 17% (defaults), 20% (20 s), 26% (20 s, 2 cm radius),
+        # 18% (also a narrower start): the best attempt is kept, still below 40%; square 0-1%
+        # and transport 0% whatever the knobs tried, so no step sweep there
+        knobs={"can": {"can_radius": 0.02, "time_limit": 20.0}},
         sweep_tasks=("lift", "can")),
 }
 
