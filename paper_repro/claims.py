@@ -17,6 +17,8 @@ Verdicts: ``reproduced``, ``not reproduced``, ``inconclusive``. Intervals:
 - a ratio of validation losses: the paired bootstrap over held-out windows (notebook 02);
 - the alpha optimum: the alphas whose paired validation-loss difference to the best alpha is
   not significant (``minus_best - 1.96 se <= 0``, notebook 03);
+- success comparisons where both rates are under 5% are ``inconclusive`` whatever the
+  interval (a task neither method solves says nothing about the claim);
 - latency ratios and the toy's errors: point estimates (the tables record no interval), said
   so in the row.
 """
@@ -38,6 +40,8 @@ from paper_repro.viz import plots
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 COLUMNS = ("claim", "setting", "paper", "ours", "ci_low", "ci_high", "verdict", "rule",
            "evidence")
+FLOOR = 0.05  # success rates all under this: inconclusive (the task is unsolved)
+FLOOR_RULE = "; inconclusive whenever both rates are under 5% (the task is unsolved)"
 README_BEGIN, README_END = "<!-- claims:begin -->", "<!-- claims:end -->"
 
 
@@ -50,7 +54,11 @@ def newcombe(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float, float]:
     return d, d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
 
 
-def _verdict(reproduced: bool, refuted: bool) -> str:
+def _verdict(reproduced: bool, refuted: bool, rates=()) -> str:
+    """The verdict; ``inconclusive`` whatever the interval when every ``(k, n)`` of ``rates``
+    is under ``FLOOR`` (a task neither method solves says nothing about the claim)."""
+    if rates and all(k / n < FLOOR for k, n in rates):
+        return INCONCLUSIVE
     return REPRODUCED if reproduced else NOT_REPRODUCED if refuted else INCONCLUSIVE
 
 
@@ -100,7 +108,7 @@ def matches_16_step(tables: dict) -> list[dict]:
     claim, paper = "HybridFlow (2 NFE) matches or beats 16-step baselines", ">= baseline"
     rule = ("Newcombe 95% interval of HybridFlow minus baseline: reproduced if its low end "
             ">= -10 pts (non-inferior by a 10-point margin), not reproduced if its high end "
-            "< 0, inconclusive otherwise")
+            "< 0, inconclusive otherwise" + FLOOR_RULE)
     s = tables.get("success_vs_steps")
     if s is None:
         return [_missing(claim, paper, rule, "success_vs_steps")]
@@ -113,7 +121,7 @@ def matches_16_step(tables: dict) -> list[dict]:
             if hyb is None or base is None:
                 continue
             d, lo, hi = newcombe(*hyb, *base)
-            verdict = _verdict(lo >= -0.10, hi < 0)
+            verdict = _verdict(lo >= -0.10, hi < 0, (hyb, base))
             rows.append(_row(claim, f"{task}: vs {label}-16 ({_pct(hyb[0] / hyb[1])} vs "
                              f"{_pct(base[0] / base[1])}, n={hyb[1]})", paper,
                              f"{100 * d:+.0f} pts", lo, hi, verdict, rule,
@@ -122,22 +130,24 @@ def matches_16_step(tables: dict) -> list[dict]:
 
 
 def _gain_rows(claim, paper, rule, verdict_of, pairs, evidence) -> list[dict]:
+    """Rows of HybridFlow-minus-DP differences; ``verdict_of(lo, hi)`` gives ``(reproduced,
+    refuted)``."""
     rows = []
     for setting, hyb, dp in pairs:
         d, lo, hi = newcombe(*hyb, *dp)
         rows.append(_row(claim, f"{setting} ({_pct(hyb[0] / hyb[1])} vs "
                          f"{_pct(dp[0] / dp[1])}, n={hyb[1]})", paper, f"{100 * d:+.0f} pts",
-                         lo, hi, verdict_of(lo, hi), rule, evidence))
+                         lo, hi, _verdict(*verdict_of(lo, hi), (hyb, dp)), rule, evidence))
     return rows
 
 
 def gain_over_dp(tables: dict) -> list[dict]:
     claim, paper = "success +15-25 pts over Diffusion Policy (DDIM-16)", "+15 to +25 pts"
     rule = ("Newcombe 95% interval of HybridFlow minus DP: reproduced if low > 0 and high >= "
-            "+15 pts, not reproduced if high < +15 pts, inconclusive otherwise")
+            "+15 pts, not reproduced if high < +15 pts, inconclusive otherwise" + FLOOR_RULE)
 
     def verdict(lo, hi):
-        return _verdict(lo > 0 and hi >= 0.15, hi < 0.15)
+        return lo > 0 and hi >= 0.15, hi < 0.15
 
     rows, pairs = [], []
     t1 = tables.get("table1_success_rates")
@@ -164,14 +174,14 @@ def gain_over_dp(tables: dict) -> list[dict]:
 def ood_gain(tables: dict) -> list[dict]:
     claim, paper = "out-of-distribution gain (unseen pink object)", "70% vs 45% (+25 pts)"
     rule = ("Newcombe 95% interval of HybridFlow minus DP on pink: reproduced if low > 0, "
-            "not reproduced if high <= 0, inconclusive otherwise")
+            "not reproduced if high <= 0, inconclusive otherwise" + FLOOR_RULE)
     t1 = tables.get("table1_success_rates")
     if t1 is None:
         return [_missing(claim, paper, rule, "table1_success_rates")]
     d = t1[t1["condition"] == "ood_pink"]
     d = d[d["episodes"] == d["episodes"].max()]
     hyb, dp = (_rates(d, method=m) for m in ("HybridFlow", "Diffusion Policy"))
-    return _gain_rows(claim, paper, rule, lambda lo, hi: _verdict(lo > 0, hi <= 0),
+    return _gain_rows(claim, paper, rule, lambda lo, hi: (lo > 0, hi <= 0),
                       [("pick_place_color, pink", hyb, dp)], "results/table1_success_rates.csv")
 
 
@@ -232,7 +242,7 @@ def multistep_meanflow(tables: dict) -> list[dict]:
     rule_loss = ("paired bootstrap 95% interval of val loss K steps / 1 step: reproduced if "
                  "low >= 0.9 (any gain < 10%), not reproduced if high < 0.9, else inconclusive")
     rule_succ = ("Newcombe 95% interval of success K steps minus 1 step: reproduced if high < "
-                 "+10 pts, not reproduced if low > 0, inconclusive otherwise")
+                 "+10 pts, not reproduced if low > 0, inconclusive otherwise" + FLOOR_RULE)
     rule_toy = ("point estimate (2,000 samples, no interval recorded): reproduced if the "
                 "K-step error is >= 0.9x the 1-step error, otherwise not reproduced")
     rows = []
@@ -259,7 +269,7 @@ def multistep_meanflow(tables: dict) -> list[dict]:
                 d, lo, hi = newcombe(*many, *one)
                 rows.append(_row(claim, f"{task}: success, {k} steps ({_pct(many[0] / many[1])}"
                                  f" vs {_pct(one[0] / one[1])})", paper, f"{100 * d:+.0f} pts",
-                                 lo, hi, _verdict(hi < 0.10, lo > 0), rule_succ,
+                                 lo, hi, _verdict(hi < 0.10, lo > 0, (many, one)), rule_succ,
                                  "results/success_vs_steps.csv (notebook 04)"))
     toy = tables.get("toy_refine_erratum")
     if toy is not None:
@@ -279,7 +289,8 @@ def erratum(tables: dict) -> list[dict]:
     rule_toy = ("point estimate (2,000 samples): reproduced if the printed error is > 1.1x "
                 "the correct one, not reproduced if < 0.9x, inconclusive otherwise")
     rule_succ = ("Newcombe 95% interval of success printed minus correct (alpha 0.15): "
-                 "reproduced if high < 0, not reproduced if low > 0, inconclusive otherwise")
+                 "reproduced if high < 0, not reproduced if low > 0, inconclusive otherwise"
+                 + FLOOR_RULE)
     rule_val = ("validation loss printed / correct at alpha 0.15 (interval from each loss's "
                 "standard error, delta method): reproduced if low > 1, not reproduced if "
                 "high < 1, inconclusive otherwise")
@@ -317,7 +328,7 @@ def erratum(tables: dict) -> list[dict]:
             diff, lo, hi = newcombe(*printed, *correct)
             rows.append(_row(claim, f"{task}: success ({_pct(printed[0] / printed[1])} vs "
                              f"{_pct(correct[0] / correct[1])})", paper, f"{100 * diff:+.0f} pts",
-                             lo, hi, _verdict(hi < 0, lo > 0), rule_succ,
+                             lo, hi, _verdict(hi < 0, lo > 0, (printed, correct)), rule_succ,
                              "results/alpha_ablation_success.csv (notebook 03)"))
     return rows
 

@@ -39,15 +39,19 @@ def test_success_verdicts_follow_the_intervals(tmp_path):
                        ("meanflow", "meanflow", 1, 100, n), ("meanflow", "meanflow", 2, 300, n),
                        ("meanflow", "meanflow", 4, 102, n)]),
         _success("b", [("meanflow", "hybridflow", 2, 100, n), ("ddpm", "ddim", 16, 300, n)]),
+        # c: neither solves the task: nothing to conclude, however tight the interval
+        _success("c", [("meanflow", "hybridflow", 2, 0, n), ("ddpm", "ddim", 16, 1, n)]),
     ])
     _table(tmp_path, "success_vs_steps", s)
     tables = claims.load_tables(tmp_path)
     match = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.matches_16_step(tables)}
     assert match["a: vs Diffusion Policy DDIM-16"] == claims.REPRODUCED
     assert match["b: vs Diffusion Policy DDIM-16"] == claims.NOT_REPRODUCED
+    assert match["c: vs Diffusion Policy DDIM-16"] == claims.INCONCLUSIVE
     gain = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.gain_over_dp(tables)
             if r["ours"] != "not run"}
-    assert gain == {"a": claims.NOT_REPRODUCED, "b": claims.NOT_REPRODUCED}
+    assert gain == {"a": claims.NOT_REPRODUCED, "b": claims.NOT_REPRODUCED,
+                    "c": claims.INCONCLUSIVE}
     multi = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.multistep_meanflow(tables)
              if r["ours"] != "not run"}
     # +50 pts at 2 steps is a significant gain (claim not reproduced); +0.5 pts at 4 steps is not
