@@ -423,10 +423,10 @@ def _held_out(run: Path):
 
 
 def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
+    from paper_repro.policy import atomic_write
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pd.DataFrame([r | meta for r in rows]).to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    atomic_write(path, pd.DataFrame([r | meta for r in rows]).to_csv(index=False).encode())
 
 
 def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
