@@ -36,13 +36,14 @@ Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the simulated tasks: ap
 ``results/success_rates.csv`` and ``results/train_runs.csv``), ``all``. Results tables of a
 profile other than ``full`` get the suffix ``_<profile>``.
 
-Cost of ``full`` on the dev machine (2 shared cores, one torch thread per process, measured
-during calibration with up to three processes running): 200 low-dim demos 20-30 s per task;
-a Diffusion Policy run (5,000 steps of batch 256) 8.5-19 min; 100 DDIM-16 episodes 10-170 s.
-Estimated from those and the per-objective step times in ``config``: train stage (16
-simulated runs) 3-6 h, eval stage (114 simulated points) 0.5-3 h. The image-based runs of the
-real-robot stand-ins take ~7.4 s per step at batch 256 (measured on ``pick_place_color``),
-~10 h per run under this preset: not feasible on this machine.
+Cost of ``full`` on the dev machine (2 shared cores, one torch thread per process, three to
+five processes at once): 200 low-dim demos 20-30 s per task; a 5,000-step run of batch 256
+9-16 min (lift 542-667 s, square 625-667 s, transport 951 s for MeanFlow); the lift eval
+stage (32 points of 100 episodes) 679 s, one square or transport point 1-3 min. The 16
+simulated runs plus every eval point take ~2.5 h of the two cores. The image-based runs of
+the real-robot stand-ins take ~7.4 s per step at batch 256 (measured on
+``pick_place_color``), ~10 h per run under this preset: not feasible on this machine, so
+``--stage all`` on the full profile's ``real_tasks`` needs a GPU or a smaller image budget.
 """
 
 from __future__ import annotations
