@@ -554,8 +554,8 @@ def summarize_eval(path: Path) -> dict:
 
     df = pd.read_csv(path)
     first = df.iloc[0]
-    return {k: first[k] for k in ("task", "objective", "sampler", "steps", "nfe", "alpha",
-                                  "refine", "seed", "policy_sha256")} | evaluate.summarize(
+    return {k: first[k] for k in ("task", "knobs", "objective", "sampler", "steps", "nfe",
+                                  "alpha", "refine", "seed", "policy_sha256")} | evaluate.summarize(
         df.to_dict("records")) | {"eval_wall_time_s": first["wall_time_s"],
                                   "eval_git_sha": first["git_sha"]}
 
@@ -620,21 +620,24 @@ def _append_row(name: str, row: dict, key: list[str]) -> pd.DataFrame:
 
 
 def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
-    """Write ``results/success_rates.csv`` (every cached evaluation of the profile, one row
-    each, Wilson 95% intervals) and ``results/train_runs.csv`` (every finished run: final
-    validation losses, training time), both with provenance columns."""
+    """Write ``results/success_rates.csv`` (every cached evaluation of the profile's tasks at
+    the profile's knobs, one row each, Wilson 95% intervals) and ``results/train_runs.csv``
+    (every finished run of them: final validation losses, training time), both with
+    provenance columns. Calibration attempts at other knobs live in other task directories
+    and are left out (``results/calibration.csv`` has them)."""
     profile = get_profile(profile)
     root = cache_root(profile)
     meta = provenance.collect(profile=profile.name, seeds=list(profile.seeds),
                               episodes=profile.eval_episodes)
     out = {}
-    evals = [summarize_eval(p) for p in sorted((root / "evals").glob("*/*/*-seed*.csv"))
-             if not p.name.startswith("val-")]
+    dirs = sorted({task_dir(profile, t) for t in profile.tasks})
+    evals = [summarize_eval(p) for d in dirs for p in sorted((root / "evals" / d).glob(
+        "*/*-seed*.csv")) if not p.name.startswith("val-")]
     if evals:
         out["success_rates"] = plots.save_table(pd.DataFrame(evals),
                                                 _table_name(profile, "success_rates"), meta)
     runs = []
-    for path in sorted((root / "runs").glob("*/*/seed*/run.json")):
+    for path in (p for d in dirs for p in sorted((root / "runs" / d).glob("*/seed*/run.json"))):
         run = json.loads(path.read_text())
         runs.append({"task": run["task"], "objective": run["objective"],
                      "seed": run["config"]["seed"], "steps": run["config"]["steps"],

@@ -189,3 +189,13 @@ def test_alpha_validation_paired_differences():
     assert (df["minus_best"] >= 0).all() and (df["val_loss_se"] > 0).all()
     assert df["minus_best"].to_numpy() == pytest.approx(
         (df["val_loss"] - best["val_loss"]).to_numpy(), rel=1e-6, abs=1e-9)
+
+
+def test_aggregate_keeps_only_the_profiles_knobs():
+    p, attempt = tiny(), tiny(knobs={"lift": {"time_limit": 2.0}})  # same cache root
+    repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
+    repro.ensure_eval(attempt, "lift", "ddpm", "ddim", 16)
+    table = pd.read_csv(repro.aggregate(p)["success_rates"])
+    assert list(table["knobs"]) == ["{}"]
+    runs = pd.read_csv(repro.aggregate(attempt)["train_runs"])
+    assert len(runs) == 1 and list(runs["objective"]) == ["ddpm"]
