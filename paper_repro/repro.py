@@ -125,10 +125,6 @@ class ReproProfile:
         alphas: ReNoise ratios of the validation-loss ablation (Fig. 4).
         success_alphas: ReNoise ratios of the success-rate ablation.
         success_tasks: tasks of the success-rate ablation.
-        sweep_tasks: simulated tasks on which every objective is evaluated at every step
-            count (Fig. 5); ``None``: all of them. On the others only Diffusion Policy
-            DDIM-16 and HybridFlow are evaluated (tasks where calibration left the baseline
-            near 0% under the profile's budget, so a sweep would only measure zeros).
         knobs: ``{task: {knob: value}}`` difficulty knobs (others keep the module defaults).
         calibration_range: target Diffusion Policy DDIM-16 success range of calibration.
     """
@@ -152,7 +148,6 @@ class ReproProfile:
     success_tasks: tuple[str, ...]
     knobs: Mapping[str, Mapping[str, object]] = dataclasses.field(default_factory=dict)
     calibration_range: tuple[float, float] = (0.4, 0.9)
-    sweep_tasks: tuple[str, ...] | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -186,9 +181,7 @@ class ReproProfile:
                 raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
         if DEFAULT_ALPHA not in self.alphas:
             raise ValueError(f"alphas must contain the default {DEFAULT_ALPHA}")
-        if self.sweep_tasks is not None:
-            _check_tuple(self, "sweep_tasks", self.sim_tasks)
-        _check_tuple(self, "success_tasks", self.swept_tasks)
+        _check_tuple(self, "success_tasks", self.sim_tasks)
         if not isinstance(self.knobs, Mapping):
             raise TypeError(f"knobs must be a mapping task -> knobs, got {self.knobs!r}")
         from paper_repro import envs
@@ -207,11 +200,6 @@ class ReproProfile:
     @property
     def tasks(self) -> tuple[str, ...]:
         return self.sim_tasks + self.real_tasks
-
-    @property
-    def swept_tasks(self) -> tuple[str, ...]:
-        """The simulated tasks with the full step sweep (``sweep_tasks``, or all)."""
-        return self.sim_tasks if self.sweep_tasks is None else self.sweep_tasks
 
     def objectives_of(self, task: str) -> tuple[str, ...]:
         return self.real_objectives if task in self.real_tasks else self.objectives
@@ -250,9 +238,9 @@ PROFILES: dict[str, ReproProfile] = {
         # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only, 100 episodes):
         # lift 80% at the defaults; can 17% (defaults), 20% (20 s), 26% (20 s, 2 cm radius),
         # 18% (also a narrower start): the best attempt is kept, still below 40%; square 0-1%
-        # and transport 0% whatever the knobs tried, so no step sweep there
-        knobs={"can": {"can_radius": 0.02, "time_limit": 20.0}},
-        sweep_tasks=("lift", "can")),
+        # and transport 0% whatever the knobs tried (defaults kept). The success-rate alpha
+        # ablation runs where the baseline is above the floor: lift and can.
+        knobs={"can": {"can_radius": 0.02, "time_limit": 20.0}}),
 }
 
 
@@ -514,10 +502,9 @@ def _weights_sha(run: Path) -> str:
 
 def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:
     """Every ``(task, objective, sampler, steps, alpha, refine, seed)`` of the eval stage:
-    each objective's multi-step sampler at every step count (on the profile's ``sweep_tasks``;
-    elsewhere Diffusion Policy DDIM-16 only), HybridFlow (alpha 0.15) on the MeanFlow runs,
-    DDIM-16 and HybridFlow on the real-robot stand-ins, and the success-rate alpha ablation
-    (plus the ``meanflow``/``printed`` Local Refine variants at 0.15)."""
+    each objective's multi-step sampler at every step count, HybridFlow (alpha 0.15) on the
+    MeanFlow runs, DDIM-16 and HybridFlow on the real-robot stand-ins, and the success-rate
+    alpha ablation (plus the ``meanflow``/``printed`` Local Refine variants at 0.15)."""
     profile = get_profile(profile)
     points = []
     for task in tasks or profile.tasks:
@@ -529,10 +516,8 @@ def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:
                 points += [hybrid] if "meanflow" in profile.real_objectives else []
                 continue
             for objective in profile.objectives:
-                counts = (profile.step_counts if task in profile.swept_tasks
-                          else (CALIBRATION[2],) if objective == CALIBRATION[0] else ())
                 points += [(task, objective, MULTI_STEP_SAMPLER[objective], k, DEFAULT_ALPHA,
-                            DEFAULT_REFINE, seed) for k in counts]
+                            DEFAULT_REFINE, seed) for k in profile.step_counts]
             if "meanflow" not in profile.objectives:
                 continue
             points.append(hybrid)

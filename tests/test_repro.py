@@ -58,9 +58,6 @@ def test_presets_are_valid_and_fair():
     (dict(train_preset="huge"), "train_preset"),
     (dict(train_overrides=("stepz=3",)), "stepz"),
     (dict(success_tasks=("can",)), "success_tasks"),
-    (dict(sim_tasks=("lift", "can"), sweep_tasks=("lift",), success_tasks=("can",)),
-     "success_tasks"),
-    (dict(sweep_tasks=("can",)), "sweep_tasks"),
     (dict(knobs={"lift": {"cube_size": 1.0}}), "unknown knob"),
     (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
     (dict(name="no spaces"), "identifier"),
@@ -128,16 +125,6 @@ def test_eval_points_and_calibration():
     assert len(again) == 1
     with pytest.raises(ValueError, match="simulated"):
         repro.calibrate(tiny(real_tasks=("fabric_fold",)), ["fabric_fold"], progress=False)
-
-
-def test_sweep_tasks_limit_the_step_sweep():
-    p = tiny(sim_tasks=("lift", "square"), sweep_tasks=("lift",))
-    assert tiny().swept_tasks == ("lift",)  # sweep_tasks None: every simulated task
-    by_task = {t: {pt[1:4] for pt in repro.eval_points(p) if pt[0] == t}
-               for t in p.sim_tasks}
-    assert {("ddpm", "ddim", 1), ("meanflow", "meanflow", 16)} <= by_task["lift"]
-    # outside the sweep: Diffusion Policy DDIM-16 and HybridFlow (alpha 0.15), nothing else
-    assert by_task["square"] == {("ddpm", "ddim", 16), ("meanflow", "hybridflow", 2)}
 
 
 def test_cli_demos_stage(monkeypatch, tmp_path):
