@@ -393,6 +393,30 @@ def wait_until_reached(env: ManipulationEnv, gripper: int, pose: Pose, grip: flo
         yield np.array([*pose, grip])
 
 
+def approach_and_close(env: ManipulationEnv, gripper: int, start: Pose, pre: Pose,
+                       grasp: Pose, speed: float, rng: np.random.Generator,
+                       tol: float = 0.004) -> Iterator[np.ndarray]:
+    """Open gripper ``start -> pre`` at ``speed``, down to ``grasp`` at 0.6x, wait until
+    reached (``tol``), close over 0.25-0.45 s (drawn from ``rng``) and hold 0.2 s."""
+    yield from move(start, pre, 0.0, travel_time(start, pre, speed))
+    yield from move(pre, grasp, 0.0, travel_time(pre, grasp, speed * 0.6))
+    yield from wait_until_reached(env, gripper, grasp, 0.0, tol=tol)
+    yield from grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
+    yield from hold(grasp, 1.0, 0.2)
+
+
+def lower_and_release(env: ManipulationEnv, above: Pose, place: Pose, speed: float,
+                      rng: np.random.Generator) -> Iterator[np.ndarray]:
+    """Closed gripper 0 ``above -> place`` at 0.5x ``speed``, wait until reached, open over
+    0.2-0.35 s, retreat 8-14 cm straight up and hold there 2 s (durations from ``rng``)."""
+    yield from move(above, place, 1.0, travel_time(above, place, speed * 0.5))
+    yield from wait_until_reached(env, 0, place, 1.0, tol=0.006, timeout=0.6)
+    yield from grip_to(place, 1.0, 0.0, rng.uniform(0.2, 0.35))
+    retreat = place + [0.0, 0.0, rng.uniform(0.08, 0.14), 0.0]
+    yield from move(place, retreat, 0.0, travel_time(place, retreat, speed))
+    yield from hold(retreat, 0.0, 2.0)
+
+
 def travel_time(a: Pose, b: Pose, speed: float, min_time: float = 0.4) -> float:
     """Seconds to move between poses at ``speed`` m/s (yaw counts 0.1 m per rad)."""
     d = np.linalg.norm(np.subtract(a[:3], b[:3])) + 0.1 * abs(a[3] - b[3])

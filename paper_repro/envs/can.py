@@ -101,11 +101,7 @@ class Can(base.ManipulationEnv):
         grasp = np.array([*(p[:2] + rng.uniform(-0.002, 0.002, 2)),
                           k.can_half_height + rng.uniform(0.0, 0.01), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
-        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
-        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
-        yield from base.wait_until_reached(self, 0, grasp, 0.0)
-        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
-        yield from base.hold(grasp, 1.0, 0.2)
+        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
         # carry: up, over the arc apex (beside the straight line), down over the target bin
         slack = k.target_half - k.can_radius - 0.012
         place_xy = np.add(TARGET_BIN, rng.uniform(-slack, slack, 2))
@@ -118,9 +114,4 @@ class Can(base.ManipulationEnv):
         pts = [grasp, lift, apex, above]
         for a, b in zip(pts[:-1], pts[1:], strict=True):
             yield from base.move(a, b, 1.0, base.travel_time(a, b, speed))
-        yield from base.move(above, place, 1.0, base.travel_time(above, place, speed * 0.5))
-        yield from base.wait_until_reached(self, 0, place, 1.0, tol=0.006, timeout=0.6)
-        yield from base.grip_to(place, 1.0, 0.0, rng.uniform(0.2, 0.35))
-        retreat = place + [0.0, 0.0, rng.uniform(0.08, 0.14), 0.0]
-        yield from base.move(place, retreat, 0.0, base.travel_time(place, retreat, speed))
-        yield from base.hold(retreat, 0.0, 2.0)
+        yield from base.lower_and_release(self, above, place, speed, rng)

@@ -75,11 +75,7 @@ class Lift(base.ManipulationEnv):
         grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
                           max(p[2], base.FINGER_HALF[2] + 0.004) + rng.uniform(0, 0.006), yaw])
         pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.05, 0.12), 0.0]
-        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
-        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
-        yield from base.wait_until_reached(self, 0, grasp, 0.0)
-        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
-        yield from base.hold(grasp, 1.0, 0.2)
+        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
         up = np.array([*(grasp[:2] + rng.uniform(-0.05, 0.05, 2)),
                        rng.uniform(0.18, 0.25), yaw + rng.uniform(-0.3, 0.3)])
         yield from base.move(grasp, up, 1.0, base.travel_time(grasp, up, speed))

@@ -230,11 +230,7 @@ class PickPlaceColor(base.ManipulationEnv):
         grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
                           p[2] + rng.uniform(-0.004, 0.006), yaw])
         pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.06, 0.12), 0.0]
-        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
-        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
-        yield from base.wait_until_reached(self, 0, grasp, 0.0)
-        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
-        yield from base.hold(grasp, 1.0, 0.2)
+        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
         # carry over the plate at a random height and set the block down near its centre
         cur = np.array([*g.eef_pos(self.data)[:2], g.yaw(self.data)])
         p = self.block_pose()
@@ -249,9 +245,4 @@ class PickPlaceColor(base.ManipulationEnv):
                           + rng.uniform(0.002, 0.006), goal[2]])
         for a, b in ((grasp, up), (up, above)):
             yield from base.move(a, b, 1.0, base.travel_time(a, b, speed))
-        yield from base.move(above, place, 1.0, base.travel_time(above, place, speed * 0.5))
-        yield from base.wait_until_reached(self, 0, place, 1.0, tol=0.006, timeout=0.6)
-        yield from base.grip_to(place, 1.0, 0.0, rng.uniform(0.2, 0.35))
-        retreat = place + [0.0, 0.0, rng.uniform(0.08, 0.14), 0.0]
-        yield from base.move(place, retreat, 0.0, base.travel_time(place, retreat, speed))
-        yield from base.hold(retreat, 0.0, 2.0)
+        yield from base.lower_and_release(self, above, place, speed, rng)

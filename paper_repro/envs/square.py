@@ -110,11 +110,7 @@ class Square(base.ManipulationEnv):
         start = g.pose(self.data)
         grasp = np.array([*gxy, base.FINGER_HALF[2] + 0.003 + rng.uniform(0, 0.004), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.06, 0.12), 0.0]
-        yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
-        yield from base.move(pre, grasp, 0.0, base.travel_time(pre, grasp, speed * 0.6))
-        yield from base.wait_until_reached(self, 0, grasp, 0.0, tol=0.003)
-        yield from base.grip_to(grasp, 0.0, 1.0, rng.uniform(0.25, 0.45))
-        yield from base.hold(grasp, 1.0, 0.2)
+        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng, tol=0.003)
         lift = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
         yield from base.move(grasp, lift, 1.0, base.travel_time(grasp, lift, speed))
         # one of the nut orientations that fit the peg (mode), within the wrist's range

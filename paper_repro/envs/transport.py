@@ -124,15 +124,9 @@ class Transport(base.ManipulationEnv):
                          math.pi / 2 + rng.uniform(-0.15, 0.15)])
         ready1 = np.array([hand[0], k.handover_reach + 0.06, z_h + 0.1, start1[3]])
 
-        def pick0():
-            yield from base.move(start0, pre0, 0.0, base.travel_time(start0, pre0, speed))
-            yield from base.move(pre0, grasp0, 0.0, base.travel_time(pre0, grasp0, speed * 0.6))
-            yield from base.wait_until_reached(self, 0, grasp0, 0.0)
-            yield from base.grip_to(grasp0, 0.0, 1.0, rng.uniform(0.25, 0.45))
-            yield from base.hold(grasp0, 1.0, 0.2)
-
+        pick0 = base.approach_and_close(self, 0, start0, pre0, grasp0, speed, rng)
         idle1 = base.move(start1, ready1, 0.0, base.travel_time(start1, ready1, speed))
-        yield from base.parallel(pick0(), idle1)
+        yield from base.parallel(pick0, idle1)
         # robot0 brings the bar to the handover spot
         lift0 = grasp0 + [0.0, 0.0, 0.08, 0.0]
         yield from base.parallel(base.move(grasp0, lift0, 1.0, 0.6), base.hold(ready1, 0.0, 0.6))
@@ -153,14 +147,8 @@ class Transport(base.ManipulationEnv):
                            + rng.uniform(0, 0.004), yaw1])
         pre1 = grasp1 + [0.0, 0.0, 0.07, 0.0]
 
-        def take1():
-            yield from base.move(ready1, pre1, 0.0, base.travel_time(ready1, pre1, speed))
-            yield from base.move(pre1, grasp1, 0.0, base.travel_time(pre1, grasp1, speed * 0.6))
-            yield from base.wait_until_reached(self, 1, grasp1, 0.0)
-            yield from base.grip_to(grasp1, 0.0, 1.0, rng.uniform(0.25, 0.45))
-            yield from base.hold(grasp1, 1.0, 0.2)
-
-        yield from base.parallel(base.hold(at0, 1.0, 0.0), take1())
+        take1 = base.approach_and_close(self, 1, ready1, pre1, grasp1, speed, rng)
+        yield from base.parallel(base.hold(at0, 1.0, 0.0), take1)
         release = rng.uniform(0.25, 0.4)
         yield from base.parallel(base.grip_to(at0, 1.0, 0.0, release),
                                  base.hold(grasp1, 1.0, release))
