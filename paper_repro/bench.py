@@ -12,7 +12,8 @@ untrained policies of the training preset's architecture (built from a dataset's
 measure the same thing as trained ones.
 
 CSV columns: objective, sampler, steps, nfe, batch_size, p50_ms, p95_ms, mean_ms, min_ms,
-repeats, warmup, threads, params, p50_over_hybridflow, then provenance; the printed table
+repeats, warmup, threads, params, p50_over_hybridflow with its paired bootstrap 95% interval
+(p50_over_hybridflow_low, _high), then provenance; the printed table
 ends with the DDIM-16 / HybridFlow p50 ratio.
 """
 
@@ -64,8 +65,15 @@ def cases(policies: list[Policy], step_counts: tuple[int, ...]) -> list[tuple[Po
     return out
 
 
+BOOTSTRAP = 2000  # resamples of the repeats for the ratio intervals
+
+
 def bench(policies: list[Policy], cfg: BenchConfig) -> list[dict]:
-    """Time every case of ``cases(policies, cfg.step_counts)``; one result row per case."""
+    """Time every case of ``cases(policies, cfg.step_counts)``; one result row per case.
+
+    ``p50_over_hybridflow`` is the case's median over the first HybridFlow case's median, with
+    a paired bootstrap 95% interval (``_low``, ``_high``): the repeats interleave the cases, so
+    repeat ``r`` of every case shares the machine's load of that moment."""
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
@@ -98,9 +106,18 @@ def bench(policies: list[Policy], cfg: BenchConfig) -> list[dict]:
                      "mean_ms": float(ms[:, j].mean()), "min_ms": float(ms[:, j].min()),
                      "repeats": cfg.repeats, "warmup": cfg.warmup, "threads": cfg.threads,
                      "params": sum(p.numel() for p in policy.parameters())})
-    hybrid = [r["p50_ms"] for r in rows if r["sampler"] == "hybridflow"]
-    for r in rows:
-        r["p50_over_hybridflow"] = r["p50_ms"] / hybrid[0] if hybrid else float("nan")
+    hybrid = [j for j, (_, name, _) in enumerate(todo) if name == "hybridflow"]
+    # paired bootstrap over repeats (repeat r times every case in the same stretch of time)
+    rep = np.random.default_rng(0).integers(0, cfg.repeats, (BOOTSTRAP, cfg.repeats))
+    for j, r in enumerate(rows):
+        if not hybrid:
+            r["p50_over_hybridflow"] = r["p50_over_hybridflow_low"] = float("nan")
+            r["p50_over_hybridflow_high"] = float("nan")
+            continue
+        r["p50_over_hybridflow"] = r["p50_ms"] / rows[hybrid[0]]["p50_ms"]
+        boot = np.median(ms[rep, j], axis=1) / np.median(ms[rep, hybrid[0]], axis=1)
+        r["p50_over_hybridflow_low"], r["p50_over_hybridflow_high"] = (
+            float(v) for v in np.percentile(boot, [2.5, 97.5]))
     return rows
 
 

@@ -19,8 +19,8 @@ Verdicts: ``reproduced``, ``not reproduced``, ``inconclusive``. Intervals:
   not significant (``minus_best - 1.96 se <= 0``, notebook 03);
 - success comparisons where both rates are under 5% are ``inconclusive`` whatever the
   interval (a task neither method solves says nothing about the claim);
-- latency ratios and the toy's errors: point estimates (the tables record no interval), said
-  so in the row.
+- a latency ratio: the paired bootstrap over the benchmark's interleaved repeats (notebook 06);
+- the toy's errors: point estimates (the table records no interval), said so in the row.
 """
 
 from __future__ import annotations
@@ -89,17 +89,20 @@ def _rates(success: pd.DataFrame, **where) -> tuple[int, int] | None:
 
 def speedup(tables: dict) -> list[dict]:
     claim, paper = "8x faster inference than DDIM-16 (152 -> 19 ms per chunk)", "8.0x"
-    rule = ("point estimate (p50 ratio, batch 1, this CPU): reproduced if >= 6.4x (80% of "
-            "the claimed factor), otherwise not reproduced")
+    rule = ("p50 ratio at batch 1 on this CPU with its paired bootstrap 95% interval: "
+            "reproduced if low >= 6.4x (80% of the claimed factor), not reproduced if high < "
+            "6.4x, inconclusive otherwise (a point estimate where no interval was recorded)")
     lat = tables.get("latency_summary")
     if lat is None:
         return [_missing(claim, paper, rule, "latency_summary")]
     rows = []
     for r in lat[~lat["backbone"].str.startswith("paper")].itertuples():
         ratio = r.ratio_ddim16_over_hybridflow
+        low, high = getattr(r, "ratio_low", ratio), getattr(r, "ratio_high", ratio)
         rows.append(_row(claim, f"{r.obs}, {r.backbone} ({r.ddim16_p50_ms:.1f} -> "
-                         f"{r.hybridflow_p50_ms:.1f} ms)", paper, f"{ratio:.2f}x", None, None,
-                         _verdict(ratio >= 0.8 * 8, ratio < 0.8 * 8), rule,
+                         f"{r.hybridflow_p50_ms:.1f} ms)", paper, f"{ratio:.2f}x",
+                         None if low == high else low, None if low == high else high,
+                         _verdict(low >= 0.8 * 8, high < 0.8 * 8), rule,
                          "results/latency_summary.csv (notebook 06)"))
     return rows
 
