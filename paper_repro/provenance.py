@@ -1,9 +1,12 @@
 """How a result was made: one flat dict every results CSV and figure records.
 
-``collect(**extra)`` returns the git sha (and whether the tree had uncommitted changes), the
-package, Python, torch and MuJoCo versions, the torch thread count, the machine (CPU model,
-core count, platform; no host name), the UTC date, plus whatever the caller adds (profile,
-seeds, episodes, wall time, ...).
+``collect(**extra)`` returns the git sha, and whether tracked files had uncommitted changes,
+of the code this process runs: both are taken when this module is first imported (every
+module that writes results imports it as it loads), so a job that runs for hours records
+the code it started with even if the checkout moves on meanwhile; ``git_sha_at_write`` is
+added when HEAD has moved since. Then the package, Python, torch and MuJoCo versions, the
+torch thread count, the machine (CPU model, core count, platform; no host name), the UTC
+date, plus whatever the caller adds (profile, seeds, episodes, wall time, ...).
 """
 
 from __future__ import annotations
@@ -57,9 +60,10 @@ def collect(**extra) -> dict:
         mujoco_version = "absent"
     from . import __version__
 
+    sha_now = git_sha()
     meta = {
-        "git_sha": git_sha(),
-        "git_dirty": git_dirty(),
+        "git_sha": CODE_SHA,
+        "git_dirty": CODE_DIRTY,
         "package_version": __version__,
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -70,5 +74,11 @@ def collect(**extra) -> dict:
         "platform": platform.platform(),
         "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
+    if sha_now != CODE_SHA:
+        meta["git_sha_at_write"] = sha_now
     meta.update(extra)
     return meta
+
+
+# the checkout's state when this process imported the package (the code it runs)
+CODE_SHA, CODE_DIRTY = git_sha(), git_dirty()
