@@ -14,14 +14,6 @@ from paper_repro import losses, nets
 H, DA, COND = 8, 3, 5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make(kind: str, cond_dim: int, dtype=torch.float64):
     torch.manual_seed(0)
     if kind == "unet":  # two levels, GroupNorm with 4 groups, a skip conv and an up-sampler

@@ -52,15 +52,6 @@ def obs_batch(b=3, image=False):
     return {k: torch.stack([ds[5 * i]["obs"][k] for i in range(b)]) for k in ds.obs_keys}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These models are tiny: one intra-op thread is faster and immune to a busy machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 class EchoNet(nn.Module):
     """``u(z, r, t, cond) = z``."""
 
