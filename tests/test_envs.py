@@ -153,13 +153,13 @@ def test_square_clearance_punishes_error(offset, succeeds, direction):
     """A nut released just above the peg drops on only when centred to within ~1 mm."""
     import mujoco
 
-    from paper_repro.envs import base, square
+    from paper_repro.envs import geometry, square
 
     env = envs.make("square", seed=0)
     env.reset()
     xy = np.add(square.PEG_POS, offset * np.array([np.cos(direction), np.sin(direction)]))
     z = env.knobs.peg_height + square.NUT_HALF_HEIGHT + 0.003
-    base.set_free_pose(env.model, env.data, "nut", (*xy, z), yaw=np.pi / 2)
+    geometry.set_free_pose(env.model, env.data, "nut", (*xy, z), yaw=np.pi / 2)
     mujoco.mj_forward(env.model, env.data)
     away = np.array([-0.25, 0.25, 0.3, 0.0, 0.0], np.float32)  # gripper out of the way
     for _ in range(40):
@@ -170,10 +170,10 @@ def test_square_clearance_punishes_error(offset, succeeds, direction):
 
 def test_transport_needs_both_grippers():
     """robot1 cannot reach the bar's start, robot0 cannot get the bar's centre into the bin."""
-    from paper_repro.envs import base, transport
+    from paper_repro.envs import scene, transport
 
     spec = envs.make("transport").action_spec()
-    reach = base.PALM_HALF[1]  # farthest any part of a gripper sticks out from its eef
+    reach = scene.PALM_HALF[1]  # farthest any part of a gripper sticks out from its eef
     assert spec.minimum[6] - reach > max(transport.BAR_Y_RANGE) + transport.BAR_HALF[0]
     bin_start = transport.BIN_POS[1] - transport.BIN_HALF[1]
     assert spec.maximum[1] + transport.BAR_HALF[0] < bin_start  # even holding the bar's end
@@ -181,13 +181,13 @@ def test_transport_needs_both_grippers():
 
 def test_lift_expert_is_multimodal():
     """The expert grasps across either face axis: wrist-vs-cube yaw (mod pi) takes two values."""
-    from paper_repro.envs import base
+    from paper_repro.envs import geometry
 
     env = envs.make("lift")
     modes = set()
     for seed in range(8):
         ts = env.reset(seed=seed)
-        cube_yaw = base.quat_to_yaw(env.cube_pose()[3:])
+        cube_yaw = geometry.quat_to_yaw(env.cube_pose()[3:])
         expert = envs.scripted_expert(env, seed=[seed, 1])
         while not ts.last():
             action = expert(ts)

@@ -125,13 +125,13 @@ def test_pink_expert_and_phases():
 
 def test_pick_place_expert_is_multimodal():
     """The expert closes across either face axis: wrist-vs-block yaw (mod pi) takes 2 values."""
-    from paper_repro.envs import base
+    from paper_repro.envs import geometry
 
     env = envs.make("pick_place_color")
     modes = set()
     for seed in range(8):
         ts = env.reset(seed=seed)
-        block_yaw = base.quat_to_yaw(env.block_pose()[3:])
+        block_yaw = geometry.quat_to_yaw(env.block_pose()[3:])
         expert = envs.scripted_expert(env, seed=[seed, 1])
         action = expert(ts)
         while action[4] < 0.5:  # up to the first closing command: the grasp yaw is set

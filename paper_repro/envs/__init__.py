@@ -7,6 +7,13 @@
         ts = env.step(expert(ts))
     env.is_success()
 
+Modules: ``base`` (:class:`~base.ManipulationEnv`, the task registry, the control rate),
+``scene`` (MJCF builders: table, cameras, free bodies, bins, the floating gripper and its
+physical constants), ``gripper`` (the runtime :class:`~gripper.Gripper` bindings),
+``geometry`` (yaw / quaternion / planar pose helpers, free-body poses), ``primitives``
+(the scripted experts' motion primitives), one module per task (``lift``, ``can``,
+``square``, ``transport``, ``pick_place_color``, ``fabric_fold``) and ``filmstrip``.
+
 To add a task: write ``envs/<task>.py`` with a :class:`base.ManipulationEnv` subclass decorated
 ``@register("<task>")`` (imitate ``lift.py``), and add its module name to ``_TASK_MODULES``.
 
@@ -18,12 +25,15 @@ ever a training demonstration.
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable
 
-import dm_env
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless by default; must precede mujoco/dm_control
 
-from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register
+import dm_env  # noqa: E402
+import numpy as np  # noqa: E402
+
+from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register  # noqa: E402
 
 DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
 EVAL_SEED_OFFSET = 1_000_000  # evaluation episode seeds start here

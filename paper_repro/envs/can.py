@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, geometry, primitives, scene
 
 CAN_RADIUS = 0.025  # m
 CAN_HALF_HEIGHT = 0.04  # m
@@ -53,30 +53,30 @@ class Can(base.ManipulationEnv):
 
     def _build(self, root):
         k = self.knobs
-        base.add_bin(root, "source_bin", SOURCE_BIN, (k.source_half, k.source_half),
-                     k.wall_height)
-        base.add_bin(root, "target_bin", TARGET_BIN, (k.target_half, k.target_half),
-                     k.wall_height, rgba=(0.2, 0.45, 0.25, 1))
-        base.add_free_body(root, "can", [dict(
+        scene.add_bin(root, "source_bin", SOURCE_BIN, (k.source_half, k.source_half),
+                      k.wall_height)
+        scene.add_bin(root, "target_bin", TARGET_BIN, (k.target_half, k.target_half),
+                      k.wall_height, rgba=(0.2, 0.45, 0.25, 1))
+        scene.add_free_body(root, "can", [dict(
             type="cylinder", size=(k.can_radius, k.can_half_height), density=500,
             rgba=(0.75, 0.75, 0.2, 1), condim=4, friction=(1.0, 0.01, 0.0005))])
-        spec = base.GripperSpec("robot0", home=(-0.1, 0.0, 0.22), low=(-0.25, -0.3, 0.015),
-                                high=(0.25, 0.3, 0.35))
-        return [base.add_gripper(root, spec)]
+        spec = scene.GripperSpec("robot0", home=(-0.1, 0.0, 0.22), low=(-0.25, -0.3, 0.015),
+                                 high=(0.25, 0.3, 0.35))
+        return [scene.add_gripper(root, spec)]
 
     def _init_episode(self, rng):
         k = self.knobs
         r = k.source_half - k.start_margin
         xy = np.add(SOURCE_BIN, rng.uniform(-r, r, 2))
-        base.set_free_pose(self.model, self.data, "can", (*xy, k.can_half_height),
-                           rng.uniform(-math.pi, math.pi))
+        geometry.set_free_pose(self.model, self.data, "can", (*xy, k.can_half_height),
+                               rng.uniform(-math.pi, math.pi))
 
     def can_pose(self) -> np.ndarray:
-        return base.free_pose(self.model, self.data, "can")
+        return geometry.free_pose(self.model, self.data, "can")
 
     def _object_obs(self):
         p = self.can_pose()
-        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return geometry.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         k = self.knobs
@@ -101,7 +101,7 @@ class Can(base.ManipulationEnv):
         grasp = np.array([*(p[:2] + rng.uniform(-0.002, 0.002, 2)),
                           k.can_half_height + rng.uniform(0.0, 0.01), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
-        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
+        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng)
         # carry: up, over the arc apex (beside the straight line), down over the target bin
         slack = k.target_half - k.can_radius - 0.012
         place_xy = np.add(TARGET_BIN, rng.uniform(-slack, slack, 2))
@@ -113,5 +113,5 @@ class Can(base.ManipulationEnv):
         above = np.array([*place[:2], k.wall_height + k.can_half_height + 0.05, place[3]])
         pts = [grasp, lift, apex, above]
         for a, b in zip(pts[:-1], pts[1:], strict=True):
-            yield from base.move(a, b, 1.0, base.travel_time(a, b, speed))
-        yield from base.lower_and_release(self, above, place, speed, rng)
+            yield from primitives.move(a, b, 1.0, primitives.travel_time(a, b, speed))
+        yield from primitives.lower_and_release(self, above, place, speed, rng)

@@ -48,7 +48,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, primitives, scene
 
 CLOTH_COUNT = 5  # vertices per side (25 vertices, 75 dofs)
 CLOTH_SIZE = 0.18  # m, side length of the square cloth
@@ -127,15 +127,15 @@ class FabricFold(base.ManipulationEnv):
         cloth.contact.solref = (0.01, 1)
         cloth.edge.equality = "true"
         cloth.edge.damping = 0.01
-        tip = (0.0, 0.0, -base.FINGER_HALF[2])
+        tip = (0.0, 0.0, -scene.FINGER_HALF[2])
         specs = [
-            base.GripperSpec("robot0", home=(-0.2, 0.16, 0.2), low=(-0.3, -0.06, 0.015),
-                             high=(0.25, 0.35, 0.3), home_yaw=math.pi / 2),
-            base.GripperSpec("robot1", home=(-0.2, -0.16, 0.2), low=(-0.3, -0.35, 0.015),
-                             high=(0.25, 0.06, 0.3), home_yaw=math.pi / 2),
+            scene.GripperSpec("robot0", home=(-0.2, 0.16, 0.2), low=(-0.3, -0.06, 0.015),
+                              high=(0.25, 0.35, 0.3), home_yaw=math.pi / 2),
+            scene.GripperSpec("robot1", home=(-0.2, -0.16, 0.2), low=(-0.3, -0.35, 0.015),
+                              high=(0.25, 0.06, 0.3), home_yaw=math.pi / 2),
         ]
         for spec, rgba in zip(specs, ((0.2, 0.25, 0.3, 1), (0.3, 0.22, 0.2, 1)), strict=True):
-            base.add_gripper(root, spec, rgba=rgba)
+            scene.add_gripper(root, spec, rgba=rgba)
             root.find("body", spec.name).add("site", name=f"{spec.name}_tip", pos=tip,
                                              size=(0.003,), group=4)
             for k in range(n * n):
@@ -236,7 +236,7 @@ class FabricFold(base.ManipulationEnv):
         g0, g1 = self.grippers
         n = CLOTH_COUNT
         speed = rng.uniform(0.15, 0.3)
-        z_grasp = CLOTH_RADIUS + base.FINGER_HALF[2]  # fingertip point on the vertex
+        z_grasp = CLOTH_RADIUS + scene.FINGER_HALF[2]  # fingertip point on the vertex
         u, yaw_c = self._cloth_frame()
 
         def grasp(gripper: int, start, j: int, lift: float):
@@ -246,20 +246,17 @@ class FabricFold(base.ManipulationEnv):
             at = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
                            z_grasp + rng.uniform(0.0, 0.003), yaw])
             pre = at + [0.0, 0.0, rng.uniform(0.06, 0.1), 0.0]
-            yield from base.move(start, pre, 0.0, base.travel_time(start, pre, speed))
-            yield from base.move(pre, at, 0.0, base.travel_time(pre, at, speed * 0.6))
-            yield from base.wait_until_reached(self, gripper, at, 0.0)
-            yield from base.grip_to(at, 0.0, 1.0, rng.uniform(0.25, 0.4))
-            yield from base.hold(at, 1.0, 0.15)
+            yield from primitives.approach_and_close(self, gripper, start, pre, at, speed, rng,
+                                                     close_time=(0.25, 0.4), settle=0.15)
             up = at + [0.0, 0.0, lift, 0.0]
-            yield from base.move(at, up, 1.0, 0.5)
+            yield from primitives.move(at, up, 1.0, 0.5)
 
         s0, s1 = g0.pose(self.data), g1.pose(self.data)
         lift0, lift1 = rng.uniform(0.03, 0.06, 2)
-        yield from base.parallel(grasp(0, s0, n - 1, lift0), base.hold(s1, 0.0, 0.5))
+        yield from primitives.parallel(grasp(0, s0, n - 1, lift0), primitives.hold(s1, 0.0, 0.5))
         # robot1 takes the right corner while robot0 holds the left one up
-        yield from base.parallel(base.hold(self._last_target(0), 1.0, 0.0),
-                                 grasp(1, s1, 0, lift1))
+        yield from primitives.parallel(primitives.hold(self._last_target(0), 1.0, 0.0),
+                                       grasp(1, s1, 0, lift1))
         yield from self._fold(rng, speed, u)
 
     def _last_target(self, gripper: int) -> np.ndarray:
@@ -274,7 +271,7 @@ class FabricFold(base.ManipulationEnv):
         p = self.vertices()
         h = FOLD_HEIGHTS[rng.integers(2)] + rng.uniform(-0.01, 0.01)
         taut = rng.uniform(0.004, 0.012)  # m, pull past the far edge to flatten the top layer
-        z_place = 3 * CLOTH_RADIUS + base.FINGER_HALF[2] + rng.uniform(0.0, 0.003)
+        z_place = 3 * CLOTH_RADIUS + scene.FINGER_HALF[2] + rng.uniform(0.0, 0.003)
         plans = []
         for i, j in ((0, n - 1), (1, 0)):
             start = self._last_target(i)
@@ -283,19 +280,19 @@ class FabricFold(base.ManipulationEnv):
             above = np.array([*(goal_xy - 0.02 * u), z_place + 0.03, start[3]])
             place = np.array([*goal_xy, z_place, start[3]])
             plans.append((start, mid, above, place))
-        t1 = max(base.travel_time(s, m, speed) for s, m, _, _ in plans)
-        t2 = max(base.travel_time(m, a, speed) for _, m, a, _ in plans)
+        t1 = max(primitives.travel_time(s, m, speed) for s, m, _, _ in plans)
+        t2 = max(primitives.travel_time(m, a, speed) for _, m, a, _ in plans)
         t3 = 0.5
         release = rng.uniform(0.25, 0.4)
 
         def carry(start, mid, above, place):
-            yield from base.move(start, mid, 1.0, t1)
-            yield from base.move(mid, above, 1.0, t2)
-            yield from base.move(above, place, 1.0, t3)
-            yield from base.hold(place, 1.0, 0.2)
-            yield from base.grip_to(place, 1.0, 0.0, release)
+            yield from primitives.move(start, mid, 1.0, t1)
+            yield from primitives.move(mid, above, 1.0, t2)
+            yield from primitives.move(above, place, 1.0, t3)
+            yield from primitives.hold(place, 1.0, 0.2)
+            yield from primitives.grip_to(place, 1.0, 0.0, release)
             retreat = place + [0.0, 0.0, 0.1, 0.0]
-            yield from base.move(place, retreat, 0.0, 0.6)
-            yield from base.hold(retreat, 0.0, 3.0)
+            yield from primitives.move(place, retreat, 0.0, 0.6)
+            yield from primitives.hold(retreat, 0.0, 3.0)
 
-        yield from base.parallel(*(carry(*plan) for plan in plans))
+        yield from primitives.parallel(*(carry(*plan) for plan in plans))

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, geometry, primitives, scene
 
 CUBE_HALF = 0.02  # m, half side of the cube
 CUBE_RANGE = 0.08  # m, cube x and y uniform in [-CUBE_RANGE, CUBE_RANGE]
@@ -41,42 +41,35 @@ class Lift(base.ManipulationEnv):
     def _build(self, root):
         k = self.knobs
         h = k.cube_half
-        base.add_free_body(root, "cube", [dict(type="box", size=(h, h, h),
-                                               rgba=(0.8, 0.15, 0.1, 1), density=800)])
-        spec = base.GripperSpec("robot0", home=(-0.1, 0.0, 0.2), low=(-0.25, -0.25, 0.015),
-                                high=(0.25, 0.25, 0.35))
-        return [base.add_gripper(root, spec)]
+        scene.add_free_body(root, "cube", [dict(type="box", size=(h, h, h),
+                                                rgba=(0.8, 0.15, 0.1, 1), density=800)])
+        spec = scene.GripperSpec("robot0", home=(-0.1, 0.0, 0.2), low=(-0.25, -0.25, 0.015),
+                                 high=(0.25, 0.25, 0.35))
+        return [scene.add_gripper(root, spec)]
 
     def _init_episode(self, rng):
         k = self.knobs
         xy = rng.uniform(-k.cube_range, k.cube_range, 2)
         yaw = rng.uniform(-math.pi / 4, math.pi / 4)
-        base.set_free_pose(self.model, self.data, "cube", (*xy, k.cube_half), yaw)
+        geometry.set_free_pose(self.model, self.data, "cube", (*xy, k.cube_half), yaw)
 
     def cube_pose(self) -> np.ndarray:
-        return base.free_pose(self.model, self.data, "cube")
+        return geometry.free_pose(self.model, self.data, "cube")
 
     def _object_obs(self):
         p = self.cube_pose()
-        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return geometry.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         lifted = self.cube_pose()[2] > self.knobs.lift_height
         return bool(lifted and self.grippers[0].touching(self.data, self.geom_ids("cube")) == 2)
 
     def make_expert(self, rng):
-        g = self.grippers[0]
         p = self.cube_pose()
-        yaw0 = base.quat_to_yaw(p[3:])
-        face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
-        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2), key=abs)
-        speed = rng.uniform(0.15, 0.35)
-        start = g.pose(self.data)
-        grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
-                          max(p[2], base.FINGER_HALF[2] + 0.004) + rng.uniform(0, 0.006), yaw])
-        pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.05, 0.12), 0.0]
-        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
+        z = max(p[2], scene.FINGER_HALF[2] + 0.004)  # pads clear of the table
+        grasp, speed = yield from primitives.grasp_box(self, p, z, z_noise=(0, 0.006),
+                                                       pre_height=(0.05, 0.12), rng=rng)
         up = np.array([*(grasp[:2] + rng.uniform(-0.05, 0.05, 2)),
-                       rng.uniform(0.18, 0.25), yaw + rng.uniform(-0.3, 0.3)])
-        yield from base.move(grasp, up, 1.0, base.travel_time(grasp, up, speed))
-        yield from base.hold(up, 1.0, 1.0)
+                       rng.uniform(0.18, 0.25), grasp[3] + rng.uniform(-0.3, 0.3)])
+        yield from primitives.move(grasp, up, 1.0, primitives.travel_time(grasp, up, speed))
+        yield from primitives.hold(up, 1.0, 1.0)

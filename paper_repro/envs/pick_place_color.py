@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, geometry, primitives, scene
 
 COLORS = {  # RGB in [0, 1]; pink differs from orange by ~0.8 in blue, from black by > 1
     "black": (0.06, 0.06, 0.06),
@@ -97,7 +97,7 @@ class PickPlaceColor(base.ManipulationEnv):
 
     def _build(self, root):
         hx, hy, hz = BLOCK_HALF
-        base.add_free_body(root, "block", [dict(
+        scene.add_free_body(root, "block", [dict(
             type="box", size=(hx, hy, hz), density=500, rgba=(*COLORS["black"], 1),
             condim=4, friction=(1.0, 0.01, 0.0005))])
         plate = root.worldbody.add("body", name="plate", mocap=True, pos=(0, 0, 0))
@@ -118,12 +118,12 @@ class PickPlaceColor(base.ManipulationEnv):
         table = root.find("geom", "table")
         table.material = "table_plain"
         table.rgba = None  # the material's colour applies (set per episode)
-        spec = base.GripperSpec("robot0", home=(-0.24, 0.0, 0.18), low=(-0.3, -0.25, 0.015),
-                                high=(0.25, 0.25, 0.35))
-        base.add_gripper(root, spec)
+        spec = scene.GripperSpec("robot0", home=(-0.24, 0.0, 0.18), low=(-0.3, -0.25, 0.015),
+                                 high=(0.25, 0.25, 0.35))
+        scene.add_gripper(root, spec)
         wrist = root.find("camera", "robot0_eye_in_hand")  # below the palm, tilted forward
         wrist.pos = WRIST_POS
-        wrist.xyaxes = base.look_at(WRIST_POS, WRIST_TARGET)
+        wrist.xyaxes = scene.look_at(WRIST_POS, WRIST_TARGET)
         wrist.fovy = FISHEYE_FOVY
         return [spec]
 
@@ -145,8 +145,8 @@ class PickPlaceColor(base.ManipulationEnv):
             block, plate = rng.uniform((-rx, -ry), (rx, ry), (2, 2))
             if np.linalg.norm(block - plate) >= k.min_separation:
                 break
-        base.set_free_pose(self.model, self.data, "block", (*block, BLOCK_HALF[2]),
-                           rng.uniform(-math.pi / 4, math.pi / 4))
+        geometry.set_free_pose(self.model, self.data, "block", (*block, BLOCK_HALF[2]),
+                               rng.uniform(-math.pi / 4, math.pi / 4))
         self.data.mocap_pos[self._plate] = (*plate, 0.0)
 
     def _randomize_appearance(self, rng) -> None:
@@ -182,14 +182,14 @@ class PickPlaceColor(base.ManipulationEnv):
 
     # -- state ----------------------------------------------------------------------------
     def block_pose(self) -> np.ndarray:
-        return base.free_pose(self.model, self.data, "block")
+        return geometry.free_pose(self.model, self.data, "block")
 
     def plate_xy(self) -> np.ndarray:
         return self.data.mocap_pos[self._plate, :2].copy()
 
     def _object_obs(self):
         p = self.block_pose()
-        obs = base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        obs = geometry.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
         return np.concatenate([obs, self.plate_xy()])
 
     def _observe(self):
@@ -222,21 +222,15 @@ class PickPlaceColor(base.ManipulationEnv):
     def make_expert(self, rng):
         g = self.grippers[0]
         p = self.block_pose()
-        yaw0 = base.quat_to_yaw(p[3:])
-        face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
-        yaw = min(base.grasp_yaws(yaw0 + face * math.pi / 2), key=abs)
-        speed = rng.uniform(0.15, 0.35)
-        start = g.pose(self.data)
-        grasp = np.array([*(p[:2] + rng.uniform(-0.003, 0.003, 2)),
-                          p[2] + rng.uniform(-0.004, 0.006), yaw])
-        pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(0.06, 0.12), 0.0]
-        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng)
+        grasp, speed = yield from primitives.grasp_box(self, p, p[2], z_noise=(-0.004, 0.006),
+                                                       pre_height=(0.06, 0.12), rng=rng)
         # carry over the plate at a random height and set the block down near its centre
         cur = np.array([*g.eef_pos(self.data)[:2], g.yaw(self.data)])
         p = self.block_pose()
         block_goal = np.array([*(self.plate_xy() + rng.uniform(-0.008, 0.008, 2)),
-                               base.quat_to_yaw(p[3:]) + rng.uniform(-0.3, 0.3)])
-        goal = base.gripper_goal(cur, np.array([*p[:2], base.quat_to_yaw(p[3:])]), block_goal)
+                               geometry.quat_to_yaw(p[3:]) + rng.uniform(-0.3, 0.3)])
+        goal = geometry.gripper_goal(cur, np.array([*p[:2], geometry.quat_to_yaw(p[3:])]),
+                                     block_goal)
         dz = g.eef_pos(self.data)[2] - p[2]  # grasp point above the block centre
         z_carry = rng.uniform(0.1, 0.18)
         up = np.array([*grasp[:2], z_carry, grasp[3]])
@@ -244,5 +238,5 @@ class PickPlaceColor(base.ManipulationEnv):
         place = np.array([*goal[:2], 2 * PLATE_HALF_HEIGHT + BLOCK_HALF[2] + dz
                           + rng.uniform(0.002, 0.006), goal[2]])
         for a, b in ((grasp, up), (up, above)):
-            yield from base.move(a, b, 1.0, base.travel_time(a, b, speed))
-        yield from base.lower_and_release(self, above, place, speed, rng)
+            yield from primitives.move(a, b, 1.0, primitives.travel_time(a, b, speed))
+        yield from primitives.lower_and_release(self, above, place, speed, rng)

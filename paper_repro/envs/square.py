@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, geometry, primitives, scene
 
 CLEARANCE = 0.001  # m, per side between the nut hole and the peg
 PEG_HALF = 0.015  # m, half side of the square peg
@@ -70,27 +70,27 @@ class Square(base.ManipulationEnv):
                           size=(HANDLE_LENGTH / 2, HANDLE_HALF_WIDTH, h * 0.8)))
         for g in geoms:
             g.update(rgba=(0.75, 0.45, 0.1, 1), density=500)
-        base.add_free_body(root, "nut", geoms)
-        spec = base.GripperSpec("robot0", home=(-0.05, 0.0, 0.22), low=(-0.3, -0.3, 0.015),
-                                high=(0.3, 0.3, 0.35))
-        return [base.add_gripper(root, spec)]
+        scene.add_free_body(root, "nut", geoms)
+        spec = scene.GripperSpec("robot0", home=(-0.05, 0.0, 0.22), low=(-0.3, -0.3, 0.015),
+                                 high=(0.3, 0.3, 0.35))
+        return [scene.add_gripper(root, spec)]
 
     def _init_episode(self, rng):
         k = self.knobs
         pos = (rng.uniform(*k.nut_x_range), rng.uniform(*k.nut_y_range), NUT_HALF_HEIGHT)
-        base.set_free_pose(self.model, self.data, "nut", pos, rng.uniform(-math.pi, math.pi))
+        geometry.set_free_pose(self.model, self.data, "nut", pos, rng.uniform(-math.pi, math.pi))
 
     def nut_pose(self) -> np.ndarray:
-        return base.free_pose(self.model, self.data, "nut")
+        return geometry.free_pose(self.model, self.data, "nut")
 
     def nut_planar(self) -> np.ndarray:
         """Nut ``(x, y, yaw)``."""
         p = self.nut_pose()
-        return np.array([p[0], p[1], base.quat_to_yaw(p[3:])])
+        return np.array([p[0], p[1], geometry.quat_to_yaw(p[3:])])
 
     def _object_obs(self):
         p = self.nut_pose()
-        return base.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
+        return geometry.pose_obs(p[:3], p[3:], self.grippers[0].eef_pos(self.data))
 
     def is_success(self) -> bool:
         p = self.nut_pose()
@@ -104,53 +104,51 @@ class Square(base.ManipulationEnv):
         speed = rng.uniform(0.15, 0.3)
         # grasp the handle across its width at a random distance from the hole centre
         d = k.peg_half + k.clearance + NUT_WALL + HANDLE_LENGTH * rng.uniform(0.45, 0.75)
-        yaws = base.grasp_yaws(nut[2] + math.pi / 2)
+        yaws = primitives.grasp_yaws(nut[2] + math.pi / 2)
         yaw = yaws[rng.integers(len(yaws))]
-        gxy = base.planar_compose(nut, (d, 0.0, 0.0))[:2]
+        gxy = geometry.planar_compose(nut, (d, 0.0, 0.0))[:2]
         start = g.pose(self.data)
-        grasp = np.array([*gxy, base.FINGER_HALF[2] + 0.003 + rng.uniform(0, 0.004), yaw])
+        grasp = np.array([*gxy, scene.FINGER_HALF[2] + 0.003 + rng.uniform(0, 0.004), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.06, 0.12), 0.0]
-        yield from base.approach_and_close(self, 0, start, pre, grasp, speed, rng, tol=0.003)
+        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng, tol=0.003)
         lift = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
-        yield from base.move(grasp, lift, 1.0, base.travel_time(grasp, lift, speed))
+        yield from primitives.move(grasp, lift, 1.0, primitives.travel_time(grasp, lift, speed))
         # one of the nut orientations that fit the peg (mode), within the wrist's range
         cur = np.array([*lift[:2], g.yaw(self.data)])
         options = []
         for m in range(4):
             nut_goal = np.array([*PEG_POS, m * math.pi / 2])
-            goal = base.gripper_goal(cur, self.nut_planar(), nut_goal)
-            if abs(goal[2]) < base.YAW_LIMIT - 0.2:
+            goal = geometry.gripper_goal(cur, self.nut_planar(), nut_goal)
+            if abs(goal[2]) < scene.YAW_LIMIT - 0.2:
                 options.append((nut_goal, goal))
         nut_goal, goal = options[rng.integers(len(options))]
         dz = g.eef_pos(self.data)[2] - self.nut_pose()[2]  # nut centre below the eef
         hover = np.array([*goal[:2], k.peg_height + NUT_HALF_HEIGHT + dz
                           + rng.uniform(0.015, 0.035), goal[2]])
-        yield from base.move(lift, hover, 1.0, base.travel_time(lift, hover, speed))
+        yield from primitives.move(lift, hover, 1.0, primitives.travel_time(lift, hover, speed))
         # closed-loop alignment from the measured nut pose, then down over the peg top
         hover = yield from self._align(hover, nut_goal, steps=30)
         engaged = hover.copy()
         engaged[2] = k.peg_height - 0.015 + NUT_HALF_HEIGHT + dz  # walls 1.5 cm over the peg
-        yield from base.move(hover, engaged, 1.0, rng.uniform(0.6, 1.0))
+        yield from primitives.move(hover, engaged, 1.0, rng.uniform(0.6, 1.0))
         engaged = yield from self._align(engaged, nut_goal, steps=6)
         down = engaged.copy()  # slide the nut down the peg, release it just above the table
         down[2] = NUT_HALF_HEIGHT + dz + rng.uniform(0.006, 0.012)
-        yield from base.move(engaged, down, 1.0, base.travel_time(engaged, down, speed * 0.4))
-        yield from base.grip_to(down, 1.0, 0.0, rng.uniform(0.2, 0.35))
-        retreat = down + [0.0, 0.0, rng.uniform(0.08, 0.12), 0.0]
-        yield from base.move(down, retreat, 0.0, base.travel_time(down, retreat, speed))
-        yield from base.hold(retreat, 0.0, 2.0)
+        yield from primitives.move(engaged, down, 1.0,
+                                   primitives.travel_time(engaged, down, speed * 0.4))
+        yield from primitives.release_and_retreat(down, speed, rng, rise=(0.08, 0.12))
 
     def _align(self, target, nut_goal, steps: int):
         """Servo the gripper until the held nut's (x, y, yaw) matches ``nut_goal``."""
         target = np.array(target, float)
         for _ in range(steps):
             err = nut_goal - self.nut_planar()
-            err[2] = base.wrap_angle(err[2])
+            err[2] = geometry.wrap_angle(err[2])
             if np.linalg.norm(err[:2]) < 3e-4 and abs(err[2]) < 0.01:
                 break
             g = self.grippers[0]
             cur = np.array([*g.eef_pos(self.data)[:2], g.yaw(self.data)])
-            want = base.gripper_goal(cur, self.nut_planar(), nut_goal)
+            want = geometry.gripper_goal(cur, self.nut_planar(), nut_goal)
             target[[0, 1, 3]] += 0.7 * (want - target[[0, 1, 3]])
             yield np.array([*target, 1.0])
         return target

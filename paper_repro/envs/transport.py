@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base
+from paper_repro.envs import base, geometry, primitives, scene
 
 BAR_HALF = (0.09, 0.015, 0.015)  # m, bar half extents (long axis = bar's local x)
 BAR_X_RANGE = (-0.08, 0.08)  # m, bar start x
@@ -55,33 +55,33 @@ class Transport(base.ManipulationEnv):
 
     def _build(self, root):
         k = self.knobs
-        base.add_bin(root, "target_bin", BIN_POS, k.bin_half, k.wall_height,
-                     rgba=(0.2, 0.45, 0.25, 1))
-        base.add_free_body(root, "bar", [dict(type="box", size=BAR_HALF, density=500,
-                                              rgba=(0.2, 0.35, 0.8, 1))])
+        scene.add_bin(root, "target_bin", BIN_POS, k.bin_half, k.wall_height,
+                      rgba=(0.2, 0.45, 0.25, 1))
+        scene.add_free_body(root, "bar", [dict(type="box", size=BAR_HALF, density=500,
+                                               rgba=(0.2, 0.35, 0.8, 1))])
         r = k.handover_reach
         specs = [
-            base.GripperSpec("robot0", home=(-0.1, -0.3, 0.22), low=(-0.25, -0.45, 0.015),
-                             high=(0.25, r, 0.35), home_yaw=math.pi / 2),
-            base.GripperSpec("robot1", home=(-0.1, 0.3, 0.22), low=(-0.25, -r, 0.015),
-                             high=(0.25, 0.45, 0.35), home_yaw=-math.pi / 2),
+            scene.GripperSpec("robot0", home=(-0.1, -0.3, 0.22), low=(-0.25, -0.45, 0.015),
+                              high=(0.25, r, 0.35), home_yaw=math.pi / 2),
+            scene.GripperSpec("robot1", home=(-0.1, 0.3, 0.22), low=(-0.25, -r, 0.015),
+                              high=(0.25, 0.45, 0.35), home_yaw=-math.pi / 2),
         ]
-        base.add_gripper(root, specs[0], rgba=(0.2, 0.25, 0.3, 1))
-        base.add_gripper(root, specs[1], rgba=(0.3, 0.22, 0.2, 1))
+        scene.add_gripper(root, specs[0], rgba=(0.2, 0.25, 0.3, 1))
+        scene.add_gripper(root, specs[1], rgba=(0.3, 0.22, 0.2, 1))
         return specs
 
     def _init_episode(self, rng):
         k = self.knobs
         pos = (rng.uniform(*k.bar_x_range), rng.uniform(*k.bar_y_range), BAR_HALF[2])
         yaw = math.pi / 2 + rng.uniform(-k.bar_yaw_range, k.bar_yaw_range)
-        base.set_free_pose(self.model, self.data, "bar", pos, yaw)
+        geometry.set_free_pose(self.model, self.data, "bar", pos, yaw)
 
     def bar_pose(self) -> np.ndarray:
-        return base.free_pose(self.model, self.data, "bar")
+        return geometry.free_pose(self.model, self.data, "bar")
 
     def bar_planar(self) -> np.ndarray:
         p = self.bar_pose()
-        return np.array([p[0], p[1], base.quat_to_yaw(p[3:])])
+        return np.array([p[0], p[1], geometry.quat_to_yaw(p[3:])])
 
     def _object_obs(self):
         p = self.bar_pose()
@@ -104,18 +104,23 @@ class Transport(base.ManipulationEnv):
         u = np.array([math.cos(yaw), math.sin(yaw)])
         return u if u[1] >= 0 else -u
 
+    def _half_grasp(self, g, side: float, z: float, rng) -> np.ndarray:
+        """Grasp pose (4,) for gripper ``g`` across the bar's width, 3.5-6.5 cm from its centre
+        along its long axis towards -y (``side`` -1) or +y (+1), at height ``z`` + 0-4 mm, with
+        the fitting wrist yaw nearest ``g``'s current one."""
+        bar = self.bar_planar()
+        u = self._axis_to_plus_y(bar[2])
+        s = rng.uniform(0.035, 0.065)
+        yaw = min(primitives.grasp_yaws(bar[2] + math.pi / 2),
+                  key=lambda y: abs(y - g.yaw(self.data)))
+        return np.array([*(bar[:2] + side * s * u), z + rng.uniform(0, 0.004), yaw])
+
     def make_expert(self, rng):
         k = self.knobs
         g0, g1 = self.grippers
         speed = rng.uniform(0.18, 0.32)
-        bar = self.bar_planar()
-        u = self._axis_to_plus_y(bar[2])
         # robot0: grasp the bar's -y half across its width
-        s0 = rng.uniform(0.035, 0.065)
-        yaw0 = min(base.grasp_yaws(bar[2] + math.pi / 2),
-                   key=lambda y: abs(y - g0.yaw(self.data)))
-        grasp0 = np.array([*(bar[:2] - s0 * u), base.FINGER_HALF[2] + 0.004
-                           + rng.uniform(0, 0.004), yaw0])
+        grasp0 = self._half_grasp(g0, -1.0, scene.FINGER_HALF[2] + 0.004, rng)
         pre0 = grasp0 + [0.0, 0.0, rng.uniform(0.06, 0.12), 0.0]
         start0, start1 = g0.pose(self.data), g1.pose(self.data)
         # handover spot (mode: low or high) and robot1's ready pose above its side of it
@@ -124,54 +129,51 @@ class Transport(base.ManipulationEnv):
                          math.pi / 2 + rng.uniform(-0.15, 0.15)])
         ready1 = np.array([hand[0], k.handover_reach + 0.06, z_h + 0.1, start1[3]])
 
-        pick0 = base.approach_and_close(self, 0, start0, pre0, grasp0, speed, rng)
-        idle1 = base.move(start1, ready1, 0.0, base.travel_time(start1, ready1, speed))
-        yield from base.parallel(pick0, idle1)
+        pick0 = primitives.approach_and_close(self, 0, start0, pre0, grasp0, speed, rng)
+        idle1 = primitives.move(start1, ready1, 0.0, primitives.travel_time(start1, ready1, speed))
+        yield from primitives.parallel(pick0, idle1)
         # robot0 brings the bar to the handover spot
         lift0 = grasp0 + [0.0, 0.0, 0.08, 0.0]
-        yield from base.parallel(base.move(grasp0, lift0, 1.0, 0.6), base.hold(ready1, 0.0, 0.6))
+        yield from primitives.parallel(primitives.move(grasp0, lift0, 1.0, 0.6),
+                                       primitives.hold(ready1, 0.0, 0.6))
         cur0 = np.array([*g0.eef_pos(self.data)[:2], g0.yaw(self.data)])
-        goal0 = base.gripper_goal(cur0, self.bar_planar(), hand)
+        goal0 = geometry.gripper_goal(cur0, self.bar_planar(), hand)
         dz0 = g0.eef_pos(self.data)[2] - self.bar_pose()[2]
         at0 = np.array([*goal0[:2], z_h + dz0, goal0[2]])
-        t = base.travel_time(lift0, at0, speed)
-        yield from base.parallel(base.move(lift0, at0, 1.0, t), base.hold(ready1, 0.0, t))
-        yield from base.parallel(base.hold(at0, 1.0, 0.3), base.hold(ready1, 0.0, 0.3))
+        t = primitives.travel_time(lift0, at0, speed)
+        yield from primitives.parallel(primitives.move(lift0, at0, 1.0, t),
+                                       primitives.hold(ready1, 0.0, t))
+        yield from primitives.parallel(primitives.hold(at0, 1.0, 0.3),
+                                       primitives.hold(ready1, 0.0, 0.3))
         # robot1 grasps the bar's +y half from above
-        bar = self.bar_planar()
-        u = self._axis_to_plus_y(bar[2])
-        s1 = rng.uniform(0.035, 0.065)
-        yaw1 = min(base.grasp_yaws(bar[2] + math.pi / 2),
-                   key=lambda y: abs(y - g1.yaw(self.data)))
-        grasp1 = np.array([*(bar[:2] + s1 * u), self.bar_pose()[2] + 0.012
-                           + rng.uniform(0, 0.004), yaw1])
+        grasp1 = self._half_grasp(g1, 1.0, self.bar_pose()[2] + 0.012, rng)
         pre1 = grasp1 + [0.0, 0.0, 0.07, 0.0]
 
-        take1 = base.approach_and_close(self, 1, ready1, pre1, grasp1, speed, rng)
-        yield from base.parallel(base.hold(at0, 1.0, 0.0), take1)
+        take1 = primitives.approach_and_close(self, 1, ready1, pre1, grasp1, speed, rng)
+        yield from primitives.parallel(primitives.hold(at0, 1.0, 0.0), take1)
         release = rng.uniform(0.25, 0.4)
-        yield from base.parallel(base.grip_to(at0, 1.0, 0.0, release),
-                                 base.hold(grasp1, 1.0, release))
+        yield from primitives.parallel(primitives.grip_to(at0, 1.0, 0.0, release),
+                                       primitives.hold(grasp1, 1.0, release))
         # robot0 backs off; robot1 carries the bar over the bin and sets it down
         away0 = np.array([at0[0], -0.2, at0[2] + 0.06, at0[3]])
         cur1 = np.array([*g1.eef_pos(self.data)[:2], g1.yaw(self.data)])
         bar_goal = np.array([*(np.add(BIN_POS, rng.uniform(-0.012, 0.012, 2))),
                              math.pi / 2 + rng.uniform(-0.08, 0.08)])
-        goal1 = base.gripper_goal(cur1, self.bar_planar(), bar_goal)
+        goal1 = geometry.gripper_goal(cur1, self.bar_planar(), bar_goal)
         dz1 = g1.eef_pos(self.data)[2] - self.bar_pose()[2]
         up1 = grasp1 + [0.0, 0.0, 0.05, 0.0]
         above1 = np.array([*goal1[:2], k.wall_height + BAR_HALF[2] + dz1 + 0.05, goal1[2]])
         place1 = np.array([*goal1[:2], BAR_HALF[2] + dz1 + 0.008, goal1[2]])
 
         def carry1():
-            yield from base.move(grasp1, up1, 1.0, 0.5)
-            yield from base.move(up1, above1, 1.0, base.travel_time(up1, above1, speed))
-            yield from base.move(above1, place1, 1.0,
-                                 base.travel_time(above1, place1, speed * 0.5))
-            yield from base.wait_until_reached(self, 1, place1, 1.0, tol=0.006, timeout=0.6)
-            yield from base.grip_to(place1, 1.0, 0.3, rng.uniform(0.2, 0.35))
+            yield from primitives.move(grasp1, up1, 1.0, 0.5)
+            yield from primitives.move(up1, above1, 1.0, primitives.travel_time(up1, above1, speed))
+            yield from primitives.move(above1, place1, 1.0,
+                                       primitives.travel_time(above1, place1, speed * 0.5))
+            yield from primitives.wait_until_reached(self, 1, place1, 1.0, tol=0.006, timeout=0.6)
+            yield from primitives.grip_to(place1, 1.0, 0.3, rng.uniform(0.2, 0.35))
             retreat = place1 + [0.0, 0.0, rng.uniform(0.08, 0.12), 0.0]
-            yield from base.move(place1, retreat, 0.3, 0.6)
-            yield from base.hold(retreat, 0.3, 2.0)
+            yield from primitives.move(place1, retreat, 0.3, 0.6)
+            yield from primitives.hold(retreat, 0.3, 2.0)
 
-        yield from base.parallel(base.move(at0, away0, 0.0, 0.8), carry1())
+        yield from primitives.parallel(primitives.move(at0, away0, 0.0, 0.8), carry1())

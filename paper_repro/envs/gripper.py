@@ -1,0 +1,82 @@
+"""The runtime gripper model: one :class:`Gripper` per gripper of a compiled model.
+
+A :class:`Gripper` binds the joint, actuator, site and pad ids of a gripper built by
+:func:`paper_repro.envs.scene.add_gripper` and maps an action ``(x, y, z, yaw, grip)`` (m, m,
+m, rad, ``[0, 1]`` with 0 open and 1 closed) to its six servo targets. It also reads the
+gripper's pose, finger positions, pad contacts and proprioceptive observations, and resets it.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from paper_repro.envs.scene import FINGER_CLOSED, FINGER_OPEN, YAW_LIMIT, GripperSpec
+
+GRIPPER_INIT_NOISE = 0.01  # m, uniform noise on the start position of each gripper
+
+
+class Gripper:
+    """Index bindings of one gripper in a compiled model; maps actions to servo targets."""
+
+    def __init__(self, model: mujoco.MjModel, spec: GripperSpec):
+        n = spec.name
+        self.spec = spec
+        self.body = model.body(n).id
+        self.site = model.site(f"{n}_eef").id
+        joints = [f"{n}_slidex", f"{n}_slidey", f"{n}_slidez", f"{n}_yaw",
+                  f"{n}_left_finger", f"{n}_right_finger"]
+        self.qpos = np.array([model.joint(j).qposadr[0] for j in joints])
+        self.qvel = np.array([model.joint(j).dofadr[0] for j in joints])
+        acts = [f"{n}_x", f"{n}_y", f"{n}_z", f"{n}_yaw", f"{n}_left_finger",
+                f"{n}_right_finger"]
+        self.act = np.array([model.actuator(a).id for a in acts])
+        self.pad_geoms = (model.geom(f"{n}_left_pad").id, model.geom(f"{n}_right_pad").id)
+        self.home = np.array(spec.home)
+        self.low = np.array([*spec.low, -YAW_LIMIT, 0.0])
+        self.high = np.array([*spec.high, YAW_LIMIT, 1.0])
+
+    def ctrl(self, action: np.ndarray) -> np.ndarray:
+        """Servo targets (6,) for an action ``(x, y, z, yaw, grip)`` (5,)."""
+        q_finger = FINGER_OPEN - action[4] * (FINGER_OPEN - FINGER_CLOSED)
+        return np.array([*(action[:3] - self.home), action[3], q_finger, q_finger])
+
+    def eef_pos(self, data) -> np.ndarray:
+        return data.site_xpos[self.site].copy()
+
+    def yaw(self, data) -> float:
+        return float(data.qpos[self.qpos[3]])
+
+    def pose(self, data) -> np.ndarray:
+        """Current ``(x, y, z, yaw)`` (4,) of the grasp point."""
+        return np.array([*self.eef_pos(data), self.yaw(data)])
+
+    def finger_qpos(self, data) -> np.ndarray:
+        """(2,) finger positions, robosuite sign convention (left +, right -)."""
+        q = data.qpos[self.qpos[4:]]
+        return np.array([q[0], -q[1]])
+
+    def touching(self, data, geom_ids) -> int:
+        """How many pads (0, 1, 2) touch any geom in ``geom_ids``."""
+        ids = set(geom_ids)
+        touched = set()
+        for c in data.contact[: data.ncon]:
+            for pad, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
+                if pad in self.pad_geoms and other in ids:
+                    touched.add(pad)
+        return len(touched)
+
+    def obs(self, data, i: int) -> dict[str, np.ndarray]:
+        quat = data.xquat[self.body]  # w, x, y, z
+        return {
+            f"robot{i}_eef_pos": self.eef_pos(data),
+            f"robot{i}_eef_quat": np.array([quat[1], quat[2], quat[3], quat[0]]),  # x, y, z, w
+            f"robot{i}_gripper_qpos": self.finger_qpos(data),
+        }
+
+    def reset(self, data, rng: np.random.Generator) -> None:
+        """Put the gripper at home (plus noise), open, at rest."""
+        noise = rng.uniform(-GRIPPER_INIT_NOISE, GRIPPER_INIT_NOISE, 3)
+        data.qpos[self.qpos] = [*noise, self.spec.home_yaw, FINGER_OPEN, FINGER_OPEN]
+        data.qvel[self.qvel] = 0.0
+        data.ctrl[self.act] = data.qpos[self.qpos]
