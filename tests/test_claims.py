@@ -1,97 +1,310 @@
-"""The claims table: the interval arithmetic against published values, and each verdict rule
-on synthetic result tables built to land on one side of it."""
+"""The claims table: each verdict rule on synthetic result tables built to land on each of its
+outcomes (reproduced, not reproduced, inconclusive; exceeded where the rule has it), the
+overlap of two conditions, the gates (failed baseline, calibration), seeds and provenance."""
+
+import json
 
 import pandas as pd
 import pytest
 
-from paper_repro import claims
+from paper_repro import claims, evidence, stats
+
+R, NR, INC, EXC = claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED
 
 
-def test_newcombe_matches_the_published_example():
-    # Newcombe (1998), Stat. Med. 17:873, Table II example (method 10): 56/70 vs 48/80
-    d, low, high = claims.newcombe(56, 70, 48, 80)
-    assert d == pytest.approx(0.2)
-    assert (low, high) == pytest.approx((0.0524, 0.3339), abs=5e-5)
-
-
-def _success(task, rows):
+def _success(task, rows, seed=0, **extra):
     return pd.DataFrame([dict(task=task, objective=o, sampler=s, steps=k, alpha=0.15,
-                              refine="reflow", seed=0, successes=n_ok, episodes=n)
+                              refine="reflow", seed=seed, successes=n_ok, episodes=n) | extra
                          for o, s, k, n_ok, n in rows])
 
 
-def _table(tmp_path, name, df):
-    df.to_csv(tmp_path / f"{name}.csv", index=False)
+def _hyb_vs_dp(task, hyb, dp, n=100, seed=0, **extra):
+    return _success(task, [("meanflow", "hybridflow", 2, hyb, n), ("ddpm", "ddim", 16, dp, n)],
+                    seed, **extra)
 
 
-def by_setting(table, claim_fn):
-    rows = pd.DataFrame(claim_fn(claims.load_tables(table)))
-    return rows.set_index("setting")["verdict"].to_dict() if len(rows) else {}
+def _tables(tmp_path, **tables):
+    for name, df in tables.items():
+        df.to_csv(tmp_path / f"{name}.csv", index=False)
+    return evidence.load_tables(tmp_path)
 
 
-def test_success_verdicts_follow_the_intervals(tmp_path):
+def _calibration(*rows):
+    return pd.DataFrame([dict(task=t, knobs=json.dumps(k), successes=60, episodes=100,
+                              in_range=ok, date_utc=f"2026-01-0{i + 1}T00:00:00Z")
+                         for i, (t, k, ok) in enumerate(rows)])
+
+
+def _verdicts(rows):
+    return {r["setting"].split(" (")[0]: r["verdict"] for r in rows if r["ours"] != "not run"}
+
+
+def test_decide_resolves_overlapping_conditions_to_inconclusive():
+    assert claims._decide(True, False) == R and claims._decide(False, True) == NR
+    assert claims._decide(False, False, True) == EXC
+    assert claims._decide(True, True) == INC and claims._decide(False, True, True) == INC
+    assert claims._decide(False, False) == INC
+
+
+@pytest.mark.parametrize("d, lo, hi, verdict", [
+    (0.20, 0.12, 0.28, R), (0.11, 0.04, 0.19, INC), (0.05, -0.03, 0.13, NR),
+    (0.40, 0.30, 0.50, EXC), (0.20, -0.02, 0.40, INC), (0.30, 0.20, 0.40, INC)])
+def test_gain_rule_is_two_sided(d, lo, hi, verdict):
+    assert claims._decide(*claims._gain(d, lo, hi)) == verdict
+
+
+def test_gain_over_dp_on_tables(tmp_path):
+    s = pd.concat([_hyb_vs_dp("a", 150, 100, n=250),    # +20 [+12, +28]
+                   _hyb_vs_dp("b", 12, 1),               # +11 [+4, +19], DP at 1%
+                   _hyb_vs_dp("c", 225, 200, n=500),     # +5 [-1, +11]
+                   _hyb_vs_dp("lift", 90, 50)])          # +40 [+28, +50], calibrated
+    rows = claims.gain_over_dp(_tables(tmp_path, success_vs_steps=s, calibration=_calibration(
+        ("lift", {}, True))))
+    assert _verdicts(rows) == {"a": R, "b": INC, "c": NR, "lift": EXC}
+    note = {r["setting"].split(" (")[0]: r["note"] for r in rows}
+    assert "Diffusion Policy at 1% (< 5%)" in note["b"] and note["lift"] == ""
+
+
+@pytest.mark.parametrize("calibration, reason", [
+    (None, "calibration.csv missing"), (_calibration(("can", {}, True)), "no calibration row"),
+    (_calibration(("lift", {}, True), ("lift", {}, False)), "failed calibration"),
+    (_calibration(("lift", {"x": 1}, True)), "no calibration row at knobs")])
+def test_an_uncalibrated_task_is_inconclusive_with_the_reason(tmp_path, calibration, reason):
+    tables = {"success_vs_steps": _hyb_vs_dp("lift", 90, 50, knobs="{}")}
+    if calibration is not None:
+        tables["calibration"] = calibration
+    (row,) = (r for r in claims.gain_over_dp(_tables(tmp_path, **tables)) if r["ours"] != "not run")
+    assert row["verdict"] == INC and reason in row["note"]
+
+
+def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
+    s = pd.concat([_hyb_vs_dp("lift", 90, 50, calibrated=True),
+                   _hyb_vs_dp("can", 90, 50, calibrated=False)])
+    assert _verdicts(claims.gain_over_dp(_tables(tmp_path, success_vs_steps=s))) == {
+        "lift": EXC, "can": INC}
+
+
+def test_sim_tasks_are_the_profiles():
+    try:
+        from paper_repro import profiles
+    except ImportError:  # before the profiles moved out of repro
+        from paper_repro import repro as profiles
+    assert evidence.SIM_TASKS == profiles.SIM_TASKS
+
+
+def test_matches_16_step_outcomes_and_overlap(tmp_path):
     n = 400
     s = pd.concat([
         # a: HybridFlow equal to every baseline (non-inferior); b: far below DDIM
         _success("a", [("meanflow", "hybridflow", 2, 300, n), ("ddpm", "ddim", 16, 300, n),
                        ("flow_matching", "euler", 16, 300, n),
-                       ("shortcut", "shortcut", 16, 300, n),
-                       ("meanflow", "meanflow", 1, 100, n), ("meanflow", "meanflow", 2, 300, n),
-                       ("meanflow", "meanflow", 4, 102, n)]),
-        _success("b", [("meanflow", "hybridflow", 2, 100, n), ("ddpm", "ddim", 16, 300, n)]),
+                       ("shortcut", "shortcut", 16, 300, n)]),
+        _hyb_vs_dp("b", 100, 300, n=n),
         # c: neither solves the task: nothing to conclude, however tight the interval
-        _success("c", [("meanflow", "hybridflow", 2, 0, n), ("ddpm", "ddim", 16, 1, n)]),
-    ])
-    _table(tmp_path, "success_vs_steps", s)
-    tables = claims.load_tables(tmp_path)
-    match = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.matches_16_step(tables)}
-    assert match["a: vs Diffusion Policy DDIM-16"] == claims.REPRODUCED
-    assert match["b: vs Diffusion Policy DDIM-16"] == claims.NOT_REPRODUCED
-    assert match["c: vs Diffusion Policy DDIM-16"] == claims.INCONCLUSIVE
-    gain = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.gain_over_dp(tables)
-            if r["ours"] != "not run"}
-    assert gain == {"a": claims.NOT_REPRODUCED, "b": claims.NOT_REPRODUCED,
-                    "c": claims.INCONCLUSIVE}
-    multi = {r["setting"].split(" (")[0]: r["verdict"] for r in claims.multistep_meanflow(tables)
-             if r["ours"] != "not run"}
-    # +50 pts at 2 steps is a significant gain (claim not reproduced); +0.5 pts at 4 steps is not
-    assert multi == {"a: success, 2 steps": claims.NOT_REPRODUCED,
-                     "a: success, 4 steps": claims.REPRODUCED}
+        _hyb_vs_dp("c", 0, 1, n=n),
+        # d: 190/200 vs 200/200 is within the margin and significantly worse at once
+        _hyb_vs_dp("d", 190, 200, n=200),
+        # e: the baseline failed (0%): HybridFlow's 40% says nothing
+        _hyb_vs_dp("e", 40, 0)])
+    v = _verdicts(claims.matches_16_step(_tables(tmp_path, success_vs_steps=s)))
+    assert v["a: vs Diffusion Policy DDIM-16"] == R and v["a: vs ShortCut-16"] == R
+    assert v["b: vs Diffusion Policy DDIM-16"] == NR
+    assert v["c: vs Diffusion Policy DDIM-16"] == INC
+    assert v["d: vs Diffusion Policy DDIM-16"] == INC
+    assert v["e: vs Diffusion Policy DDIM-16"] == INC
 
 
-def test_missing_tables_are_inconclusive_not_run(tmp_path):
-    table = claims.build(tmp_path)
-    assert set(table["verdict"]) == {claims.INCONCLUSIVE}
-    assert set(table["ours"]) == {"not run"}
-    assert len(table) == len(claims.CLAIMS)  # one "not run" row per claim
+def test_ood_gain_outcomes(tmp_path):
+    def t1(hyb, dp, n=200):
+        return pd.DataFrame([dict(condition="ood_pink", task="pick_place_color", method=m,
+                                  seed=0, successes=k, episodes=n)
+                             for m, k in (("HybridFlow", hyb), ("Diffusion Policy", dp))])
+
+    for (hyb, dp), verdict in (((140, 90), R), ((60, 140), NR), ((100, 95), INC),
+                               ((100, 2), INC)):
+        (row,) = claims.ood_gain(_tables(tmp_path, table1_success_rates=t1(hyb, dp)))
+        assert row["verdict"] == verdict, (hyb, dp)
+
+
+def test_several_training_seeds_give_hierarchical_intervals_and_per_seed_values(tmp_path):
+    s = pd.concat([_hyb_vs_dp("a", h, 40, seed=seed) for seed, h in enumerate((90, 50, 20))])
+    (row,) = claims.matches_16_step(_tables(tmp_path, success_vs_steps=s))
+    pooled = stats.newcombe(160, 300, 120, 300)
+    assert row["ci_high"] - row["ci_low"] > 2 * (pooled[2] - pooled[1])
+    assert row["per_seed"] == "seed 0: 90% vs 40%; seed 1: 50% vs 40%; seed 2: 20% vs 40%"
+    assert row["verdict"] == INC  # the seeds disagree: not evidence of non-inferiority
+    (one,) = claims.matches_16_step(_tables(tmp_path, success_vs_steps=_hyb_vs_dp("a", 90, 40)))
+    assert one["per_seed"] == ""
+
+
+def test_multistep_meanflow_success_and_the_printed_update(tmp_path):
+    n = 400
+    mf = [("meanflow", "meanflow", 1, 100, n), ("meanflow", "meanflow", 2, 300, n),
+          ("meanflow", "meanflow", 4, 102, n)]
+    tables = _tables(tmp_path, success_vs_steps=_success("a", mf))
+    rows = claims.multistep_meanflow(tables)
+    # +50 pts at 2 steps is a significant gain (claim not reproduced); +0.5 pts at 4 is not
+    assert _verdicts(rows) == {"a: success, 2 steps": NR, "a: success, 4 steps": R}
+    assert [r["setting"] for r in rows if r["ours"] == "not run"][-1] == \
+        "success, the paper's printed update"
+    # the printed update, marked by the sampler name (2 steps) or by the update column (4)
+    printed = pd.concat([
+        _success("p", [("meanflow", "meanflow", 1, 500, 2000),
+                       ("meanflow", "meanflow_printed", 2, 510, 2000)]),
+        _success("p", [("meanflow", "meanflow", 4, 600, 2000)], update="printed")])
+    v = _verdicts(claims.multistep_meanflow(_tables(tmp_path, success_vs_steps=printed)))
+    # +0.5 pts: no gain (reproduced); +5 [+2.2, +7.8] pts: a gain and < +10 pts at once
+    assert v["p: success, 2 steps, printed update"] == R
+    assert v["p: success, 4 steps, printed update"] == INC
+    assert "p: success, 4 steps" not in v  # the printed rows are not the correct update's
+    assert "success, the paper's printed update" not in v
 
 
 def test_alpha_optimum_uses_the_paired_differences(tmp_path):
     alphas = [0.05, 0.1, 0.15, 0.2, 0.3]
 
-    def val(task, loss, se):
+    def val(task, loss, se, seed=0):
         best = min(loss)
-        return [dict(task=task, alpha=a, refine="reflow", seed=0, val_loss=v,
+        return [dict(task=task, alpha=a, refine="reflow", seed=seed, val_loss=v,
                      val_loss_se=se, minus_best=v - best, minus_best_se=se)
                 for a, v in zip(alphas, loss, strict=True)]
 
     rows = (val("in_range", [5, 3, 1, 2, 4], 0.1)          # best 0.15
             + val("outside", [1, 2, 3, 3, 4], 0.1)          # best 0.05, 0.15 clearly worse
-            + val("unsure", [1.0, 1.05, 1.1, 2, 3], 0.1))   # best 0.05, 0.15 within noise
-    _table(tmp_path, "alpha_ablation_val", pd.DataFrame(rows))
-    verdicts = {r["setting"].split(":")[0]: r["verdict"]
-                for r in claims.alpha_optimum(claims.load_tables(tmp_path))}
-    assert verdicts == {"in_range": claims.REPRODUCED, "outside": claims.NOT_REPRODUCED,
-                        "unsure": claims.INCONCLUSIVE}
+            + val("unsure", [1.0, 1.05, 1.1, 2, 3], 0.1)    # best 0.05, 0.15 within noise
+            + val("seeds", [5, 3, 1, 2, 4], 0.1) + val("seeds", [5, 3, 2, 1, 4], 0.1, seed=1))
+    out = claims.alpha_optimum(_tables(tmp_path, alpha_ablation_val=pd.DataFrame(rows)))
+    verdicts = {r["setting"].split(":")[0]: r["verdict"] for r in out}
+    assert verdicts == {"in_range": R, "outside": NR, "unsure": INC, "seeds": R}
+    assert [r["per_seed"] for r in out][-1] == "seed 0: alpha 0.15; seed 1: alpha 0.2"
+
+
+@pytest.mark.parametrize("curve, verdict", [
+    ((57, 67, 74, 76, 74, 74), INC),   # lift: 0.5 is not significantly worse than 0.2
+    ((40, 70, 80, 78, 70, 40), R), ((40, 50, 50, 50, 70, 85), NR), ((1, 2, 3, 4, 2, 1), INC)])
+def test_alpha_optimum_success(tmp_path, curve, verdict):
+    succ = pd.DataFrame([dict(task="t", objective="meanflow", sampler="hybridflow", steps=2,
+                              alpha=a, refine="reflow", seed=0, successes=k, episodes=100)
+                         for a, k in zip((0.05, 0.1, 0.15, 0.2, 0.3, 0.5), curve, strict=True)])
+    (row,) = [r for r in claims.alpha_optimum(_tables(tmp_path, alpha_ablation_success=succ))
+              if r["ours"] != "not run"]
+    assert row["verdict"] == verdict
+
+
+def _latency(ratios_by_run):
+    return pd.DataFrame([dict(obs="low-dim", backbone="mlp", hybridflow_p50_ms=3.0,
+                              ddim16_p50_ms=3.0 * r, ratio_ddim16_over_hybridflow=r,
+                              measured_utc=f"2026-01-01T0{i}:00:00Z")
+                         for i, r in enumerate(ratios_by_run)]
+                        + [dict(obs="paper", backbone="paper (A100)", hybridflow_p50_ms=19.0,
+                                ddim16_p50_ms=152.0, ratio_ddim16_over_hybridflow=8.0)])
+
+
+@pytest.mark.parametrize("runs, verdict, ci", [
+    ((9.0,), INC, None), ((7.0, 9.0), INC, None), ((6.5, 7.0, 9.0), R, (6.5, 9.0)),
+    ((4.4, 5.7, 6.3), NR, (4.4, 6.3)), ((4.4, 7.8, 5.7), INC, (4.4, 7.8))])
+def test_speedup_needs_three_runs_and_uses_their_spread(tmp_path, runs, verdict, ci):
+    (row,) = claims.speedup(_tables(tmp_path, latency_summary=_latency(runs)))
+    assert row["verdict"] == verdict
+    if ci is None:
+        assert row["ci_low"] is None and f"{len(runs)} run(s)" in row["note"]
+    else:
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx(ci)
+
+
+@pytest.mark.parametrize("low, high, plateau, multistep", [
+    (3.5, 5.0, R, R), (1.1, 2.0, NR, NR), (2.0, 4.0, INC, INC)])
+def test_validation_loss_ratio_rules(tmp_path, low, high, plateau, multistep):
+    # plateau: threshold 3; multi-step: the same interval divided by 3 against 0.9
+    v = pd.DataFrame([dict(task="t", meanflow_1=0.03, plateau_reference=0.01,
+                           plateau_ratio=(low + high) / 2, plateau_ratio_low=low,
+                           plateau_ratio_high=high)
+                      | {f"meanflow_{k}_over_1{s}": x / 3.3 for k in (2, 4)
+                         for s, x in (("", (low + high) / 2), ("_low", low), ("_high", high))}])
+    tables = _tables(tmp_path, validation_loss_claims=v)
+    assert [r["verdict"] for r in claims.meanflow_plateau(tables)] == [plateau]
+    assert {r["verdict"] for r in claims.multistep_meanflow(tables)} == {multistep}
+
+
+@pytest.mark.parametrize("err, multistep, erratum", [
+    ((1.0, 0.95, 3.0), R, R), ((1.0, 0.5, 0.5), NR, NR), ((1.0, 0.85, 1.0), INC, INC)])
+def test_toy_point_estimate_rules(tmp_path, err, multistep, erratum):
+    one, many, printed = err
+    toy = pd.DataFrame([dict(network="trained", sampler=s, err=e) for s, e in (
+        ("meanflow K=1", one), ("meanflow K=2", many), ("meanflow K=4", many),
+        ("hybridflow refine=reflow", 1.0), ("hybridflow refine=printed", printed))])
+    tables = _tables(tmp_path, toy_refine_erratum=toy)
+    assert {r["verdict"] for r in claims.multistep_meanflow(tables)
+            if r["ours"] != "not run"} == {multistep}
+    assert [r["verdict"] for r in claims.erratum(tables)] == [erratum]
+
+
+@pytest.mark.parametrize("printed, correct, val, verdict", [
+    (2, 74, (1.3, 0.01), R), (90, 74, (0.7, 0.01), NR), (70, 74, (1.01, 0.05), INC)])
+def test_erratum_success_and_validation_rules(tmp_path, printed, correct, val, verdict):
+    succ = pd.DataFrame([dict(task="t", objective="meanflow", sampler="hybridflow", steps=2,
+                              alpha=0.15, refine=r, seed=0, successes=k, episodes=100)
+                         for r, k in (("printed", printed), ("reflow", correct))])
+    loss = pd.DataFrame([dict(task="t", alpha=0.15, refine=r, seed=0, val_loss=v,
+                              val_loss_se=v * val[1])
+                         for r, v in (("printed", val[0]), ("reflow", 1.0))])
+    rows = claims.erratum(_tables(tmp_path, alpha_ablation_success=succ, alpha_ablation_val=loss))
+    assert [r["verdict"] for r in rows if r["ours"] != "not run"] == [verdict, verdict]
+
+
+def test_provenance_columns(tmp_path):
+    s = pd.concat([_hyb_vs_dp("a", 300, 300, n=400), _hyb_vs_dp("b", 300, 300, n=400)])
+    s = s.assign(profile="full", git_sha="notebook", git_dirty=False)
+    runs = pd.DataFrame([dict(task=t, objective=o, seed=0, train_git_sha=sha)
+                         for t, o, sha in (("a", "meanflow", "s1"), ("a", "ddpm", "s1"),
+                                           ("b", "meanflow", "s1"), ("b", "ddpm", "s2"))])
+    _tables(tmp_path, success_vs_steps=s, train_runs=runs)
+    table = claims.build(tmp_path).set_index("setting")
+    a, b = (table.loc[f"{t}: vs Diffusion Policy DDIM-16 (75% vs 75%, n=400)"] for t in "ab")
+    assert (a.profile, a.seeds, a.n_episodes, a.train_git_sha, a.provenance_flag) == (
+        "full", "0", "400", "s1", "")
+    assert (b.train_git_sha, b.provenance_flag) == ("s1;s2", "2 commits")
+    _tables(tmp_path, success_vs_steps=s.assign(train_git_sha="t1", git_dirty=True))
+    table = claims.build(tmp_path).query("ours != 'not run'")
+    assert set(table["train_git_sha"]) == {"t1"}
+    assert set(table["provenance_flag"]) == {"dirty tree"}
+    # a baseline policy that calibration trained at a dirty tree (matched by its weights' sha)
+    s = s.assign(policy_sha256=["hyb_a", "dp", "hyb_b", "dp_b"])
+    cal = pd.DataFrame([dict(task="a", knobs="{}", policy_sha256="dp", git_dirty=True,
+                             in_range=True, successes=60, episodes=100)])
+    _tables(tmp_path, success_vs_steps=s, calibration=cal)
+    flags = claims.build(tmp_path).set_index("setting")["provenance_flag"]
+    assert flags.loc["a: vs Diffusion Policy DDIM-16 (75% vs 75%, n=400)"] == "dirty tree"
+    assert flags.loc["b: vs Diffusion Policy DDIM-16 (75% vs 75%, n=400)"] == "2 commits"
+
+
+def test_missing_tables_are_inconclusive_not_run(tmp_path):
+    table = claims.build(tmp_path)
+    assert set(table["verdict"]) == {INC}
+    assert set(table["ours"]) == {"not run"}
+    assert len(table) == len(claims.CLAIMS)  # one "not run" row per claim
+    assert list(table.columns) == list(claims.COLUMNS)
 
 
 def test_markdown_and_readme_block():
-    table = pd.DataFrame([claims._row("c", "s", "1x", "2.00x", 1.5, 2.5, claims.REPRODUCED,
-                                      "rule", "e")])
-    md = claims.markdown(table)
-    assert "| c | s | 1x | 2.00x | [1.5, 2.5] | **reproduced** |" in md and "- *c*: rule" in md
+    table = pd.DataFrame([claims._row("c", "s", "1x", "2.00x", 1.5, 2.5, R, "rule", "e",
+                                      note="why")])
+    md = claims.markdown(table.drop(columns="_src"))
+    assert "| c | s | 1x | 2.00x | [1.5, 2.5] | **reproduced** | why |" in md
+    assert "- *c*: rule" in md
     text = f"intro\n{claims.README_BEGIN}\nold\n{claims.README_END}\nrest\n"
     new = claims.update_readme(text, md)
     assert "old" not in new and md in new and new.startswith("intro") and new.endswith("rest\n")
     with pytest.raises(ValueError, match="markers"):
         claims.update_readme("no markers", md)
+
+
+def test_write_uses_io(tmp_path, monkeypatch):
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
+    (tmp_path / "results").mkdir()
+    readme = tmp_path / "README.md"
+    readme.write_text(f"x\n{claims.README_BEGIN}\n{claims.README_END}\n")
+    table = claims.write(readme)
+    assert (tmp_path / "results" / "claims.csv").is_file()
+    assert (tmp_path / "results" / "claims.md").read_text().startswith("# Claims")
+    assert "Verdict rules" in readme.read_text() and len(table) == len(claims.CLAIMS)
