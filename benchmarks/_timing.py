@@ -10,29 +10,19 @@ from __future__ import annotations
 
 import json
 import statistics
-import time
 from collections.abc import Callable
 from pathlib import Path
 
-from paper_repro import provenance
+from paper_repro import bench, provenance
 
 
 def interleave(variants: dict[str, Callable[[], object]], reps: int,
                warmup: int = 2) -> dict[str, list[float]]:
-    """Run each variant ``warmup`` times, then ``reps`` rounds of all variants in a rotated
-    order. Returns ``{name: [seconds per repetition]}`` (index ``i`` = repetition ``i``)."""
-    names = list(variants)
-    for _ in range(warmup):
-        for name in names:
-            variants[name]()
-    times = {name: [] for name in names}
-    for i in range(reps):
-        k = i % len(names)
-        for name in names[k:] + names[:k]:
-            t0 = time.perf_counter()
-            variants[name]()
-            times[name].append(time.perf_counter() - t0)
-    return times
+    """``paper_repro.bench.interleaved`` (each variant ``warmup`` times, then ``reps`` rounds of
+    all variants in a rotated order) keyed by name. Returns ``{name: [seconds per
+    repetition]}`` (index ``i`` = repetition ``i``)."""
+    ms = bench.interleaved(list(variants.values()), reps, warmup)
+    return {name: (ms[:, j] / 1e3).tolist() for j, name in enumerate(variants)}
 
 
 def quantile(xs: list[float], q: float) -> float:

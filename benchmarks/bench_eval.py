@@ -34,7 +34,8 @@ import torch
 from _timing import write_json
 
 from paper_repro import config, data, demos, envs, nets
-from paper_repro.evaluate import policy_dir, rollout_batch
+from paper_repro.config import SamplingConfig
+from paper_repro.evaluate import find_policy_dir, rollout_batch
 from paper_repro.policy import Policy
 
 TASK = "lift"
@@ -48,9 +49,9 @@ def untrained_policy(net: str) -> Policy:
     keys = sorted(episodes[0]["obs"])
     make_net = cfg.net.build if net == "mlp" else nets.default_network
     torch.manual_seed(0)
-    return Policy.from_dataset(episodes, keys, "meanflow", horizon=cfg.horizon,
+    return Policy.from_dataset(episodes, keys, "meanflow", chunk_horizon=cfg.chunk_horizon,
                                n_obs_steps=cfg.n_obs_steps, n_action_steps=cfg.n_action_steps,
-                               make_net=make_net, sampler="hybridflow")
+                               make_net=make_net, sampling=SamplingConfig("hybridflow"))
 
 
 class Recorder:
@@ -111,8 +112,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", help="also write the results (with provenance) to this file")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    policy = Policy.load(policy_dir(args.policy)) if args.policy else untrained_policy(args.net)
-    policy.sampler = "hybridflow"
+    policy = (Policy.load(find_policy_dir(args.policy)) if args.policy
+              else untrained_policy(args.net))
+    policy.sampling = policy.resolve(SamplingConfig("hybridflow"))
     environments = [Recorder(envs.make(TASK)) for _ in range(args.batch_size)]
     gen = torch.Generator().manual_seed(0)
     totals = {name: {"env_steps": 0, "seconds": 0.0, "successes": 0}

@@ -29,6 +29,7 @@ import torch
 from _timing import interleave, print_table, summarize, write_json
 
 from paper_repro import data, demos, nets, samplers
+from paper_repro.config import SamplingConfig
 from paper_repro.policy import Policy
 
 DA, H, COND = 7, 16, 38
@@ -83,10 +84,11 @@ def policy_variants(tmp: str) -> dict[str, tuple[dict, int]]:
         obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in keys}  # (1, To, ..)
         for objective, sampler in (("meanflow", "hybridflow"), ("ddpm", "ddim")):
             torch.manual_seed(0)
-            policy = Policy.from_dataset(episodes, keys, objective, horizon=H, n_obs_steps=2)
+            policy = Policy.from_dataset(episodes, keys, objective, chunk_horizon=H,
+                                         n_obs_steps=2)
             name = sampler + ("-16" if sampler == "ddim" else "")
             variants[name] = (lambda p=policy, s=sampler, o=obs:
-                              p.predict_action_chunk(o, sampler=s, steps=16))
+                              p.predict_action_chunk(o, SamplingConfig(s, 16)))
         variants["encoder only"] = torch.inference_mode()(
             lambda p=policy, o=obs: p.encoder(p.normalizer.normalize_obs(o)))
         groups[obs_kind] = (variants, policy.encoder.cond_dim)

@@ -3,11 +3,14 @@
     paper-repro bench --policy runs/lift/meanflow/0 --policy runs/lift/ddpm/0 --out lat.csv
     paper-repro bench --dataset data/lift.hdf5 --out lat.csv   # untrained, every objective
 
-Each case is one policy with one of its valid samplers (``samplers.VALID_SAMPLERS``) at each
-of ``cfg.step_counts`` (``hybridflow`` once: 2 NFE). After ``cfg.warmup`` untimed calls per
-case, the ``cfg.repeats`` timed rounds call every case once, in an order rotated each round,
-so slow phases of a shared machine hit all cases alike; HybridFlow and DDIM-16 in particular
-are measured interleaved in the same run. Latency does not depend on the weights, so
+Each case is one policy with one of its objective's samplers
+(``losses.OBJECTIVES[objective].samplers``, ablations left out) at each of
+``cfg.step_counts`` that the sampler's step rule allows (``hybridflow`` once: 2 NFE). After
+``cfg.warmup`` untimed calls per case, the ``cfg.repeats`` timed rounds call every case
+once, in an order rotated each round, so slow phases of a shared machine hit all cases
+alike; HybridFlow and DDIM-16 in particular are measured interleaved in the same run.
+``interleaved`` is that timer, public: notebook 06 and ``benchmarks/`` time their own
+functions with it. Latency does not depend on the weights, so
 untrained policies of the training preset's architecture (built from a dataset's shapes)
 measure the same thing as trained ones.
 
@@ -29,9 +32,10 @@ import torch
 
 from paper_repro import config as cfgs
 from paper_repro import losses, provenance, samplers
-from paper_repro.config import BenchConfig
+from paper_repro.config import BenchConfig, SamplingConfig
 from paper_repro.data import is_image_key
-from paper_repro.evaluate import policy_dir, write_csv
+from paper_repro.evaluate import find_policy_dir
+from paper_repro.io import write_csv
 from paper_repro.policy import Policy
 
 
@@ -50,19 +54,36 @@ def example_obs(policy: Policy, batch_size: int) -> dict[str, torch.Tensor]:
 
 
 def cases(policies: list[Policy], step_counts: tuple[int, ...]) -> list[tuple[Policy, str, int]]:
-    """Every ``(policy, sampler, steps)`` to time; ``hybridflow`` once, shortcut only at
-    powers of two, DDIM at most at 100 steps."""
+    """Every ``(policy, sampler, steps)`` to time: each non-ablation sampler of the policy's
+    objective at every step count its ``SamplerSpec`` allows (a sampler without steps once,
+    at its default)."""
     out = []
     for policy in policies:
-        for name in samplers.VALID_SAMPLERS[policy.objective]:
-            counts = (2,) if name == "hybridflow" else step_counts
-            for k in counts:
-                if name == "shortcut" and (k & (k - 1) or k > samplers.SHORTCUT_MAX_STEPS):
-                    continue
-                if name == "ddim" and k > samplers.DDPM_TRAIN_STEPS:
-                    continue
-                out.append((policy, name, k))
+        for name in losses.OBJECTIVES[policy.objective].samplers:
+            spec = samplers.spec(name)
+            if spec.ablation:
+                continue
+            counts = step_counts if spec.takes_steps else (spec.default_steps,)
+            out += [(policy, name, k) for k in counts if spec.allows(k)]
     return out
+
+
+def interleaved(fns: list, repeats: int, warmup: int = 0) -> np.ndarray:
+    """Wall time of zero-argument functions, interleaved: ``(repeats, len(fns))`` ms.
+
+    After ``warmup`` untimed calls of each, round ``r`` calls every function once, in the
+    order rotated by ``r``, so a slow phase of a shared machine hits all of them alike and
+    row ``r`` is one moment's load (pair rows when comparing functions)."""
+    for fn in fns:
+        for _ in range(warmup):
+            fn()
+    ms = np.zeros((repeats, len(fns)))
+    for rep in range(repeats):
+        for j in np.roll(np.arange(len(fns)), -rep):
+            t0 = time.perf_counter()
+            fns[j]()
+            ms[rep, j] = (time.perf_counter() - t0) * 1e3
+    return ms
 
 
 BOOTSTRAP = 2000  # resamples of the repeats for the ratio intervals
@@ -81,22 +102,13 @@ def bench(policies: list[Policy], cfg: BenchConfig) -> list[dict]:
         obs = {id(p): example_obs(p, cfg.batch_size) for p in policies}
         gen = torch.Generator().manual_seed(0)
 
-        def call(case) -> float:
-            policy, name, k = case
-            t0 = time.perf_counter()
-            policy.predict_action_chunk(obs[id(policy)], sampler=name, steps=k, generator=gen)
-            return time.perf_counter() - t0
+        def call(policy, name, k):
+            sampling = SamplingConfig(name, k)
+            return lambda: policy.predict_action_chunk(obs[id(policy)], sampling, gen)
 
-        for case in todo:
-            for _ in range(cfg.warmup):
-                call(case)
-        times = np.zeros((cfg.repeats, len(todo)))
-        for rep in range(cfg.repeats):
-            for j in np.roll(np.arange(len(todo)), -rep):
-                times[rep, j] = call(todo[j])
+        ms = interleaved([call(*case) for case in todo], cfg.repeats, cfg.warmup)
     finally:
         torch.set_num_threads(threads)
-    ms = times * 1e3
     rows = []
     for j, (policy, name, k) in enumerate(todo):
         rows.append({"objective": policy.objective, "sampler": name, "steps": k,
@@ -187,7 +199,7 @@ def main(args: argparse.Namespace) -> int:
     if args.dataset:
         policies = untrained_policies(args.dataset, cfgs.TRAIN[args.preset])
     else:
-        policies = [Policy.load(policy_dir(p)) for p in args.policy]
+        policies = [Policy.load(find_policy_dir(p)) for p in args.policy]
     start = time.perf_counter()
     rows = bench(policies, cfg)
     meta = provenance.collect(wall_time_s=time.perf_counter() - start, torch_threads=cfg.threads)

@@ -3,7 +3,8 @@
 Each subcommand lives in the module that owns the concept; the module exposes
 ``add_parser(subparsers)`` which registers the subcommand and sets ``func``.
 Errors in user input (``ValueError``, ``TypeError``, ``FileNotFoundError``, ``KeyError``)
-print one line and exit with status 2.
+print one line and exit with status 2; a flag outside its ``choices`` is argparse's usage
+error (usage plus one error line, status 2).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import importlib
 import sys
 
 # module -> subcommands it registers (imported lazily so `--help` stays fast)
-_COMMAND_MODULES = ("demos", "train", "evaluate", "bench", "repro", "claims", "viz.rerun")
+_COMMAND_MODULES = ("demos", "train", "evaluate", "bench", "pipeline", "claims", "viz.rerun")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,41 +7,13 @@ derive variants with ``dataclasses.replace`` or, from strings (the command line'
 with ``override(cfg, ["steps=100", "net.width=32"])``.
 
 ``to_dict`` / ``from_dict`` round-trip a config through JSON (``run.json`` records the
-training config; a run is cached under the exact dict).
+training config; a run is cached under the exact dict). ``SamplingConfig`` is the one home of
+the sampling knobs (sampler, steps, alpha, refine): ``EvalConfig`` embeds it and ``Policy``
+holds one.
 
-Sizing of the ``full`` training preset. Network step times, ms per optimiser step (loss,
-backward, AdamW on the bare network), one torch thread, ``lift`` low-dim (``Da = 5``,
-``H = 16``, cond 38), dev machine (a 2-core AMD EPYC VM shared with other jobs, so these
-are upper-ish bounds), batch 64 / 256, measured when MeanFlow's JVP was ``torch.func.jvp``:
-
-==================  ======  ==========  ==========  ===========  ==========
-network             params  FM          DDPM        shortcut     MeanFlow
-==================  ======  ==========  ==========  ===========  ==========
-U-Net 64-128-256    4.49M   390 / 1370  390 / 1380  460 / 1600   540 / 2650
-U-Net 32-64-128     1.16M   174 / 452   -           -            347 / 609
-MLP 256 x 4         0.98M   26 / 63     -           -            49 / 95
-==================  ======  ==========  ==========  ===========  ==========
-
-Since then the MeanFlow JVP is the networks' tangent forward ``net.jvp``: a MeanFlow step now
-costs 1.19x a flow-matching step for the MLP and 1.16x for the U-Net at batch 256
-(``benchmarks/README.md``, measured side by side), instead of the 1.5x / 1.9x above.
-
-The whole ``full`` policy step (data gather, encoder, loss, backward, clipping, AdamW; all
-four objectives interleaved in one process so they share the machine's load; median ms at
-batch 64 / 256): flow matching 69 / 69, DDPM 74 / 83, shortcut 85 / 100, MeanFlow 81 / 82.
-At this size Python overhead dominates, so batch 256 costs what 64 does. The 5,000-step
-``full`` runs on lift took 543-790 s (DDPM) and 629-719 s (MeanFlow) of wall time with
-validation, under a load average of 2-6 from other jobs.
-
-The reproduction budget is ~3 h of this machine for ~20 trainings, ~9 min each. In that time
-even a quarter-width Diffusion Policy U-Net gets ~1,000 steps of batch 64, far from
-converged, while the residual MLP gets 5,000 steps of batch 256 (~140 epochs of 200 lift
-demos) for every objective, MeanFlow (one JVP per step) included. ``full`` therefore trains
-the residual MLP (the same backbone for every objective); the U-Net stays available as
-``net.kind = "unet1d"``. Its learning rate is 1e-3 instead of Diffusion Policy's 1e-4,
-chosen on the *baseline* only: Diffusion Policy (DDPM) on lift, 200 demos, 1,000-step pilot
-runs reached a DDIM-16 validation loss of 0.289 (lr 1e-4), 0.163 (3e-4) and 0.079 (1e-3);
-Diffusion Policy's 1e-4 assumes ~10^5 steps.
+Sizing of the ``full`` training preset (the residual MLP 256 x 4 for every objective, 5,000
+steps of batch 256, lr 1e-3 chosen on the Diffusion Policy baseline only): the measurements
+behind it are in ``benchmarks/README.md``, "Sizing of the full training preset".
 """
 
 from __future__ import annotations
@@ -52,6 +24,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from paper_repro import losses, nets, samplers
+from paper_repro.io import parse_assignment
 
 # --------------------------------------------------------------------------- checks
 
@@ -171,7 +144,8 @@ class TrainConfig:
         objective: a key of ``losses.OBJECTIVES``.
         seed: seeds the initialisation, the data order and every random draw of the loss.
         obs_keys: observation keys to condition on; ``()`` takes every key of the dataset.
-        horizon: actions per predicted chunk ``H``.
+        chunk_horizon: actions per predicted chunk ``H`` (not the episode length, which is
+            the task's ``time_limit``).
         n_obs_steps: observation steps ``To`` the policy conditions on.
         n_action_steps: actions executed per chunk at evaluation.
         net: the generative network.
@@ -180,7 +154,7 @@ class TrainConfig:
             datasets only (camera datasets get ``encoders.ImageEncoder``'s defaults).
         train_split, val_split: ``mask/<split>`` names of the training and held-out demos.
         batch_size: global batch (split evenly across DDP processes).
-        steps: optimiser steps.
+        train_steps: optimiser steps.
         lr: peak learning rate.
         betas: AdamW betas.
         weight_decay: AdamW (decoupled) weight decay.
@@ -200,7 +174,7 @@ class TrainConfig:
     objective: str = "meanflow"
     seed: int = 0
     obs_keys: tuple[str, ...] = ()
-    horizon: int = 16
+    chunk_horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8
     net: NetConfig = NetConfig()
@@ -208,7 +182,7 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "valid"
     batch_size: int = 256
-    steps: int = 5000
+    train_steps: int = 5000
     lr: float = 1e-4
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
@@ -228,28 +202,30 @@ class TrainConfig:
         _choice("objective", self.objective, losses.OBJECTIVES)
         _int("seed", self.seed, 0)
         _tuple(self, "obs_keys", str)
-        _int("horizon", self.horizon, 1)
+        _int("chunk_horizon", self.chunk_horizon, 1)
         _int("n_obs_steps", self.n_obs_steps, 1)
-        if self.n_obs_steps > self.horizon:
-            raise ValueError(f"n_obs_steps={self.n_obs_steps} exceeds horizon={self.horizon}")
+        if self.n_obs_steps > self.chunk_horizon:
+            raise ValueError(f"n_obs_steps={self.n_obs_steps} exceeds "
+                             f"chunk_horizon={self.chunk_horizon}")
         _int("n_action_steps", self.n_action_steps, 1)
-        if self.n_action_steps > self.horizon - self.n_obs_steps + 1:
-            raise ValueError(f"n_action_steps must be <= horizon - n_obs_steps + 1 = "
-                             f"{self.horizon - self.n_obs_steps + 1}, got {self.n_action_steps}")
+        if self.n_action_steps > self.chunk_horizon - self.n_obs_steps + 1:
+            raise ValueError(f"n_action_steps must be <= chunk_horizon - n_obs_steps + 1 = "
+                             f"{self.chunk_horizon - self.n_obs_steps + 1}, "
+                             f"got {self.n_action_steps}")
         if isinstance(self.net, Mapping):
             object.__setattr__(self, "net", NetConfig(**self.net))
         if not isinstance(self.net, NetConfig):
             raise TypeError(f"net must be a NetConfig, got {self.net!r}")
         levels = 2 ** (len(self.net.down_dims) - 1)
-        if self.net.kind == "unet1d" and self.horizon % levels:
-            raise ValueError(f"horizon={self.horizon} must be divisible by {levels} for a "
-                             f"{len(self.net.down_dims)}-level U-Net")
+        if self.net.kind == "unet1d" and self.chunk_horizon % levels:
+            raise ValueError(f"chunk_horizon={self.chunk_horizon} must be divisible by "
+                             f"{levels} for a {len(self.net.down_dims)}-level U-Net")
         _tuple(self, "encoder_hidden", int)
         for name in ("train_split", "val_split"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ValueError(f"{name} must be a non-empty mask name")
         _int("batch_size", self.batch_size, 1)
-        _int("steps", self.steps, 1)
+        _int("train_steps", self.train_steps, 1)
         _float("lr", self.lr, 0.0, 1.0, low_open=True)
         _tuple(self, "betas", float)
         if len(self.betas) != 2:
@@ -271,8 +247,55 @@ class TrainConfig:
 
     @property
     def warmup(self) -> int:
-        """Warmup steps actually used: ``min(warmup_steps, steps // 10)``."""
-        return min(self.warmup_steps, self.steps // 10)
+        """Warmup steps actually used: ``min(warmup_steps, train_steps // 10)``."""
+        return min(self.warmup_steps, self.train_steps // 10)
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """How a policy turns noise into an action chunk: the one home of the sampling knobs.
+
+    Attributes:
+        sampler: a name of ``samplers.SAMPLERS`` that fits the policy's objective
+            (``losses.OBJECTIVES[objective].samplers``); ``None``: the objective's default.
+        steps: sampler steps (the sampler's step rule applies); ``None``: its default.
+            Ignored by ``hybridflow`` (always 2 NFE).
+        alpha: HybridFlow's ReNoise ratio ``t_refine`` in (0, 1).
+        refine: HybridFlow's Local Refine mode (``samplers.REFINE_MODES``).
+    """
+
+    sampler: str | None = None
+    steps: int | None = None
+    alpha: float = samplers.DEFAULT_ALPHA
+    refine: str = samplers.DEFAULT_REFINE
+
+    def __post_init__(self):
+        if self.sampler is not None:
+            _choice("sampling.sampler", self.sampler, samplers.SAMPLERS)
+        if self.steps is not None:
+            _int("sampling.steps", self.steps, 1)
+            if self.sampler is not None and samplers.SAMPLERS[self.sampler].takes_steps:
+                samplers.SAMPLERS[self.sampler].check_steps(self.steps)
+        _float("sampling.alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
+        _choice("sampling.refine", self.refine, samplers.REFINE_MODES)
+
+    def resolve(self, objective: str) -> SamplingConfig:
+        """This config with ``sampler`` and ``steps`` filled in for a network trained with
+        ``objective``; ``ValueError`` if the sampler does not fit it."""
+        sampler = self.sampler or losses.objective(objective).default_sampler
+        losses.check_sampler(objective, sampler)
+        if self.sampler is not None and self.steps is not None:
+            return self  # already complete (the per-chunk fast path)
+        steps = samplers.default_steps(sampler) if self.steps is None else self.steps
+        return dataclasses.replace(self, sampler=sampler, steps=steps)
+
+    @property
+    def nfe(self) -> int:
+        """Network evaluations per chunk (``sampler`` must be set)."""
+        return samplers.nfe(self.sampler, self.steps)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -286,10 +309,8 @@ class EvalConfig:
         task: environment (a name of ``envs.TASKS``).
         episodes: episodes; episode ``i`` starts from seed ``envs.EVAL_SEED_OFFSET + i``.
         batch_size: environments stepped together (the policy runs once per chunk on all).
-        sampler: a sampler valid for the policy's objective; ``None`` the policy's default.
-        steps: sampler steps; ``None`` the sampler's default (ignored by ``hybridflow``).
-        alpha: HybridFlow's ReNoise ratio ``t_refine`` in (0, 1).
-        refine: HybridFlow's Local Refine mode (``samplers.REFINE_MODES``).
+        sampling: the sampler and its knobs; ``sampling.sampler = None`` is the policy's
+            objective's default sampler.
         seed: noise seed; batch ``b`` draws its chunks' noise from a generator seeded by
             ``(seed, first episode of the batch)``.
         knobs: task difficulty knobs passed to ``envs.make`` (fields of the task's
@@ -299,10 +320,7 @@ class EvalConfig:
     task: str = "lift"
     episodes: int = 100
     batch_size: int = 50
-    sampler: str | None = None
-    steps: int | None = None
-    alpha: float = 0.15
-    refine: str = "reflow"
+    sampling: SamplingConfig = SamplingConfig()
     seed: int = 0
     knobs: dict = dataclasses.field(default_factory=dict)
 
@@ -319,12 +337,10 @@ class EvalConfig:
             raise ValueError(f"unknown knob(s) {unknown} for task {self.task!r}; known: {known}")
         _int("episodes", self.episodes, 1)
         _int("batch_size", self.batch_size, 1)
-        if self.sampler is not None:
-            _choice("sampler", self.sampler, samplers.SAMPLERS)
-        if self.steps is not None:
-            _int("steps", self.steps, 1)
-        _float("alpha", self.alpha, 0.0, 1.0, low_open=True, high_open=True)
-        _choice("refine", self.refine, samplers.REFINE_MODES)
+        if isinstance(self.sampling, Mapping):
+            object.__setattr__(self, "sampling", SamplingConfig(**self.sampling))
+        if not isinstance(self.sampling, SamplingConfig):
+            raise TypeError(f"sampling must be a SamplingConfig, got {self.sampling!r}")
         _int("seed", self.seed, 0)
 
 
@@ -363,7 +379,7 @@ class BenchConfig:
 
 TRAIN: dict[str, TrainConfig] = {
     "smoke": TrainConfig(net=NetConfig(kind="mlp", width=64, depth=2, time_dim=16),
-                         batch_size=64, steps=300, lr=1e-3, log_every=25, val_every=100,
+                         batch_size=64, train_steps=300, lr=1e-3, log_every=25, val_every=100,
                          val_windows=64, ckpt_every=100),
     "full": TrainConfig(lr=1e-3),
 }
@@ -400,13 +416,7 @@ def override(cfg, assignments: Iterable[str]):
     ``null``), else taken as strings."""
     data = to_dict(cfg)
     for item in assignments:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"expected field=value, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
+        key, value = parse_assignment(item, "field=value")
         target, parts = data, key.split(".")
         for part in parts[:-1]:
             if not isinstance(target.get(part), dict):

@@ -24,6 +24,7 @@ float ``[0, 1]`` (``scale = 1/255``); the image encoder standardises further.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
 
@@ -288,3 +289,58 @@ def _limits(x: np.ndarray) -> dict[str, torch.Tensor]:
     scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(RANGE_EPS))
     offset = torch.where(constant, -lo, -1.0 - scale * lo)
     return {"scale": scale, "offset": offset, "min": lo, "max": hi}
+
+
+# --------------------------------------------------------------------------- training data
+
+
+def load_splits(cfg) -> tuple[list[dict], list[dict], list[str]]:
+    """Training and held-out episodes of ``cfg.dataset`` and the observation keys.
+
+    ``cfg`` is a ``config.TrainConfig`` (fields ``dataset``, ``task``, ``obs_keys``,
+    ``train_split``, ``val_split``).
+
+    Raises:
+        FileNotFoundError: no such file; ValueError: not a readable robomimic file, a split
+        without demos, NaN/inf in the data, demos recorded on another task than
+        ``cfg.task``; KeyError: unknown obs key or split.
+    """
+    try:
+        train_eps = read_episodes(cfg.dataset, cfg.obs_keys or None, split=cfg.train_split)
+        keys = list(train_eps[0]["obs"])
+        valid_eps = read_episodes(cfg.dataset, keys, split=cfg.val_split)
+    except (FileNotFoundError, KeyError, ValueError):
+        raise
+    except OSError as err:  # h5py: truncated or corrupted file
+        raise ValueError(f"cannot read dataset {cfg.dataset}: {err}") from None
+    with h5py.File(cfg.dataset, "r") as f:
+        env_args = json.loads(f["data"].attrs.get("env_args", "{}"))
+    if env_args.get("env_name", cfg.task) != cfg.task:
+        raise ValueError(f"{cfg.dataset} holds {env_args['env_name']!r} demos but the config's "
+                         f"task is {cfg.task!r} (pass --task {env_args['env_name']})")
+    for ep in (*train_eps, *valid_eps):
+        arrays = {"actions": ep["actions"]} | {
+            f"obs/{k}": v for k, v in ep["obs"].items() if not is_image_key(k)}
+        for name, value in arrays.items():
+            if not np.isfinite(value).all():
+                raise ValueError(f"{cfg.dataset}:{ep['name']}/{name} contains NaN or inf")
+    return train_eps, valid_eps, keys
+
+
+def gather_windows(ds: SequenceDataset, indices) -> dict:
+    """The collated batch ``{"obs": {key: (B, To, ...)}, "action": (B, H, Da)}`` of windows
+    ``indices``: ``default_collate([ds[i] for i in indices])`` in one vectorised gather."""
+    begin, length, start = ds.windows[np.asarray(indices)].T
+    offsets = np.clip(start[:, None] + np.arange(ds.horizon), 0, length[:, None] - 1)
+    steps = begin[:, None] + offsets  # (B, H) rows of the flat buffers
+    return {"obs": {k: torch.from_numpy(v[steps[:, :ds.n_obs_steps]]) for k, v in ds.obs.items()},
+            "action": torch.from_numpy(ds.actions[steps])}
+
+
+def validation_batch(episodes: list[dict], keys: list[str], cfg) -> dict:
+    """``val_windows`` evenly spaced windows of the held-out episodes, collated (``cfg`` a
+    ``config.TrainConfig``)."""
+    ds = SequenceDataset(episodes, keys, cfg.n_obs_steps, cfg.chunk_horizon,
+                         cfg.n_action_steps)
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.val_windows, len(ds))).round())
+    return gather_windows(ds, idx.astype(np.int64))

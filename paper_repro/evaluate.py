@@ -3,29 +3,30 @@
     paper-repro eval --policy runs/lift/meanflow/0 --sampler hybridflow --out results/x.csv
     paper-repro eval --policy runs/lift/ddpm/0/policy --task lift --sampler ddim --steps 16 ...
 
-``evaluate(policy_dir, cfg, out_csv)`` steps ``cfg.batch_size`` environments together in one
+``evaluate(policy_path, cfg, out_csv)`` steps ``cfg.batch_size`` environments together in one
 process and calls ``Policy.select_action`` on the whole batch (the network runs once per
 chunk for all of them). Episode ``i`` starts from seed ``envs.EVAL_SEED_OFFSET + i``, disjoint
 from every demonstration seed; batch ``b`` draws its noise from a generator seeded by
 ``(cfg.seed, first episode of b)``, so the same config gives the same outcomes. A finished
 episode's environment is not stepped again; it stays in the batch until the batch ends.
+``rollout_batch`` is the one owner of rollouts (evaluation, the Table 1 notebook, rerun
+recordings): it returns per episode the outcome and the task's ``episode_info()``.
 
 Environments render cameras when the policy has image keys. The CSV (written to a temporary
 file and renamed) has one row per episode: task, knobs (JSON), objective, sampler, steps,
 nfe, alpha, refine, seed, batch_size, policy_sha256, episode, episode_seed,
 success, episode_length, policy_ms_per_call (mean wall time of the batched chunk predictions
-while the episode ran), then the provenance columns. It doubles as the cache: an existing CSV
-whose config columns match and which has ``cfg.episodes`` rows is returned without rolling
-out. The summary is the success rate with its Wilson 95% interval.
+while the episode ran), ``episode_info`` (JSON; only for tasks that report any, e.g. the
+object colour of ``pick_place_color``), then the provenance columns. It doubles as the
+cache: an existing CSV whose config columns match and which has ``cfg.episodes`` rows is
+returned without rolling out. The summary is the success rate with its Wilson 95% interval.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
-import math
 import os
 import sys
 import time
@@ -36,31 +37,17 @@ import torch
 from tqdm import tqdm
 
 from paper_repro import config as cfgs
-from paper_repro import provenance, samplers
+from paper_repro import provenance, rng, samplers
 from paper_repro.config import EvalConfig
 from paper_repro.data import is_image_key
-from paper_repro.policy import Policy, check_sampler
-from paper_repro.train import derive_seed
+from paper_repro.io import parse_assignment, write_csv
+from paper_repro.policy import Policy
+from paper_repro.stats import wilson_interval
 
 CONFIG_COLUMNS = ("task", "knobs", "objective", "sampler", "steps", "nfe", "alpha", "refine",
                   "seed", "batch_size", "policy_sha256")
 EPISODE_COLUMNS = ("episode", "episode_seed", "success", "episode_length",
                    "policy_ms_per_call")
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion ``k / n``.
-
-    ``(c - h, c + h)`` with ``c = (p + z^2 / 2n) / (1 + z^2 / n)`` and
-    ``h = z / (1 + z^2 / n) * sqrt(p (1 - p) / n + z^2 / 4n^2)``, ``p = k / n``.
-    """
-    if isinstance(k, bool) or isinstance(n, bool) or not 0 <= k <= n or n < 1:
-        raise ValueError(f"need integers 0 <= k <= n and n >= 1, got k={k!r}, n={n!r}")
-    p, z2 = k / n, z * z
-    denom = 1 + z2 / n
-    centre = (p + z2 / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -73,7 +60,19 @@ def summarize(rows: list[dict]) -> dict:
             "mean_length": float(np.mean([int(r["episode_length"]) for r in rows]))}
 
 
-def policy_dir(path: str | os.PathLike) -> Path:
+def summarize_csv(path: str | os.PathLike) -> dict:
+    """One evaluation CSV as one row: its config, success with Wilson interval, wall time."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    first = df.iloc[0]
+    return {k: first[k] for k in ("task", "knobs", "objective", "sampler", "steps", "nfe",
+                                  "alpha", "refine", "seed", "policy_sha256")} | summarize(
+        df.to_dict("records")) | {"eval_wall_time_s": first["wall_time_s"],
+                                  "eval_git_sha": first["git_sha"]}
+
+
+def find_policy_dir(path: str | os.PathLike) -> Path:
     """The ``Policy.save`` directory of a training run directory, or ``path`` itself."""
     path = Path(path)
     if not path.is_dir():
@@ -84,12 +83,16 @@ def policy_dir(path: str | os.PathLike) -> Path:
 def resolve_policy(path: str | os.PathLike, task: str | None) -> tuple[Path, str]:
     """``(policy directory, task)``: a training run directory gives its ``policy/`` and the
     task in its ``run.json`` (unless ``task`` is given); a policy directory needs ``task``."""
-    directory = policy_dir(path)
+    directory = find_policy_dir(path)
     if task is None:
         if directory == Path(path):
             raise ValueError(f"{path} is not a training run directory (no run.json): "
                              "give --task")
-        task = json.loads((Path(path) / "run.json").read_text())["task"]
+        run_json = Path(path) / "run.json"
+        try:
+            task = json.loads(run_json.read_text())["task"]
+        except (json.JSONDecodeError, KeyError, UnicodeDecodeError) as err:
+            raise ValueError(f"{run_json} is not a readable run record: {err!r}") from None
     return directory, task
 
 
@@ -98,10 +101,21 @@ def _stack(observations: list[dict], keys) -> dict[str, np.ndarray]:
 
 
 def rollout_batch(policy: Policy, environments: list, seeds: list[int],
-                  generator: torch.Generator) -> list[dict]:
+                  generator: torch.Generator, sampling: cfgs.SamplingConfig | None = None,
+                  on_step=None, max_steps: int | None = None) -> list[dict]:
     """Run one episode in each environment (reset with ``seeds``) with the batched policy.
 
-    Returns per episode ``{"success", "episode_length", "policy_ms_per_call"}``.
+    Args:
+        sampling: the chunks' ``SamplingConfig`` (``None``: the policy's).
+        on_step: called after every control step as ``on_step(t, before, actions, after,
+            chunk)``: the step index, the observations it acted on, the ``(N, Da)`` actions,
+            the environments' new ``dm_env.TimeStep``s, and ``(latency s, intermediate
+            states)`` of the chunk predicted at this step (``None`` between chunks); the
+            recordings of ``viz.rerun`` are built from it.
+        max_steps: stop after this many control steps (default: when every episode ended).
+
+    Returns per episode ``{"success", "episode_length", "policy_ms_per_call",
+    "episode_info"}`` (``episode_info``: the task's ``env.episode_info()`` dict).
     """
     n = len(environments)
     steps = [env.reset(seed=s) for env, s in zip(environments, seeds, strict=True)]
@@ -110,6 +124,7 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
         raise KeyError(f"the environment's observation lacks {missing} that the policy needs; "
                        f"it has {sorted(steps[0].observation)}")
     policy.reset()
+    info = [env.episode_info() for env in environments]
     obs = [ts.observation for ts in steps]
     done = np.zeros(n, bool)
     success = np.zeros(n, bool)
@@ -117,22 +132,33 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
     call_ms = np.zeros(n)
     calls = np.zeros(n, int)
     t = 0
-    while not done.all():
+    while not done.all() and (max_steps is None or t < max_steps):
+        before, states = list(obs), None
         t0 = time.perf_counter()
-        actions = policy.select_action(_stack(obs, policy.obs_shapes), generator=generator)
+        if on_step is None:
+            actions = policy.select_action(_stack(obs, policy.obs_shapes), generator, sampling)
+        else:
+            actions, states = policy.select_action(_stack(obs, policy.obs_shapes), generator,
+                                                   sampling, return_intermediates=True)
+        dt = time.perf_counter() - t0
         if t % policy.n_action_steps == 0:  # the call predicted a new chunk
-            call_ms[~done] += (time.perf_counter() - t0) * 1e3
+            call_ms[~done] += dt * 1e3
             calls[~done] += 1
         for j in np.flatnonzero(~done):
-            ts = environments[j].step(actions[j])
+            ts = steps[j] = environments[j].step(actions[j])
             obs[j] = ts.observation
             length[j] += 1
             if ts.last():
                 done[j] = True
                 success[j] = environments[j].is_success()
+        if on_step is not None:
+            on_step(t, before, actions, list(steps), None if states is None else (dt, states))
         t += 1
+    for j in np.flatnonzero(~done):  # stopped by max_steps
+        success[j] = environments[j].is_success()
     return [{"success": int(success[j]), "episode_length": int(length[j]),
-             "policy_ms_per_call": round(call_ms[j] / calls[j], 3)} for j in range(n)]
+             "policy_ms_per_call": round(call_ms[j] / calls[j], 3), "episode_info": info[j]}
+            for j in range(n)]
 
 
 def _read_cached(path: Path, expected: dict, episodes: int) -> list[dict] | None:
@@ -147,47 +173,32 @@ def _read_cached(path: Path, expected: dict, episodes: int) -> list[dict] | None
     return rows
 
 
-def write_csv(path: Path, rows: list[dict]) -> None:
-    """``rows`` (dicts with the same keys) as CSV, via a temporary file and ``os.replace``."""
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(buf.getvalue())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def evaluate(policy_dir: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.PathLike,
+def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.PathLike,
              quiet: bool = False) -> dict:
-    """Evaluate the policy in ``policy_dir`` (a ``Policy.save`` directory) under ``cfg``.
+    """Evaluate the policy in ``policy_path`` (a ``Policy.save`` directory) under ``cfg``.
 
     Returns the summary (``summarize``) plus ``cached``, ``wall_s``, ``env_steps`` and
     ``env_steps_per_s``.
 
     Raises:
         FileNotFoundError: no policy there; ValueError: a sampler that does not fit the
-        policy's objective, bad steps, or observations that do not fit the policy;
-        KeyError: the task's observations lack a key the policy needs.
+        policy's objective, bad steps, observations that do not fit the policy, or an
+        ``out_csv`` that is a directory; KeyError: the task's observations lack a key the
+        policy needs.
     """
     from paper_repro import envs
 
-    policy = Policy.load(policy_dir)
-    sampler = check_sampler(policy.objective, cfg.sampler or policy.sampler)
-    steps = samplers.default_steps(sampler) if cfg.steps is None else cfg.steps
-    policy.sampler, policy.steps, policy.alpha, policy.refine = (
-        sampler, steps, cfg.alpha, cfg.refine)
-    weights = json.loads((Path(policy_dir) / "config.json").read_text())["weights_sha256"]
-    expected = {"task": cfg.task, "knobs": json.dumps(cfg.knobs, sort_keys=True),
-                "objective": policy.objective, "sampler": sampler,
-                "steps": steps, "nfe": samplers.nfe(sampler, steps), "alpha": cfg.alpha,
-                "refine": cfg.refine, "seed": cfg.seed, "batch_size": cfg.batch_size,
-                "policy_sha256": weights}
     out_csv = Path(out_csv)
+    if out_csv.is_dir():
+        raise ValueError(f"--out {out_csv} is a directory; give the CSV file to write")
+    policy = Policy.load(policy_path)
+    sampling = policy.resolve(cfg.sampling)
+    weights = json.loads((Path(policy_path) / "config.json").read_text())["weights_sha256"]
+    expected = {"task": cfg.task, "knobs": json.dumps(cfg.knobs, sort_keys=True),
+                "objective": policy.objective, "sampler": sampling.sampler,
+                "steps": sampling.steps, "nfe": sampling.nfe, "alpha": sampling.alpha,
+                "refine": sampling.refine, "seed": cfg.seed, "batch_size": cfg.batch_size,
+                "policy_sha256": weights}
     cached = _read_cached(out_csv, expected, cfg.episodes)
     if cached is not None:
         return summarize(cached) | {"cached": True}
@@ -197,13 +208,13 @@ def evaluate(policy_dir: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.P
                     for _ in range(min(cfg.batch_size, cfg.episodes))]
     rows = []
     start = time.perf_counter()
-    bar = tqdm(total=cfg.episodes, desc=f"eval {sampler}", unit="ep",
+    bar = tqdm(total=cfg.episodes, desc=f"eval {sampling.sampler}", unit="ep",
                disable=quiet or not sys.stderr.isatty())
     for first in range(0, cfg.episodes, cfg.batch_size):
         ids = list(range(first, min(first + cfg.batch_size, cfg.episodes)))
         seeds = [envs.EVAL_SEED_OFFSET + i for i in ids]
         results = rollout_batch(policy, environments[:len(ids)], seeds,
-                                torch.Generator().manual_seed(derive_seed(cfg.seed, first)))
+                                rng.generator(cfg.seed, first), sampling)
         rows += [expected | {"episode": i, "episode_seed": s} | r
                  for i, s, r in zip(ids, seeds, results, strict=True)]
         bar.update(len(ids))
@@ -212,7 +223,11 @@ def evaluate(policy_dir: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.P
     for env in environments:
         env.close()
     meta = provenance.collect(wall_time_s=wall)
-    rows = [{k: r[k] for k in (*CONFIG_COLUMNS, *EPISODE_COLUMNS)} | meta for r in rows]
+    columns = (*CONFIG_COLUMNS, *EPISODE_COLUMNS)
+    if any(r["episode_info"] for r in rows):  # only tasks that report episode facts
+        rows = [r | {"episode_info": json.dumps(r["episode_info"], sort_keys=True)} for r in rows]
+        columns += ("episode_info",)
+    rows = [{k: r[k] for k in columns} | meta for r in rows]
     write_csv(out_csv, rows)
     env_steps = sum(r["episode_length"] for r in rows)
     return summarize(rows) | {"cached": False, "wall_s": wall, "env_steps": env_steps,
@@ -234,10 +249,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--task", help="task (default: the training run's)")
     p.add_argument("--episodes", type=int)
     p.add_argument("--batch-size", type=int, help="environments stepped together")
-    p.add_argument("--sampler", help="sampler (default: the policy's)")
+    p.add_argument("--sampler", choices=sorted(samplers.SAMPLERS),
+                   help="sampler (default: the policy's)")
     p.add_argument("--steps", type=int, help="sampler steps (default: the sampler's)")
-    p.add_argument("--alpha", type=float, help="HybridFlow ReNoise ratio")
-    p.add_argument("--refine", help=f"HybridFlow refine mode: {', '.join(samplers.REFINE_MODES)}")
+    p.add_argument("--alpha", type=float,
+                   help=f"HybridFlow ReNoise ratio (default {samplers.DEFAULT_ALPHA})")
+    p.add_argument("--refine", choices=samplers.REFINE_MODES,
+                   help=f"HybridFlow Local Refine mode (default {samplers.DEFAULT_REFINE})")
     p.add_argument("--seed", type=int, help="noise seed")
     p.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
                    help="task difficulty knob, e.g. --knob time_limit=10 (repeatable)")
@@ -247,19 +265,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _parse_knobs(items: list[str]) -> dict:
-    """``["time_limit=10", "color=\"pink\""]`` -> ``{"time_limit": 10, "color": "pink"}``
-    (values parsed as JSON where they parse, else kept as strings)."""
-    knobs = {}
-    for item in items:
-        name, sep, raw = item.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--knob expects NAME=VALUE, got {item!r}")
-        try:
-            knobs[name] = json.loads(raw)
-        except json.JSONDecodeError:
-            knobs[name] = raw
-    return knobs
+def parse_knobs(items: list[str]) -> dict:
+    """``["time_limit=10", "color=pink"]`` -> ``{"time_limit": 10, "color": "pink"}``
+    (``io.parse_value``: JSON where it parses, else the string)."""
+    return dict(parse_assignment(item, "--knob NAME=VALUE") for item in items)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -269,8 +278,9 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     policy_dir, task = resolve_policy(args.policy, args.task)
     flags = {"task": task, "episodes": args.episodes, "batch_size": args.batch_size,
-             "sampler": args.sampler, "steps": args.steps, "alpha": args.alpha,
-             "refine": args.refine, "seed": args.seed, "knobs": _parse_knobs(args.knob)}
+             "sampling.sampler": args.sampler, "sampling.steps": args.steps,
+             "sampling.alpha": args.alpha, "sampling.refine": args.refine, "seed": args.seed,
+             "knobs": parse_knobs(args.knob)}
     cfg = cfgs.override(cfgs.EVAL[args.preset],
                         [f"{k}={json.dumps(v)}" for k, v in flags.items()
                          if v is not None and v != {}])

@@ -21,6 +21,8 @@ and comparing a DDP run with a single process on the same global batch).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch.nn.parallel import DistributedDataParallel
@@ -198,9 +200,94 @@ def shortcut_loss(net, x, cond=None, *, bootstrap_frac: float = 0.25,
     return loss, metrics
 
 
-OBJECTIVES = {
-    "meanflow": meanflow_loss,
-    "flow_matching": flow_matching_loss,
-    "ddpm": ddpm_loss,
-    "shortcut": shortcut_loss,
+# ------------------------------------------------------------------------------ registry
+def _draws_meanflow(n: int, shape: tuple[int, ...], g: torch.Generator) -> dict:
+    noise = torch.randn((n, *shape), generator=g)
+    r, t = sample_meanflow_times(n, generator=g)
+    return {"r": r, "t": t, "noise": noise}
+
+
+def _draws_flow_matching(n: int, shape: tuple[int, ...], g: torch.Generator) -> dict:
+    noise = torch.randn((n, *shape), generator=g)
+    return {"t": torch.rand(n, generator=g), "noise": noise}
+
+
+def _draws_ddpm(n: int, shape: tuple[int, ...], g: torch.Generator) -> dict:
+    noise = torch.randn((n, *shape), generator=g)
+    return {"k": torch.randint(0, samplers.DDPM_TRAIN_STEPS, (n,), generator=g), "noise": noise}
+
+
+def _draws_noise(n: int, shape: tuple[int, ...], g: torch.Generator) -> dict:
+    return {"noise": torch.randn((n, *shape), generator=g)}
+
+
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """A training objective and everything the rest of the package needs to know about it.
+
+    Attributes:
+        loss: ``loss(net, x, cond, **draws) -> (scalar loss, metrics)``.
+        draws: ``draws(n, shape, generator) -> dict`` of the loss's random inputs for a
+            global batch of ``n`` chunks shaped ``shape`` (``noise (n, *shape)`` and the
+            times), so a training step's draws depend only on its generator and a DDP rank
+            takes its rows of them.
+        default_sampler: the sampler a policy trained with it uses by default.
+        samplers: the samplers that fit its network (``samplers.SAMPLERS`` names).
+        val_samplers: the ``(sampler, steps)`` whose validation loss training logs
+            (columns ``val_<sampler>_<steps>``).
+        multi_step_sampler: its sampler in the success-vs-steps sweep (Fig. 5).
+        own_generator: the loss also draws rows itself and takes a per-rank ``generator``
+            (shortcut's bootstrap rows): resume is exact, DDP is not rank-invariant.
+    """
+
+    loss: Callable
+    draws: Callable[[int, tuple[int, ...], torch.Generator], dict]
+    default_sampler: str
+    samplers: tuple[str, ...]
+    val_samplers: tuple[tuple[str, int], ...]
+    multi_step_sampler: str
+    own_generator: bool = False
+
+    def __post_init__(self):
+        named = {self.default_sampler, self.multi_step_sampler, *(s for s, _ in self.val_samplers)}
+        unknown = sorted((set(self.samplers) | named) - set(samplers.SAMPLERS))
+        if unknown:
+            raise ValueError(f"unknown sampler(s) {unknown}; known: {sorted(samplers.SAMPLERS)}")
+        if not named <= set(self.samplers):
+            raise ValueError(f"samplers {sorted(named - set(self.samplers))} are used but not "
+                             f"listed in samplers={self.samplers}")
+
+
+# To add an objective: write its loss above (imitate ``flow_matching_loss``) and its draws,
+# then add one entry here; training, policies, evaluation, the benchmark and the
+# reproduction read everything from this table.
+OBJECTIVES: dict[str, ObjectiveSpec] = {
+    "meanflow": ObjectiveSpec(
+        meanflow_loss, _draws_meanflow, "hybridflow",
+        ("meanflow", "hybridflow", "euler", "meanflow_printed"),
+        (("meanflow", 1), ("meanflow", 2), ("meanflow", 4), ("hybridflow", 2)), "meanflow"),
+    "flow_matching": ObjectiveSpec(
+        flow_matching_loss, _draws_flow_matching, "euler", ("euler",),
+        (("euler", 1), ("euler", 4), ("euler", 16)), "euler"),
+    "ddpm": ObjectiveSpec(
+        ddpm_loss, _draws_ddpm, "ddim", ("ddim",), (("ddim", 4), ("ddim", 16)), "ddim"),
+    "shortcut": ObjectiveSpec(
+        shortcut_loss, _draws_noise, "shortcut", ("shortcut", "euler"),
+        (("shortcut", 1), ("shortcut", 4)), "shortcut", own_generator=True),
 }
+
+
+def objective(name: str) -> ObjectiveSpec:
+    """The ``ObjectiveSpec`` of ``name``; ``ValueError`` naming the known ones otherwise."""
+    if name not in OBJECTIVES:
+        raise ValueError(f"unknown objective {name!r}; known: {sorted(OBJECTIVES)}")
+    return OBJECTIVES[name]
+
+
+def check_sampler(objective_name: str, sampler: str) -> str:
+    """``sampler`` if it fits a network trained with ``objective_name``, else ``ValueError``."""
+    valid = objective(objective_name).samplers
+    if sampler not in valid:
+        raise ValueError(f"sampler {sampler!r} does not fit objective {objective_name!r}; "
+                         f"valid: {list(valid)}")
+    return sampler

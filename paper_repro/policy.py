@@ -1,14 +1,14 @@
 """A visuomotor policy: normalizer + observation encoder + generative action network.
 
-Shapes: ``B`` batch (or environments), ``To = n_obs_steps``, ``H = horizon``, ``Da``
-action dim. Observations are dicts ``{key: (B, To, *shape)}`` in raw units (images uint8
+Shapes: ``B`` batch (or environments), ``To = n_obs_steps``, ``H = chunk_horizon``,
+``Da`` action dim. Observations are dicts ``{key: (B, To, *shape)}`` in raw units (images uint8
 ``(H_img, W_img, 3)``); actions come back in raw units.
 
 - ``compute_loss(batch)``: normalise, ``cond = encoder(obs)``, then
-  ``losses.OBJECTIVES[objective](net, x, cond)`` on the normalised chunk ``x: (B, H, Da)``.
-- ``predict_action_chunk(obs)``: ``z1 ~ N(0, I)`` (from ``generator`` if given), then
-  ``samplers.sample`` (the network is called exactly ``samplers.nfe`` times, twice for
-  ``hybridflow``) and unnormalise.
+  ``losses.OBJECTIVES[objective].loss(net, x, cond)`` on the normalised chunk ``x: (B, H, Da)``.
+- ``predict_action_chunk(obs, sampling=None)``: ``z1 ~ N(0, I)`` (from ``generator`` if
+  given), then ``samplers.sample`` under the policy's ``SamplingConfig`` or the one given (the
+  network is called exactly ``sampling.nfe`` times, twice for ``hybridflow``) and unnormalise.
 - ``select_action(obs)``: receding horizon as Diffusion Policy. The policy keeps the last
   ``To`` observations (the first one repeated after ``reset()``), predicts a chunk when its
   action queue is empty and executes actions ``[To - 1, To - 1 + n_action_steps)`` of it:
@@ -21,41 +21,21 @@ action dim. Observations are dicts ``{key: (B, To, *shape)}`` in raw units (imag
 
 from __future__ import annotations
 
-import hashlib
-import json
+import dataclasses
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-import safetensors.torch
 import torch
-from safetensors import SafetensorError
 from torch import nn
 
-from paper_repro import __version__, losses, nets, samplers
+from paper_repro import __version__, checkpoint, losses, nets, samplers
+from paper_repro.config import SamplingConfig
 from paper_repro.data import Normalizer
 from paper_repro.encoders import default_encoder, make_encoder
 
-DEFAULT_SAMPLER = {
-    "meanflow": "hybridflow",
-    "flow_matching": "euler",
-    "ddpm": "ddim",
-    "shortcut": "shortcut",
-}
-CHECKPOINT_FORMAT = "paper_repro.policy/1"
-WEIGHTS_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
-
-
-def check_sampler(objective: str, sampler: str) -> str:
-    """Return ``sampler`` if it fits a network trained with ``objective``, else raise."""
-    valid = samplers.VALID_SAMPLERS[objective]
-    if sampler not in valid:
-        raise ValueError(
-            f"sampler {sampler!r} does not fit objective {objective!r}; valid: {list(valid)}"
-        )
-    return sampler
+CHECKPOINT_FORMAT = checkpoint.POLICY_FORMAT
 
 
 class Policy(nn.Module):
@@ -68,11 +48,11 @@ class Policy(nn.Module):
         net: ``net(z, r, t, cond)`` with a JSON-able ``.config`` for ``nets.make_network``.
         objective: a key of ``losses.OBJECTIVES``.
         action_dim: ``Da``.
-        horizon: ``H``, actions per predicted chunk.
+        chunk_horizon: ``H``, actions per predicted chunk.
         n_obs_steps: ``To``; must equal the encoder's.
         n_action_steps: actions executed per chunk by ``select_action``.
-        sampler, steps, alpha, refine: sampling defaults (``sampler=None`` picks
-            ``DEFAULT_SAMPLER[objective]``; ``steps=None`` the sampler's default).
+        sampling: the default ``SamplingConfig``, resolved for ``objective`` (``None``: the
+            objective's default sampler at its default steps); ``self.sampling`` holds it.
     """
 
     def __init__(
@@ -82,25 +62,21 @@ class Policy(nn.Module):
         net: nn.Module,
         objective: str,
         action_dim: int,
-        horizon: int = 16,
+        chunk_horizon: int = 16,
         n_obs_steps: int = 2,
         n_action_steps: int = 8,
-        sampler: str | None = None,
-        steps: int | None = None,
-        alpha: float = 0.15,
-        refine: str = "reflow",
+        sampling: SamplingConfig | None = None,
     ):
         super().__init__()
-        if objective not in losses.OBJECTIVES:
-            raise ValueError(f"unknown objective {objective!r}; known: {sorted(losses.OBJECTIVES)}")
+        losses.objective(objective)  # ValueError naming the known objectives
         if encoder.n_obs_steps != n_obs_steps:
             raise ValueError(
                 f"encoder expects {encoder.n_obs_steps} obs steps, policy n_obs_steps={n_obs_steps}"
             )
-        if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
+        if not 1 <= n_action_steps <= chunk_horizon - n_obs_steps + 1:
             raise ValueError(
-                f"need 1 <= n_action_steps <= horizon - n_obs_steps + 1 = "
-                f"{horizon - n_obs_steps + 1}, got {n_action_steps}"
+                f"need 1 <= n_action_steps <= chunk_horizon - n_obs_steps + 1 = "
+                f"{chunk_horizon - n_obs_steps + 1}, got {n_action_steps}"
             )
         missing = [k for k in ("action", *encoder.obs_shapes) if k not in normalizer.keys]
         if missing:
@@ -109,20 +85,26 @@ class Policy(nn.Module):
             raise ValueError(f"normalizer 'action' field does not have action_dim={action_dim}")
         self.normalizer, self.encoder, self.net = normalizer, encoder, net
         self.objective = objective
-        self.action_dim, self.horizon = int(action_dim), int(horizon)
+        self.action_dim, self.chunk_horizon = int(action_dim), int(chunk_horizon)
         self.n_obs_steps, self.n_action_steps = int(n_obs_steps), int(n_action_steps)
         self.obs_shapes: dict[str, tuple[int, ...]] = dict(encoder.obs_shapes)
-        self.sampler = check_sampler(objective, sampler or DEFAULT_SAMPLER[objective])
-        if steps is not None and (
-            isinstance(steps, bool) or not isinstance(steps, int) or steps < 1
-        ):
-            raise ValueError(f"steps must be None or an integer >= 1, got {steps!r}")
-        if not 0 < alpha < 1:
-            raise ValueError(f"alpha must be in the open interval (0, 1), got {alpha!r}")
-        if refine not in samplers.REFINE_MODES:
-            raise ValueError(f"refine must be one of {samplers.REFINE_MODES}, got {refine!r}")
-        self.steps, self.alpha, self.refine = steps, alpha, refine
+        if sampling is not None and not isinstance(sampling, SamplingConfig):
+            raise TypeError(f"sampling must be a config.SamplingConfig, got {sampling!r}")
+        self.sampling = (sampling or SamplingConfig()).resolve(objective)
         self.reset()
+
+    def resolve(self, sampling: SamplingConfig | None) -> SamplingConfig:
+        """``sampling`` resolved for this policy: ``None`` is ``self.sampling``; a config
+        without a sampler takes the policy's sampler (and its steps unless it sets some);
+        a sampler without steps runs at its own default."""
+        if sampling is None:
+            return self.sampling
+        if not isinstance(sampling, SamplingConfig):
+            raise TypeError(f"sampling must be a config.SamplingConfig, got {sampling!r}")
+        if sampling.sampler is None:
+            steps = self.sampling.steps if sampling.steps is None else sampling.steps
+            sampling = dataclasses.replace(sampling, sampler=self.sampling.sampler, steps=steps)
+        return sampling.resolve(self.objective)
 
     # ------------------------------------------------------------------ construction
 
@@ -133,18 +115,18 @@ class Policy(nn.Module):
         obs_keys: Sequence[str],
         objective: str,
         *,
-        horizon: int = 16,
+        chunk_horizon: int = 16,
         n_obs_steps: int = 2,
         n_action_steps: int = 8,
         encoder_kwargs: Mapping | None = None,
         make_net: Callable[[int, int, int], nn.Module] = nets.default_network,
-        **sampler_defaults,
+        sampling: SamplingConfig | None = None,
     ) -> Policy:
         """Fit the normalizer on ``episodes`` (the training split) and build the modules.
 
         ``encoder_kwargs`` go to the encoder config (see ``encoders.default_encoder``);
-        ``make_net(action_dim, horizon, cond_dim)`` builds the network;
-        ``sampler_defaults`` are ``sampler``, ``steps``, ``alpha``, ``refine``.
+        ``make_net(action_dim, chunk_horizon, cond_dim)`` builds the network;
+        ``sampling`` is the policy's default ``SamplingConfig``.
         """
         obs_shapes = {k: tuple(episodes[0]["obs"][k].shape[1:]) for k in obs_keys}
         encoder = default_encoder(obs_shapes, n_obs_steps, **(encoder_kwargs or {}))
@@ -152,13 +134,13 @@ class Policy(nn.Module):
         return cls(
             Normalizer.fit(episodes, obs_keys),
             encoder,
-            make_net(action_dim, horizon, encoder.cond_dim),
+            make_net(action_dim, chunk_horizon, encoder.cond_dim),
             objective,
             action_dim,
-            horizon,
+            chunk_horizon,
             n_obs_steps,
             n_action_steps,
-            **sampler_defaults,
+            sampling,
         )
 
     @property
@@ -173,18 +155,13 @@ class Policy(nn.Module):
             "package_version": __version__,
             "objective": self.objective,
             "action_dim": self.action_dim,
-            "horizon": self.horizon,
+            "chunk_horizon": self.chunk_horizon,
             "n_obs_steps": self.n_obs_steps,
             "n_action_steps": self.n_action_steps,
             "obs_keys": list(self.obs_shapes),
             "encoder": self.encoder.config,
             "net": self.net.config,
-            "sampler": {
-                "sampler": self.sampler,
-                "steps": self.steps,
-                "alpha": self.alpha,
-                "refine": self.refine,
-            },
+            "sampling": dataclasses.asdict(self.sampling),
         }
 
     # ------------------------------------------------------------------ validation
@@ -234,13 +211,13 @@ class Policy(nn.Module):
             **loss_kwargs: passed to the objective (fixed draws ``t``, ``r``, ``k``,
                 ``noise``, or a ``generator``).
 
-        Returns: ``(scalar loss, metrics)`` of ``losses.OBJECTIVES[objective]``.
+        Returns: ``(scalar loss, metrics)`` of ``losses.OBJECTIVES[objective].loss``.
         """
         obs, b = self._check_obs(batch["obs"], self.n_obs_steps)
         action = torch.as_tensor(batch["action"]).to(self.device)
-        if tuple(action.shape) != (b, self.horizon, self.action_dim):
+        if tuple(action.shape) != (b, self.chunk_horizon, self.action_dim):
             raise ValueError(
-                f"batch['action'] must be (B={b}, {self.horizon}, {self.action_dim}), "
+                f"batch['action'] must be (B={b}, {self.chunk_horizon}, {self.action_dim}), "
                 f"got {tuple(action.shape)}"
             )
         if not torch.isfinite(action).all():
@@ -248,40 +225,38 @@ class Policy(nn.Module):
         cond = (self.encoder if encoder is None else encoder)(self.normalizer.normalize_obs(obs))
         x = self.normalizer.normalize("action", action)
         net = self.net if net is None else net
-        return losses.OBJECTIVES[self.objective](net, x, cond, **loss_kwargs)
+        return losses.OBJECTIVES[self.objective].loss(net, x, cond, **loss_kwargs)
 
     # ------------------------------------------------------------------ inference
 
     def predict_action_chunk(
         self,
         obs: Mapping,
-        sampler: str | None = None,
-        steps: int | None = None,
-        alpha: float | None = None,
-        refine: str | None = None,
+        sampling: SamplingConfig | None = None,
         generator: torch.Generator | None = None,
-        trace: list | None = None,
-    ) -> torch.Tensor:
+        return_intermediates: bool = False,
+    ):
         """Sample an action chunk.
 
         Args:
             obs: ``{key: (B, To, *shape)}`` raw observations (arrays or tensors).
-            sampler, steps, alpha, refine: override the policy's sampling defaults
-                (the default ``steps`` belongs to the default sampler: another sampler
-                without ``steps`` runs at its own default).
+            sampling: a ``SamplingConfig`` for this call (``resolve``: ``sampler=None`` is
+                the policy's sampler, ``steps=None`` the sampler's default); ``None``: the
+                policy's own ``self.sampling``.
             generator: source of the noise ``z1 ~ N(0, I)`` (on its own device) for
                 reproducible samples; ``None`` uses the global RNG.
-            trace: optional list that receives the sampler's intermediate states as
-                ``(label, (B, H, Da) raw-unit tensor)`` (``samplers.sample``'s ``trace``:
-                HybridFlow's ``x_coarse``, ``z_refine``, ``x_final``; every step otherwise).
+            return_intermediates: also return the sampler's intermediate states
+                ``{label: (B, H, Da)}`` in raw units (HybridFlow's ``x_coarse``,
+                ``z_refine``, ``x_final``; the state after every step otherwise).
 
         Returns:
-            ``(B, H, Da)`` actions in raw units, on the policy's device. Runs in eval mode
-            (centre crop) under ``torch.inference_mode`` and restores the previous mode.
+            ``(B, H, Da)`` actions in raw units on the policy's device, or ``(actions,
+            states)`` with ``return_intermediates``. Runs in eval mode (centre crop) under
+            ``torch.inference_mode`` and restores the previous mode.
         """
-        name = check_sampler(self.objective, sampler or self.sampler)
+        sampling = self.sampling if sampling is None else self.resolve(sampling)
         obs, b = self._check_obs(obs, self.n_obs_steps)
-        shape = (b, self.horizon, self.action_dim)
+        shape = (b, self.chunk_horizon, self.action_dim)
         noise_device = self.device if generator is None else generator.device
         was_training = self.training
         if was_training:  # a mode switch walks every submodule: skip it when already eval
@@ -290,20 +265,14 @@ class Policy(nn.Module):
             with torch.inference_mode():
                 cond = self.encoder(self.normalizer.normalize_obs(obs))
                 z1 = torch.randn(shape, generator=generator, device=noise_device).to(self.device)
-                states = None if trace is None else []
-                x = samplers.sample(
-                    name,
-                    self.net,
-                    z1,
-                    cond,
-                    steps=steps if steps is not None or name != self.sampler else self.steps,
-                    alpha=self.alpha if alpha is None else alpha,
-                    refine=self.refine if refine is None else refine,
-                    trace=states,
-                )
-                if trace is not None:
-                    trace.extend((k, self.normalizer.unnormalize("action", z)) for k, z in states)
-                return self.normalizer.unnormalize("action", x)
+                out = samplers.sample(sampling.sampler, self.net, z1, cond, steps=sampling.steps,
+                                      alpha=sampling.alpha, refine=sampling.refine,
+                                      return_intermediates=return_intermediates)
+                if not return_intermediates:
+                    return self.normalizer.unnormalize("action", out)
+                x, states = out
+                return self.normalizer.unnormalize("action", x), {
+                    k: self.normalizer.unnormalize("action", z) for k, z in states.items()}
         finally:
             if was_training:
                 self.train()
@@ -313,7 +282,9 @@ class Policy(nn.Module):
         self._history: dict[str, torch.Tensor] | None = None
         self._queue: torch.Tensor | None = None
 
-    def select_action(self, obs: Mapping, generator: torch.Generator | None = None) -> np.ndarray:
+    def select_action(self, obs: Mapping, generator: torch.Generator | None = None,
+                      sampling: SamplingConfig | None = None,
+                      return_intermediates: bool = False):
         """One environment step of receding-horizon control.
 
         Args:
@@ -321,9 +292,13 @@ class Policy(nn.Module):
                 ``{key: (N, *shape)}`` for N environments stepped together (history per
                 environment; the network runs once per ``n_action_steps`` calls on all N).
             generator: noise source for the chunks predicted by this call.
+            sampling: the ``SamplingConfig`` of those chunks (``None``: ``self.sampling``).
+            return_intermediates: also return the intermediate states of the chunk predicted
+                by this call (``predict_action_chunk``'s), ``None`` when none was.
 
         Returns:
-            float32 ``(Da,)`` or ``(N, Da)`` action in raw units.
+            float32 ``(Da,)`` or ``(N, Da)`` action in raw units (with
+            ``return_intermediates``, ``(action, states or None)``).
         """
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
@@ -347,31 +322,26 @@ class Policy(nn.Module):
                 k: torch.cat([h[:, 1:], current[k][:, None]], dim=1)
                 for k, h in self._history.items()
             }
+        states = None
         if self._queue is None or self._queue.shape[1] == 0:
-            chunk = self.predict_action_chunk(self._history, generator=generator)
+            chunk = self.predict_action_chunk(self._history, sampling, generator,
+                                              return_intermediates)
+            if return_intermediates:
+                chunk, states = chunk
             start = self.n_obs_steps - 1
             self._queue = chunk[:, start : start + self.n_action_steps]
         action, self._queue = self._queue[:, 0], self._queue[:, 1:]
         action = action.cpu().numpy().astype(np.float32)
-        return action if batched else action[0]
+        action = action if batched else action[0]
+        return (action, states) if return_intermediates else action
 
     # ------------------------------------------------------------------ checkpoints
 
     def save(self, directory: str | os.PathLike) -> Path:
-        """Write ``model.safetensors`` then ``config.json`` into ``directory``.
-
-        Each file is written to a temporary name in the same directory and moved into place
-        with ``os.replace`` (atomic per file); ``config.json`` is written last and records the
-        sha256 of the weights, so an interrupted save is detected by ``load``.
-        """
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().to("cpu", copy=True) for k, v in self.state_dict().items()}
-        blob = safetensors.torch.save(tensors, metadata={"format": CHECKPOINT_FORMAT})
-        config = self.config | {"weights_sha256": hashlib.sha256(blob).hexdigest()}
-        atomic_write(directory / WEIGHTS_FILE, blob)
-        atomic_write(directory / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
-        return directory
+        """Write ``model.safetensors`` then ``config.json`` into ``directory``
+        (``checkpoint.write_policy_files``: atomic per file, the config last with the sha256
+        of the weights, so an interrupted save is detected by ``load``)."""
+        return checkpoint.write_policy_files(directory, self.state_dict(), self.config)
 
     @classmethod
     def load(cls, directory: str | os.PathLike, device: str | torch.device = "cpu") -> Policy:
@@ -382,41 +352,7 @@ class Policy(nn.Module):
             ValueError: invalid or foreign config, weights that do not match the config
                 (checksum, tensor names or shapes), or an unreadable weights file.
         """
-        directory = Path(directory)
-        config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
-        for path in (config_path, weights_path):
-            if not path.is_file():
-                raise FileNotFoundError(f"checkpoint file not found: {path}")
-        try:
-            config = json.loads(config_path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{config_path} is not valid JSON: {err}") from None
-        if not isinstance(config, dict) or config.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{config_path} is not a {CHECKPOINT_FORMAT} checkpoint config")
-        required = (
-            "objective",
-            "action_dim",
-            "horizon",
-            "n_obs_steps",
-            "n_action_steps",
-            "encoder",
-            "net",
-            "sampler",
-            "weights_sha256",
-        )
-        missing = [k for k in required if k not in config]
-        if missing:
-            raise ValueError(f"{config_path} lacks fields {missing}")
-        blob = weights_path.read_bytes()
-        if hashlib.sha256(blob).hexdigest() != config["weights_sha256"]:
-            raise ValueError(
-                f"{weights_path} does not match {config_path} (sha256 differs): corrupted, "
-                "or the two files come from different saves"
-            )
-        try:
-            tensors = safetensors.torch.load(blob)
-        except SafetensorError as err:
-            raise ValueError(f"{weights_path} is not a readable safetensors file: {err}") from None
+        config, tensors, config_path = checkpoint.read_policy_files(directory)
         prefix = "normalizer."
         normalizer = Normalizer.from_state_dict(
             {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
@@ -427,55 +363,16 @@ class Policy(nn.Module):
         except (TypeError, KeyError) as err:
             raise ValueError(f"{config_path}: cannot rebuild the modules: {err}") from None
         try:
-            policy = cls(
-                normalizer,
-                encoder,
-                net,
-                config["objective"],
-                config["action_dim"],
-                config["horizon"],
-                config["n_obs_steps"],
-                config["n_action_steps"],
-                **config["sampler"],
-            )
+            policy = cls(normalizer, encoder, net, config["objective"], config["action_dim"],
+                         config["chunk_horizon"], config["n_obs_steps"],
+                         config["n_action_steps"], SamplingConfig(**config["sampling"]))
         except TypeError as err:
             raise ValueError(f"{config_path}: bad policy fields: {err}") from None
-        _check_tensors(policy.state_dict(), tensors, weights_path)
+        checkpoint.check_tensors(policy.state_dict(), tensors,
+                                 config_path.parent / checkpoint.WEIGHTS_FILE)
         policy.load_state_dict(tensors)
         return policy.to(device)
 
 
 def _as_tensor(x) -> torch.Tensor:
     return x if torch.is_tensor(x) else torch.as_tensor(np.asarray(x))
-
-
-def _check_tensors(expected: Mapping, found: Mapping, path: Path) -> None:
-    missing = sorted(set(expected) - set(found))
-    unexpected = sorted(set(found) - set(expected))
-    wrong = [
-        f"{k}: {tuple(found[k].shape)} vs {tuple(v.shape)}"
-        for k, v in expected.items()
-        if k in found and found[k].shape != v.shape
-    ]
-    problems = [
-        f"missing {missing[:5]}" if missing else "",
-        f"unexpected {unexpected[:5]}" if unexpected else "",
-        f"shape mismatch (file vs config) {wrong[:5]}" if wrong else "",
-    ]
-    problems = [p for p in problems if p]
-    if problems:
-        raise ValueError(f"{path} does not fit its config: " + "; ".join(problems))
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a fsynced temporary file and ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

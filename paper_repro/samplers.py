@@ -12,6 +12,8 @@ returns a tensor shaped like ``z1``. All run under ``torch.inference_mode()``.
   The paper prints the refine as ``x = z_a - u(z_a, alpha, alpha)`` (missing the step length
   ``alpha``): kept only as the ablation ``refine="printed"``. ``refine="meanflow"`` uses the
   average velocity over the whole remaining interval, ``x = z_a - alpha u(z_a, 0, alpha)``.
+- ``meanflow_printed(steps=K)``: the paper's printed multi-step update
+  ``z <- z - u(z, t_{k+1}, t_k)``, which omits the step length (an ablation only).
 - ``euler(steps=K)``: flow matching / ReFlow, ``z <- z - (t_k - t_{k+1}) v(z, t_k, t_k)``.
 - ``shortcut(steps=K)``: Frans et al.'s shortcut model with step size ``d = 1 / K = t - r``:
   the same update as ``meanflow``; ``K`` must be a power of two up to ``SHORTCUT_MAX_STEPS``.
@@ -21,8 +23,17 @@ returns a tensor shaped like ``z1``. All run under ``torch.inference_mode()``.
   beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
   steps_offset=0, prediction_type="epsilon")``. The network is called at ``r = t = k / 100``.
 
-``SAMPLERS`` maps names to specs (function, NFE, default steps); ``sample(name, ...)`` is the
-validated entry point; ``VALID_SAMPLERS`` says which samplers fit which training objective.
+With ``return_intermediates=True`` every sampler returns ``(x, states)``: ``states`` an
+ordered dict ``label -> z`` of the intermediate states (HybridFlow's ``x_coarse``,
+``z_refine``, ``x_final``; the state after every step for the others), as flow_matching's
+``ODESolver.sample(return_intermediates=...)``.
+
+``SAMPLERS`` maps names to ``SamplerSpec``s (function, NFE, default steps, the step rule);
+``sample(name, ...)`` is the validated entry point. Which samplers fit which training
+objective is the objective's business: ``losses.OBJECTIVES[name].samplers``.
+
+To add a sampler: write the function here (imitate ``euler``), add its ``SamplerSpec`` to
+``SAMPLERS``, and list it in the ``samplers`` of the objectives whose networks it fits.
 """
 
 from __future__ import annotations
@@ -36,6 +47,7 @@ import torch
 DDPM_TRAIN_STEPS = 100
 SHORTCUT_MAX_STEPS = 128
 REFINE_MODES = ("reflow", "meanflow", "printed")
+DEFAULT_ALPHA, DEFAULT_REFINE = 0.15, "reflow"  # HybridFlow's ReNoise ratio and refine mode
 
 
 def ddpm_alphas_cumprod(num_train_steps: int = DDPM_TRAIN_STEPS) -> torch.Tensor:
@@ -69,16 +81,17 @@ def _check_inputs(z1, cond):
             raise ValueError("cond contains NaN or inf")
 
 
-def _check_steps(steps) -> int:
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
-    return steps
-
-
-def _check_alpha(alpha) -> float:
+def check_alpha(alpha) -> float:
+    """``alpha`` as a float if it lies in the open interval (0, 1), else ``ValueError``."""
     if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0 < alpha < 1:
         raise ValueError(f"alpha must be a number in the open interval (0, 1), got {alpha!r}")
     return float(alpha)
+
+
+def check_refine(refine) -> str:
+    if refine not in REFINE_MODES:
+        raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
+    return refine
 
 
 def _call(net, z, r: float, t: float, cond):
@@ -90,89 +103,92 @@ def _call(net, z, r: float, t: float, cond):
     return out
 
 
-def _record(trace, label: str, z: torch.Tensor):
-    """Append ``(label, z)`` to ``trace`` when the caller asked for intermediate states."""
-    if trace is not None:
-        trace.append((label, z))
-
-
 def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
     if not torch.isfinite(x).all():
         raise FloatingPointError(f"{name}: the network produced NaN or inf")
     return x
 
 
+def _out(x: torch.Tensor, states: dict, return_intermediates: bool):
+    return (x, states) if return_intermediates else x
+
+
 # ------------------------------------------------------------------------------ samplers
-def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool, trace=None):
-    """``z <- z - (t_k - t_{k+1}) u(z, r_k, t_k)`` on ``t_k = 1 - k / K``.
+def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool, printed: bool = False):
+    """``z <- z - (t_k - t_{k+1}) u(z, r_k, t_k)`` on ``t_k = 1 - k / K``; returns
+    ``(z, states)``.
 
     ``r_k = t_{k+1}`` (average velocity over the step) or ``r_k = t_k`` (instantaneous).
+    ``printed``: the paper's multi-step MeanFlow equation, ``z <- z - u(z, t_{k+1}, t_k)``,
+    without the step length (an ablation; the two agree at ``K = 1``).
     """
     grid = [1.0 - k / steps for k in range(steps)] + [0.0]
-    z = z1
+    z, states = z1, {}
     for t_hi, t_lo in zip(grid[:-1], grid[1:], strict=True):
-        z = z - (t_hi - t_lo) * _call(net, z, t_hi if instantaneous else t_lo, t_hi, cond)
-        _record(trace, f"t={t_lo:.4g}", z)
-    return z
+        u = _call(net, z, t_hi if instantaneous else t_lo, t_hi, cond)
+        z = z - u if printed else z - (t_hi - t_lo) * u
+        states[f"t={t_lo:.4g}"] = z
+    return z, states
 
 
 @torch.inference_mode()
-def meanflow(net, z1, cond=None, steps: int = 1, trace=None):
-    """Multi-step MeanFlow: ``K`` average-velocity jumps on a uniform grid. ``(B, ...)``.
-
-    ``trace``: optional list that receives ``(label, z)`` after every step (all samplers).
-    """
+def meanflow(net, z1, cond=None, steps: int = 1, return_intermediates: bool = False):
+    """Multi-step MeanFlow: ``K`` average-velocity jumps on a uniform grid. ``(B, ...)``."""
     _check_inputs(z1, cond)
-    z = _uniform_steps(net, z1, cond, _check_steps(steps), False, trace)
-    return _finite(z, "meanflow")
+    z, states = _uniform_steps(net, z1, cond, SAMPLERS["meanflow"].check_steps(steps), False)
+    return _out(_finite(z, "meanflow"), states, return_intermediates)
 
 
 @torch.inference_mode()
-def euler(net, z1, cond=None, steps: int = 16, trace=None):
+def meanflow_printed(net, z1, cond=None, steps: int = 1, return_intermediates: bool = False):
+    """Multi-step MeanFlow as the paper prints it, ``z <- z - u(z, t_{k+1}, t_k)`` (the step
+    length ``t_k - t_{k+1}`` omitted): an ablation, never the default."""
+    _check_inputs(z1, cond)
+    steps = SAMPLERS["meanflow_printed"].check_steps(steps)
+    z, states = _uniform_steps(net, z1, cond, steps, False, printed=True)
+    return _out(_finite(z, "meanflow_printed"), states, return_intermediates)
+
+
+@torch.inference_mode()
+def euler(net, z1, cond=None, steps: int = 16, return_intermediates: bool = False):
     """Euler integration of ``dz/dt = v(z, t)`` from 1 to 0 with ``v = u(z, t, t)``."""
     _check_inputs(z1, cond)
-    return _finite(_uniform_steps(net, z1, cond, _check_steps(steps), True, trace), "euler")
+    z, states = _uniform_steps(net, z1, cond, SAMPLERS["euler"].check_steps(steps), True)
+    return _out(_finite(z, "euler"), states, return_intermediates)
 
 
 @torch.inference_mode()
-def shortcut(net, z1, cond=None, steps: int = 4, trace=None):
+def shortcut(net, z1, cond=None, steps: int = 4, return_intermediates: bool = False):
     """Shortcut model sampling with step size ``d = 1 / steps`` (a power of two)."""
     _check_inputs(z1, cond)
-    steps = _check_steps(steps)
-    if steps > SHORTCUT_MAX_STEPS or steps & (steps - 1):
-        raise ValueError(f"shortcut steps must be a power of two <= {SHORTCUT_MAX_STEPS} "
-                         f"(the dyadic grid it is trained on), got {steps}")
-    return _finite(_uniform_steps(net, z1, cond, steps, False, trace), "shortcut")
-
-
-def hybridflow_stages(net, z1, cond=None, alpha: float = 0.15, refine: str = "reflow"):
-    """HybridFlow's three stages; returns ``dict(x_coarse, z_refine, x_final)``, each like z1."""
-    _check_inputs(z1, cond)
-    a = _check_alpha(alpha)
-    if refine not in REFINE_MODES:
-        raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
-    with torch.inference_mode():
-        x_coarse = z1 - _call(net, z1, 0.0, 1.0, cond)  # Global Jump (MeanFlow mode)
-        z_refine = a * z1 + (1 - a) * x_coarse  # ReNoise, the same z1
-        if refine == "reflow":  # Local Refine: one step of length a at r = t = a
-            x_final = z_refine - a * _call(net, z_refine, a, a, cond)
-        elif refine == "meanflow":  # average velocity over [0, a]
-            x_final = z_refine - a * _call(net, z_refine, 0.0, a, cond)
-        else:  # "printed": the paper's equation as printed (ablation only)
-            x_final = z_refine - _call(net, z_refine, a, a, cond)
-    return dict(x_coarse=x_coarse, z_refine=z_refine, x_final=_finite(x_final, "hybridflow"))
-
-
-def hybridflow(net, z1, cond=None, alpha: float = 0.15, refine: str = "reflow", trace=None):
-    """HybridFlow, 2 NFE: Global Jump, ReNoise, Local Refine (see the module docstring)."""
-    stages = hybridflow_stages(net, z1, cond, alpha, refine)
-    for label, z in stages.items():
-        _record(trace, label, z)
-    return stages["x_final"]
+    z, states = _uniform_steps(net, z1, cond, SAMPLERS["shortcut"].check_steps(steps), False)
+    return _out(_finite(z, "shortcut"), states, return_intermediates)
 
 
 @torch.inference_mode()
-def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True, trace=None):
+def hybridflow(net, z1, cond=None, alpha: float = DEFAULT_ALPHA, refine: str = DEFAULT_REFINE,
+               return_intermediates: bool = False):
+    """HybridFlow, 2 NFE: Global Jump, ReNoise, Local Refine (see the module docstring).
+
+    Intermediates: ``x_coarse``, ``z_refine``, ``x_final``, each shaped like ``z1``."""
+    _check_inputs(z1, cond)
+    a, refine = check_alpha(alpha), check_refine(refine)
+    x_coarse = z1 - _call(net, z1, 0.0, 1.0, cond)  # Global Jump (MeanFlow mode)
+    z_refine = a * z1 + (1 - a) * x_coarse  # ReNoise, the same z1
+    if refine == "reflow":  # Local Refine: one step of length a at r = t = a
+        x_final = z_refine - a * _call(net, z_refine, a, a, cond)
+    elif refine == "meanflow":  # average velocity over [0, a]
+        x_final = z_refine - a * _call(net, z_refine, 0.0, a, cond)
+    else:  # "printed": the paper's equation as printed (ablation only)
+        x_final = z_refine - _call(net, z_refine, a, a, cond)
+    x_final = _finite(x_final, "hybridflow")
+    states = {"x_coarse": x_coarse, "z_refine": z_refine, "x_final": x_final}
+    return _out(x_final, states, return_intermediates)
+
+
+@torch.inference_mode()
+def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
+         return_intermediates: bool = False):
     """Deterministic DDIM with diffusers' "leading" timestep spacing.
 
     Timesteps ``k_i = i * (100 // K)`` for ``i = K-1 .. 0``; with ``abar`` the cumulative
@@ -181,12 +197,10 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True, trace=No
     ``z <- sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps``.
     """
     _check_inputs(z1, cond)
-    steps = _check_steps(steps)
-    if steps > DDPM_TRAIN_STEPS:
-        raise ValueError(f"ddim steps must be <= {DDPM_TRAIN_STEPS}, got {steps}")
+    steps = SAMPLERS["ddim"].check_steps(steps)
     abar = ddpm_alphas_cumprod().tolist()
     ratio = DDPM_TRAIN_STEPS // steps
-    z = z1
+    z, states = z1, {}
     for i in reversed(range(steps)):
         k = i * ratio
         a_t = abar[k]
@@ -196,39 +210,66 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True, trace=No
         if clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
         z = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
-        _record(trace, f"k={k}->{max(k - ratio, -1)}", z)  # -1: the clean sample
-    return _finite(z, "ddim")
+        states[f"k={k}->{max(k - ratio, -1)}"] = z  # -1: the clean sample
+    return _out(_finite(z, "ddim"), states, return_intermediates)
 
 
 # ------------------------------------------------------------------------------ registry
 @dataclass(frozen=True)
 class SamplerSpec:
-    """A sampler, its number of function evaluations and its default step count."""
+    """A sampler and its step rule.
+
+    Attributes:
+        fn: ``fn(net, z1, cond, ..., return_intermediates=False)``.
+        nfe: network evaluations as a function of the step count.
+        default_steps: the step count used when none is given.
+        takes_steps: whether ``steps`` is an argument (``hybridflow`` is always 2 NFE).
+        max_steps: the largest allowed step count (``None``: no limit).
+        power_of_two: whether the step count must be a power of two (shortcut's dyadic grid).
+        ablation: a variant kept to test a claim (the paper's printed equations), left out
+            of the latency benchmark.
+    """
 
     fn: Callable
     nfe: Callable[[int], int]
     default_steps: int
     takes_steps: bool = True
+    max_steps: int | None = None
+    power_of_two: bool = False
+    ablation: bool = False
+
+    def allows(self, steps) -> bool:
+        """Whether ``steps`` is a valid step count of this sampler."""
+        return (not isinstance(steps, bool) and isinstance(steps, int) and steps >= 1
+                and (self.max_steps is None or steps <= self.max_steps)
+                and not (self.power_of_two and steps & (steps - 1)))
+
+    def check_steps(self, steps) -> int:
+        """``steps`` if ``allows(steps)``, else a ``ValueError`` that says the rule."""
+        if not self.allows(steps):
+            rule = "an integer >= 1"
+            if self.power_of_two:
+                rule = "a power of two" + (f" <= {self.max_steps} (the dyadic grid it is "
+                                           "trained on)" if self.max_steps else "")
+            elif self.max_steps is not None:
+                rule = f"an integer in [1, {self.max_steps}]"
+            raise ValueError(f"{self.fn.__name__} steps must be {rule}, got {steps!r}")
+        return steps
 
 
 SAMPLERS: dict[str, SamplerSpec] = {
     "meanflow": SamplerSpec(meanflow, lambda k: k, 1),
+    "meanflow_printed": SamplerSpec(meanflow_printed, lambda k: k, 1, ablation=True),
     "hybridflow": SamplerSpec(hybridflow, lambda k: 2, 2, takes_steps=False),
     "euler": SamplerSpec(euler, lambda k: k, 16),
-    "ddim": SamplerSpec(ddim, lambda k: k, 16),
-    "shortcut": SamplerSpec(shortcut, lambda k: k, 4),
-}
-
-# Which samplers fit a network trained with each objective (losses.OBJECTIVES).
-VALID_SAMPLERS: dict[str, tuple[str, ...]] = {
-    "meanflow": ("meanflow", "hybridflow", "euler"),
-    "flow_matching": ("euler",),
-    "ddpm": ("ddim",),
-    "shortcut": ("shortcut", "euler"),
+    "ddim": SamplerSpec(ddim, lambda k: k, 16, max_steps=DDPM_TRAIN_STEPS),
+    "shortcut": SamplerSpec(shortcut, lambda k: k, 4, max_steps=SHORTCUT_MAX_STEPS,
+                            power_of_two=True),
 }
 
 
-def _spec(name: str) -> SamplerSpec:
+def spec(name: str) -> SamplerSpec:
+    """The ``SamplerSpec`` of ``name``; ``ValueError`` naming the known samplers otherwise."""
     if name not in SAMPLERS:
         raise ValueError(f"unknown sampler {name!r}; known: {sorted(SAMPLERS)}")
     return SAMPLERS[name]
@@ -236,22 +277,23 @@ def _spec(name: str) -> SamplerSpec:
 
 def nfe(name: str, steps: int | None = None) -> int:
     """Network evaluations of sampler ``name`` at ``steps`` (its default when ``None``)."""
-    spec = _spec(name)
-    return spec.nfe(spec.default_steps if steps is None else _check_steps(steps))
+    s = spec(name)
+    return s.nfe(s.default_steps if steps is None else s.check_steps(steps))
 
 
 def default_steps(name: str) -> int:
-    return _spec(name).default_steps
+    return spec(name).default_steps
 
 
-def sample(name: str, net, z1, cond=None, steps: int | None = None, alpha: float = 0.15,
-           refine: str = "reflow", trace: list | None = None):
+def sample(name: str, net, z1, cond=None, steps: int | None = None,
+           alpha: float = DEFAULT_ALPHA, refine: str = DEFAULT_REFINE,
+           return_intermediates: bool = False):
     """Run sampler ``name``; ``steps`` is ignored by ``hybridflow``, ``alpha``/``refine`` by
-    all others. Returns a tensor shaped like ``z1``. A ``trace`` list receives the
-    intermediate states ``(label, z)``: HybridFlow's ``x_coarse``, ``z_refine``, ``x_final``;
-    the state after every step for the others."""
-    spec = _spec(name)
-    if name == "hybridflow":
-        return spec.fn(net, z1, cond, alpha=alpha, refine=refine, trace=trace)
-    steps = spec.default_steps if steps is None else steps
-    return spec.fn(net, z1, cond, steps=steps, trace=trace)
+    all others. Returns a tensor shaped like ``z1``, or ``(x, states)`` with
+    ``return_intermediates`` (see the module docstring)."""
+    s = spec(name)
+    if not s.takes_steps:
+        return s.fn(net, z1, cond, alpha=alpha, refine=refine,
+                    return_intermediates=return_intermediates)
+    return s.fn(net, z1, cond, steps=s.default_steps if steps is None else steps,
+                return_intermediates=return_intermediates)

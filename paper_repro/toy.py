@@ -201,7 +201,7 @@ def train_toy(mixture: GaussianMixture, objective: str = "meanflow", steps: int 
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     gen = torch.Generator().manual_seed(seed)
-    loss_fn = losses.OBJECTIVES[objective]
+    loss_fn = losses.objective(objective).loss
     for _ in range(steps):
         loss, _ = loss_fn(net, mixture.sample(batch, gen).float(), None, **loss_kwargs)
         opt.zero_grad()

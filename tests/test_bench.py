@@ -1,12 +1,14 @@
 """Tests of paper_repro.bench: the cases timed, interleaved measurement, CSV and table."""
 
 import csv
+import time
 
+import numpy as np
 import pytest
 import torch
 
 from paper_repro import bench as B
-from paper_repro import cli, demos, samplers
+from paper_repro import cli, demos, losses, samplers
 from paper_repro.config import BenchConfig, NetConfig, TrainConfig
 
 
@@ -29,9 +31,38 @@ def test_cases_cover_every_valid_sampler_and_step_count(policies):
     assert not any(s == "hybridflow" and k != 2 for _, s, k in got)
     assert ("shortcut", "shortcut", 4) in got and ("shortcut", "shortcut", 3) not in got
     assert ("ddpm", "ddim", 128) not in got and ("ddpm", "ddim", 4) in got
+    assert ("shortcut", "shortcut", 128) in got and ("meanflow", "euler", 3) in got
+    assert not any(s == "meanflow_printed" for _, s, _ in got)  # an ablation: not timed
     for p in policies:
-        assert {s for o, s, _ in got if o == p.objective} == set(
-            samplers.VALID_SAMPLERS[p.objective])
+        assert {s for o, s, _ in got if o == p.objective} == {
+            s for s in losses.OBJECTIVES[p.objective].samplers if not samplers.SAMPLERS[s].ablation}
+    # every case is allowed by its sampler's step rule, and every allowed count is a case
+    for p in policies:
+        for s in losses.OBJECTIVES[p.objective].samplers:
+            spec = samplers.SAMPLERS[s]
+            if spec.ablation or not spec.takes_steps:
+                continue
+            assert {k for o, n, k in got if o == p.objective and n == s} == {
+                k for k in (1, 3, 4, 128) if spec.allows(k)}
+
+
+def test_interleaved_times_every_function_in_rotated_order():
+    order = []
+
+    def make(j, sleep):
+        def fn():
+            order.append(j)
+            time.sleep(sleep)
+        return fn
+
+    ms = B.interleaved([make(0, 0.0), make(1, 0.004), make(2, 0.0)], repeats=4, warmup=2)
+    assert ms.shape == (4, 3) and (ms > 0).all()
+    assert order[:6] == [0, 0, 1, 1, 2, 2]  # warmup: each function, untimed
+    rounds = [order[6 + 3 * r: 9 + 3 * r] for r in range(4)]
+    assert rounds == [[0, 1, 2], [1, 2, 0], [2, 0, 1], [0, 1, 2]]  # rotated each round
+    assert (ms[:, 1] >= 4.0).all()  # the sleeping function's column: ms per call
+    assert B.interleaved([make(0, 0.0)], repeats=2).shape == (2, 1)
+    assert isinstance(ms, np.ndarray)
 
 
 def test_bench_rows_and_the_ddim16_over_hybridflow_ratio(policies):
@@ -57,7 +88,8 @@ def test_cli_bench_writes_csv_with_provenance(dataset, tmp_path, capsys):
             "--repeats", "2", "--warmup", "0", "--out", str(out)]
     assert cli.main(argv) == 0
     rows = list(csv.DictReader(open(out)))
-    assert {r["sampler"] for r in rows} == set(samplers.SAMPLERS)
+    assert {r["sampler"] for r in rows} == {n for n, s in samplers.SAMPLERS.items()
+                                            if not s.ablation}
     assert rows[0]["torch_threads"] == "1" and rows[0]["git_sha"] and rows[0]["batch_size"] == "1"
     assert "DDIM-16 / HybridFlow" in capsys.readouterr().out
     assert cli.main(["bench", "--dataset", dataset, "--out", str(tmp_path / "x.csv"),

@@ -1,5 +1,5 @@
-"""Tests of paper_repro.evaluate: Wilson interval, batched deterministic rollouts, the
-per-episode CSV and its cache, bad input."""
+"""Tests of paper_repro.evaluate: Wilson interval, batched deterministic rollouts (episode
+info, per-step callback, early stop), the per-episode CSV and its cache, bad input."""
 
 import csv
 import json
@@ -9,17 +9,18 @@ import numpy as np
 import pytest
 import torch
 
-from paper_repro import cli, demos, envs
+from paper_repro import cli, demos, envs, nets, stats
 from paper_repro import evaluate as E
 from paper_repro import train as T
-from paper_repro.config import EvalConfig, NetConfig, TrainConfig
+from paper_repro.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
+from paper_repro.policy import Policy
 
 TINY_NET = NetConfig(kind="mlp", width=32, depth=1, time_dim=8)
 
 
 def _train(dataset, out, objective="meanflow", **kw):
     cfg = TrainConfig(**(dict(dataset=str(dataset), objective=objective, net=TINY_NET,
-                              batch_size=16, steps=4, log_every=2, val_every=2,
+                              batch_size=16, train_steps=4, log_every=2, val_every=2,
                               val_windows=8) | kw))
     T.train(cfg, out, quiet=True)
     return out
@@ -44,18 +45,26 @@ def run_dir(tmp_path_factory):
     (81, 263, 0.255289, 0.366210),
 ])
 def test_wilson_interval_known_values(k, n, low, high):
-    assert E.wilson_interval(k, n) == pytest.approx((low, high), abs=2e-5)
+    assert stats.wilson_interval(k, n) == pytest.approx((low, high), abs=2e-5)
 
 
 def test_wilson_interval_matches_scipy_and_rejects_bad_counts():
-    stats = pytest.importorskip("scipy.stats")
+    scipy_stats = pytest.importorskip("scipy.stats")
     for k, n in [(0, 1), (3, 7), (97, 100), (1, 1000)]:
-        ci = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
-        assert E.wilson_interval(k, n, z=1.959963984540054) == pytest.approx(
+        ci = scipy_stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
+        assert stats.wilson_interval(k, n, z=1.959963984540054) == pytest.approx(
             (ci.low, ci.high), abs=1e-9)
     for k, n in [(-1, 5), (6, 5), (0, 0), (True, 3)]:
         with pytest.raises(ValueError):
-            E.wilson_interval(k, n)
+            stats.wilson_interval(k, n)
+
+
+def test_summary_is_the_success_rate_with_its_wilson_interval():
+    rows = [{"success": s, "episode_length": n} for s, n in [(1, 10), (0, 30), (1, 20)]]
+    s = E.summarize(rows)
+    assert (s["episodes"], s["successes"], s["mean_length"]) == (3, 2, 20.0)
+    assert s["success_rate"] == pytest.approx(2 / 3)
+    assert (s["ci_low"], s["ci_high"]) == stats.wilson_interval(2, 3)
 
 
 # --------------------------------------------------------------------------- rollouts
@@ -77,8 +86,112 @@ def test_batched_rollouts_are_deterministic_given_the_noise_seed(run_dir):
     assert len({tuple(s.round(6)) for s in a}) == 3  # different initial states
 
 
+def test_rollout_batch_calls_on_step_once_per_step_with_the_chunks_intermediates(run_dir):
+    policy = E.Policy.load(run_dir / "policy")
+    to, ta, horizon = policy.n_obs_steps, policy.n_action_steps, policy.chunk_horizon
+    seeds = [envs.EVAL_SEED_OFFSET + i for i in range(2)]
+    calls = []
+
+    def on_step(t, before, actions, after, chunk):
+        calls.append((t, before, actions.copy(), list(after), chunk))  # `after` is reused
+
+    batch = [envs.make("lift", time_limit=1.5) for _ in range(2)]
+    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+                          on_step=on_step)
+    finals = np.stack([env.get_state() for env in batch])
+    assert [c[0] for c in calls] == list(range(30))  # once per control step
+    assert [r["episode_length"] for r in out] == [30, 30]
+    chunk_steps = [t for t, *_, chunk in calls if chunk is not None]
+    assert chunk_steps == list(range(0, 30, ta))  # a chunk every n_action_steps steps
+    for t, before, actions, after, chunk in calls:
+        assert len(before) == len(after) == 2 and actions.shape == (2, 5)
+        assert all(set(policy.obs_shapes) <= set(o) for o in before)
+        if chunk is not None:
+            latency, states = chunk
+            assert latency > 0 and list(states) == ["x_coarse", "z_refine", "x_final"]
+            assert all(z.shape == (2, horizon, 5) for z in states.values())
+            x_final = states["x_final"].numpy()
+        # the executed actions are x_final at indices To-1 .. To-1+Ta of the latest chunk
+        np.testing.assert_allclose(actions, x_final[:, to - 1 + t % ta], rtol=1e-6)
+    assert calls[1][1][0] is calls[0][3][0].observation  # the next step acts on `after`
+    # tracing does not change the rollout: the same noise gives the same episodes
+    again = [envs.make("lift", time_limit=1.5) for _ in range(2)]
+    plain = E.rollout_batch(policy, again, seeds, torch.Generator().manual_seed(0))
+    assert [r["success"] for r in plain] == [r["success"] for r in out]
+    assert np.array_equal(np.stack([env.get_state() for env in again]), finals)
+    # another sampler's intermediates: the state after each of its steps
+    labels = []
+    E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+                    SamplingConfig("meanflow", 2),
+                    on_step=lambda *a: labels.append(None if a[4] is None else list(a[4][1])),
+                    max_steps=ta + 1)
+    assert labels == [["t=0.5", "t=0"]] + [None] * (ta - 1) + [["t=0.5", "t=0"]]
+
+
+def test_rollout_batch_max_steps_stops_early(run_dir):
+    policy = E.Policy.load(run_dir / "policy")
+    batch = [envs.make("lift") for _ in range(2)]
+    seeds = [envs.EVAL_SEED_OFFSET, envs.EVAL_SEED_OFFSET + 1]
+    steps = []
+    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+                          on_step=lambda t, *a: steps.append(t), max_steps=5)
+    assert steps == list(range(5))
+    assert [r["episode_length"] for r in out] == [5, 5]
+    assert [r["success"] for r in out] == [int(env.is_success()) for env in batch]
+    assert all(r["policy_ms_per_call"] > 0 for r in out)  # one chunk predicted at step 0
+    assert [r["episode_length"] for r in E.rollout_batch(
+        policy, batch, seeds, torch.Generator().manual_seed(0), max_steps=3)] == [3, 3]
+
+
+def _eef_policy(objective="ddpm"):
+    """An untrained policy on ``robot0_eef_pos`` with 5-d actions: fits every one-gripper
+    task (lift, pick_place_color)."""
+    rng = np.random.default_rng(0)
+    eps = [{"name": f"demo_{i}", "obs": {"robot0_eef_pos": rng.normal(size=(20, 3))
+                                         .astype(np.float32)},
+            "actions": rng.uniform(-1, 1, (20, 5)).astype(np.float32)} for i in range(2)]
+    torch.manual_seed(0)
+    return Policy.from_dataset(
+        eps, ["robot0_eef_pos"], objective, chunk_horizon=8, n_obs_steps=2, n_action_steps=4,
+        make_net=lambda a, h, c: nets.ResidualMLP([h, a], c, width=16, depth=1, time_dim=8))
+
+
+def test_rollout_batch_returns_the_episode_info(tmp_path):
+    policy = _eef_policy()
+    batch = [envs.make("pick_place_color", color="pink", time_limit=0.3),
+             envs.make("pick_place_color", time_limit=0.3)]  # a training colour, drawn
+    seeds = [envs.EVAL_SEED_OFFSET + i for i in range(2)]
+    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0))
+    assert [r["episode_length"] for r in out] == [6, 6]
+    assert out[0]["episode_info"]["color"] == "pink"
+    for r, s in zip(out, seeds, strict=True):
+        expected = envs.make("pick_place_color", color=r["episode_info"]["color"])
+        expected.reset(seed=s)
+        assert r["episode_info"]["object_rgb"] == expected.episode_info()["object_rgb"]
+    fresh = envs.make("pick_place_color", time_limit=0.3)
+    fresh.reset(seed=seeds[1])
+    assert out[1]["episode_info"] == fresh.episode_info()
+    assert out[1]["episode_info"]["color"] in ("black", "orange")
+    lift = E.rollout_batch(policy, [envs.make("lift", time_limit=0.3)], seeds[:1],
+                           torch.Generator().manual_seed(0))
+    assert lift[0]["episode_info"] == {}
+
+    # the eval CSV gets an episode_info JSON column for the tasks that report any
+    policy.save(tmp_path / "policy")
+    cfg = EvalConfig(task="pick_place_color", episodes=2, batch_size=2, seed=1,
+                     knobs={"color": "pink", "time_limit": 0.3})
+    E.evaluate(tmp_path / "policy", cfg, tmp_path / "ppc.csv", quiet=True)
+    rows = list(csv.DictReader(open(tmp_path / "ppc.csv")))
+    infos = [json.loads(r["episode_info"]) for r in rows]
+    assert [i["color"] for i in infos] == ["pink", "pink"]
+    first = envs.make("pick_place_color", color="pink")
+    first.reset(seed=envs.EVAL_SEED_OFFSET)
+    assert infos[0] == first.episode_info()
+    assert list(rows[0]).index("episode_info") == list(rows[0]).index("policy_ms_per_call") + 1
+
+
 def test_eval_writes_one_row_per_episode_and_caches(run_dir, tmp_path):
-    cfg = EvalConfig(episodes=3, batch_size=2, sampler="meanflow", steps=2)
+    cfg = EvalConfig(episodes=3, batch_size=2, sampling=SamplingConfig("meanflow", 2))
     out = tmp_path / "eval.csv"
     summary = E.evaluate(run_dir / "policy", cfg, out)
     rows = list(csv.DictReader(open(out)))
@@ -86,6 +199,8 @@ def test_eval_writes_one_row_per_episode_and_caches(run_dir, tmp_path):
     assert [r["episode_seed"] for r in rows] == [str(envs.EVAL_SEED_OFFSET + i)
                                                  for i in range(3)]
     assert {r["sampler"] for r in rows} == {"meanflow"} and rows[0]["nfe"] == "2"
+    assert rows[0]["steps"] == "2" and rows[0]["alpha"] == "0.15" and rows[0]["refine"] == "reflow"
+    assert "episode_info" not in rows[0]  # lift reports no episode facts
     assert rows[0]["git_sha"] and rows[0]["torch_threads"] and float(rows[0]["wall_time_s"]) > 0
     assert summary["env_steps"] == sum(int(r["episode_length"]) for r in rows)
     assert summary["ci_low"] <= summary["success_rate"] <= summary["ci_high"]
@@ -108,7 +223,7 @@ def test_cli_eval_takes_the_task_from_the_run(run_dir, tmp_path, capsys):
 def test_knobs_reach_the_environments_and_cameras_follow_the_policy(tmp_path):
     demos.collect("lift", episodes=2, out=tmp_path / "img.hdf5", obs="image")
     run = _train(tmp_path / "img.hdf5", tmp_path / "run", objective="ddpm", batch_size=8,
-                 steps=1, obs_keys=("agentview_image", "object"))
+                 train_steps=1, obs_keys=("agentview_image", "object"))
     cfg = EvalConfig(episodes=2, batch_size=2, knobs={"time_limit": 0.5}, seed=3)
     summary = E.evaluate(run / "policy", cfg, tmp_path / "e.csv")
     rows = list(csv.DictReader(open(tmp_path / "e.csv")))
@@ -119,6 +234,22 @@ def test_knobs_reach_the_environments_and_cameras_follow_the_policy(tmp_path):
 
 
 # --------------------------------------------------------------------------- bad input
+
+
+def test_parse_knobs():
+    assert E.parse_knobs(["time_limit=10", "color=pink", "xy_range=[0.1, 0.2]", "x=\"3\""]) == {
+        "time_limit": 10, "color": "pink", "xy_range": [0.1, 0.2], "x": "3"}
+    assert E.parse_knobs([]) == {}
+    for bad in ("time_limit", "=3"):
+        with pytest.raises(ValueError, match="expected --knob NAME=VALUE"):
+            E.parse_knobs([bad])
+
+
+def test_find_policy_dir(run_dir, tmp_path):
+    assert E.find_policy_dir(run_dir) == run_dir / "policy"  # a training run directory
+    assert E.find_policy_dir(run_dir / "policy") == run_dir / "policy"
+    with pytest.raises(FileNotFoundError, match="policy not found"):
+        E.find_policy_dir(tmp_path / "nowhere")
 
 
 def _synthetic(path, obs):
@@ -142,12 +273,13 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
     out = tmp_path / "x.csv"
     cases = [
         ([str(run_dir), "--sampler", "ddim"], "does not fit objective 'meanflow'"),
-        ([str(run_dir), "--sampler", "meanflow", "--steps", "0"], "steps must be >= 1"),
-        ([str(run_dir), "--sampler", "warp"], "unknown sampler 'warp'"),
+        ([str(run_dir), "--sampler", "meanflow", "--steps", "0"], "sampling.steps must be >= 1"),
+        ([str(run_dir), "--sampler", "shortcut"], "does not fit objective 'meanflow'"),
+        ([str(run_dir), "--sampler", "meanflow", "--steps", "2.5"], "invalid int value"),
         ([str(run_dir), "--task", "juggle"], "unknown task 'juggle'"),
-        ([str(run_dir), "--alpha", "1.5"], "alpha must be in"),
+        ([str(run_dir), "--alpha", "1.5"], "sampling.alpha must be in"),
         ([str(run_dir), "--knob", "gravity=2"], "unknown knob(s) ['gravity']"),
-        ([str(run_dir), "--knob", "time_limit"], "--knob expects NAME=VALUE"),
+        ([str(run_dir), "--knob", "time_limit"], "expected --knob NAME=VALUE, got 'time_limit'"),
         ([str(tmp_path / "nowhere")], "policy not found"),
         ([str(run_dir / "policy")], "give --task"),
         ([str(wrong_shape)], "obs['object'] must be (B, 3), got (2, 10)"),
@@ -156,8 +288,29 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
     for args, message in cases:
         argv = ["eval", "--preset", "smoke", "--episodes", "2", "--batch-size", "2",
                 "--out", str(out), "--quiet", "--policy", *args]
+        if message == "invalid int value":  # argparse's own check (status 2 as well)
+            with pytest.raises(SystemExit) as exit_:
+                cli.main(argv)
+            assert exit_.value.code == 2 and message in capsys.readouterr().err
+            continue
         assert cli.main(argv) == 2, args
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1, (args, err)
         assert not out.exists()
+    # the sampler and refine flags name their choices
+    for flag, value in (("--sampler", "warp"), ("--refine", "bogus")):
+        argv = ["eval", "--preset", "smoke", "--out", str(out), "--quiet", "--policy",
+                str(run_dir), flag, value]
+        with pytest.raises(SystemExit) as exit_:
+            cli.main(argv)
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert exit_.value.code == 2 and err.startswith(
+            f"paper-repro eval: error: argument {flag}: invalid choice: '{value}'"), err
+        assert not out.exists()
+    # --out DIR is refused before anything is rolled out
+    (tmp_path / "dir").mkdir()
+    assert cli.main(["eval", "--preset", "smoke", "--episodes", "2", "--quiet", "--policy",
+                     str(run_dir), "--out", str(tmp_path / "dir")]) == 2
+    assert "is a directory; give the CSV file" in capsys.readouterr().err
+    assert list((tmp_path / "dir").iterdir()) == []
     assert json.loads((run_dir / "run.json").read_text())["task"] == "lift"

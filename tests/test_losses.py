@@ -8,7 +8,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from paper_repro import losses, nets, toy
+from paper_repro import losses, nets, samplers, toy
 
 
 def small_mlp(cond_dim=0, dtype=torch.float64):
@@ -107,7 +107,7 @@ def test_each_objective_trains_on_2d_toy(name):
     net = nets.ResidualMLP((2,), width=64, depth=2)
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
-    loss_fn = losses.OBJECTIVES[name]
+    loss_fn = losses.OBJECTIVES[name].loss
 
     def progress():
         if name == "meanflow":
@@ -135,6 +135,90 @@ def test_shortcut_self_consistency_target_by_hand():
     loss, m = losses.shortcut_loss(net, x, None, bootstrap_frac=1.0, max_steps=4,
                                    generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(loss) and m["self_consistency"] == pytest.approx(m["loss"])
+
+
+# ------------------------------------------------------------------------------- registry
+def test_objective_specs_hold_every_table_of_an_objective():
+    # the tables that used to be spread over samplers / policy / train / repro
+    valid = {"meanflow": ("meanflow", "hybridflow", "euler", "meanflow_printed"),
+             "flow_matching": ("euler",), "ddpm": ("ddim",), "shortcut": ("shortcut", "euler")}
+    default = {"meanflow": "hybridflow", "flow_matching": "euler", "ddpm": "ddim",
+               "shortcut": "shortcut"}
+    val = {"meanflow": (("meanflow", 1), ("meanflow", 2), ("meanflow", 4), ("hybridflow", 2)),
+           "flow_matching": (("euler", 1), ("euler", 4), ("euler", 16)),
+           "ddpm": (("ddim", 4), ("ddim", 16)), "shortcut": (("shortcut", 1), ("shortcut", 4))}
+    multi = {"meanflow": "meanflow", "flow_matching": "euler", "ddpm": "ddim",
+             "shortcut": "shortcut"}
+    fns = {"meanflow": losses.meanflow_loss, "flow_matching": losses.flow_matching_loss,
+           "ddpm": losses.ddpm_loss, "shortcut": losses.shortcut_loss}
+    assert list(losses.OBJECTIVES) == ["meanflow", "flow_matching", "ddpm", "shortcut"]
+    for name, spec in losses.OBJECTIVES.items():
+        assert isinstance(spec, losses.ObjectiveSpec) and losses.objective(name) is spec
+        assert spec.loss is fns[name] and spec.samplers == valid[name]
+        assert spec.default_sampler == default[name] and spec.val_samplers == val[name]
+        assert spec.multi_step_sampler == multi[name]
+        assert spec.own_generator == (name == "shortcut")
+        assert all(s in samplers.SAMPLERS for s in spec.samplers)
+    with pytest.raises(AttributeError):  # frozen
+        losses.OBJECTIVES["ddpm"].default_sampler = "euler"
+    with pytest.raises(ValueError, match="unknown objective 'gan'"):
+        losses.objective("gan")
+
+
+def test_check_sampler():
+    assert losses.check_sampler("meanflow", "meanflow_printed") == "meanflow_printed"
+    assert losses.check_sampler("shortcut", "euler") == "euler"
+    with pytest.raises(ValueError, match=r"sampler 'hybridflow' does not fit objective "
+                                         r"'ddpm'; valid: \['ddim'\]"):
+        losses.check_sampler("ddpm", "hybridflow")
+    with pytest.raises(ValueError, match="unknown objective"):
+        losses.check_sampler("gan", "euler")
+
+
+def test_objective_spec_rejects_inconsistent_samplers():
+    spec = losses.OBJECTIVES["flow_matching"]
+    with pytest.raises(ValueError, match=r"unknown sampler\(s\) \['rk4'\]"):
+        losses.ObjectiveSpec(spec.loss, spec.draws, "euler", ("euler", "rk4"),
+                             (("euler", 4),), "euler")
+    with pytest.raises(ValueError, match=r"\['ddim'\] are used but not listed"):
+        losses.ObjectiveSpec(spec.loss, spec.draws, "ddim", ("euler",), (("euler", 4),),
+                             "euler")
+
+
+def test_draws_are_the_losses_random_inputs_from_one_generator():
+    # the draws of a global batch: noise first, then the objective's times, all from one
+    # generator (what train.loss_draws drew before the registry)
+    n, shape = 6, (4, 2)
+
+    def gen():
+        return torch.Generator().manual_seed(11)
+
+    g = gen()
+    noise = torch.randn((n, *shape), generator=g)
+    r, t = losses.sample_meanflow_times(n, generator=g)
+    expected = {"meanflow": {"r": r, "t": t, "noise": noise}}
+    g = gen()
+    noise = torch.randn((n, *shape), generator=g)
+    expected["flow_matching"] = {"t": torch.rand(n, generator=g), "noise": noise}
+    g = gen()
+    noise = torch.randn((n, *shape), generator=g)
+    expected["ddpm"] = {"k": torch.randint(0, 100, (n,), generator=g), "noise": noise}
+    expected["shortcut"] = {"noise": torch.randn((n, *shape), generator=gen())}
+    for name, spec in losses.OBJECTIVES.items():
+        got = spec.draws(n, shape, gen())
+        assert got.keys() == expected[name].keys(), name
+        assert all(torch.equal(got[k], v) for k, v in expected[name].items()), name
+        # the draws fit the loss: it takes them as keyword arguments
+        net = small_mlp(dtype=torch.float32)
+        loss, _ = spec.loss(net, torch.randn(n, *shape), None, **got,
+                            **({"generator": gen()} if spec.own_generator else {}))
+        assert torch.isfinite(loss)
+    # the fixed draws fix the loss: the same draws give the same value
+    net, x = small_mlp(dtype=torch.float32), torch.randn(n, *shape)
+    spec = losses.OBJECTIVES["ddpm"]
+    a = spec.loss(net, x, None, **spec.draws(n, shape, gen()))[0]
+    b = spec.loss(net, x, None, **spec.draws(n, shape, gen()))[0]
+    assert torch.equal(a, b)
 
 
 # ------------------------------------------------------------------------------------ DDP

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from paper_repro import losses, nets, samplers
+from paper_repro.config import SamplingConfig
 from paper_repro.data import Normalizer, SequenceDataset
 from paper_repro.encoders import default_encoder
 from paper_repro.policy import Policy
@@ -41,7 +42,8 @@ def make_policy(objective="meanflow", image=False, **kwargs):
     torch.manual_seed(0)
     keys = ["robot0_eef_pos"] + (["agentview_image"] if image else [])
     return Policy.from_dataset(
-        episodes(image=image), keys, objective, horizon=H, n_obs_steps=TO, n_action_steps=TA,
+        episodes(image=image), keys, objective, chunk_horizon=H, n_obs_steps=TO,
+        n_action_steps=TA,
         encoder_kwargs=SMALL_CNN if image else None, make_net=small_net, **kwargs,
     )  # fmt: skip
 
@@ -136,7 +138,7 @@ def test_predict_shapes_determinism_and_units():
 
 def test_predict_unnormalises_exactly():
     # u(z1, 0, 1) = z1 makes the one-step MeanFlow sample x = 0, the middle of the range
-    policy = make_policy("meanflow", sampler="meanflow", steps=1)
+    policy = make_policy("meanflow", sampling=SamplingConfig("meanflow", 1))
     policy.net = EchoNet()
     out = policy.predict_action_chunk(obs_batch(2))
     field = policy.normalizer.fields["action"]
@@ -147,27 +149,79 @@ def test_hybridflow_calls_the_network_twice_and_steps_follow_the_sampler():
     policy = make_policy("meanflow")
     policy.net = CountingNet(policy.net)
     policy.predict_action_chunk(obs_batch(2))
-    assert policy.sampler == "hybridflow" and policy.net.calls == samplers.nfe("hybridflow") == 2
-    policy = make_policy("meanflow", sampler="meanflow", steps=4)
+    assert policy.sampling.sampler == "hybridflow"
+    assert policy.net.calls == samplers.nfe("hybridflow") == policy.sampling.nfe == 2
+    policy = make_policy("meanflow", sampling=SamplingConfig("meanflow", 4))
     policy.net = CountingNet(policy.net)
     policy.predict_action_chunk(obs_batch(2))
     assert policy.net.calls == 4
-    policy.predict_action_chunk(obs_batch(2), sampler="euler")  # euler's own default
+    policy.predict_action_chunk(obs_batch(2), SamplingConfig("euler"))  # euler's own default
     assert policy.net.calls == 4 + samplers.default_steps("euler")
+    assert policy.sampling == SamplingConfig("meanflow", 4)  # a call's sampling is not kept
 
 
 def test_default_samplers_and_invalid_pairing():
-    assert make_policy("flow_matching").sampler == "euler"
-    assert make_policy("shortcut").sampler == "shortcut"
+    assert make_policy("flow_matching").sampling == SamplingConfig("euler", 16)
+    assert make_policy("shortcut").sampling == SamplingConfig("shortcut", 4)
+    assert make_policy("meanflow").sampling == SamplingConfig("hybridflow", 2, 0.15, "reflow")
+    assert make_policy("ddpm", sampling=SamplingConfig(steps=8)).sampling == SamplingConfig(
+        "ddim", 8)  # the objective's default sampler at the given steps
+    for name, spec in losses.OBJECTIVES.items():
+        assert make_policy(name).sampling.sampler == spec.default_sampler
     with pytest.raises(ValueError, match=r"'hybridflow' does not fit objective 'ddpm'.*'ddim'"):
-        make_policy("ddpm", sampler="hybridflow")
+        make_policy("ddpm", sampling=SamplingConfig("hybridflow"))
     with pytest.raises(ValueError, match="alpha"):
-        make_policy("meanflow", alpha=1.5)
+        make_policy("meanflow", sampling=SamplingConfig(alpha=1.5))
     with pytest.raises(ValueError, match="refine"):
-        make_policy("meanflow", refine="bogus")
+        make_policy("meanflow", sampling=SamplingConfig(refine="bogus"))
+    with pytest.raises(TypeError, match="sampling must be a config.SamplingConfig"):
+        make_policy("meanflow", sampling={"sampler": "meanflow"})
     policy = make_policy("flow_matching")
     with pytest.raises(ValueError, match=r"valid: \['euler'\]"):
-        policy.predict_action_chunk(obs_batch(1), sampler="meanflow")
+        policy.predict_action_chunk(obs_batch(1), SamplingConfig("meanflow"))
+    with pytest.raises(ValueError, match="ddim steps must be an integer in"):
+        make_policy("ddpm").predict_action_chunk(obs_batch(1), SamplingConfig("ddim", 101))
+
+
+def test_predict_returns_intermediates_in_raw_units():
+    policy = make_policy("meanflow")
+    obs = obs_batch(2)
+    out, states = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0),
+                                              return_intermediates=True)
+    assert list(states) == ["x_coarse", "z_refine", "x_final"]
+    assert torch.equal(states["x_final"], out)  # x_final is the returned chunk, unnormalised
+    plain = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(plain, out)
+    # the states are the sampler's, unnormalised: recompute them from the same noise
+    with torch.no_grad():
+        cond = policy.encoder(policy.normalizer.normalize_obs(obs))
+        z1 = torch.randn((2, H, DA), generator=torch.Generator().manual_seed(0))
+        _, ref = samplers.hybridflow(policy.net, z1, cond, return_intermediates=True)
+    for label, z in ref.items():
+        torch.testing.assert_close(states[label], policy.normalizer.unnormalize("action", z))
+    _, states = policy.predict_action_chunk(obs, SamplingConfig("euler", 3),
+                                            return_intermediates=True)
+    assert list(states) == ["t=0.6667", "t=0.3333", "t=0"]
+    assert all(z.shape == (2, H, DA) for z in states.values())
+
+
+def test_select_action_returns_the_chunks_intermediates():
+    policy = make_policy("meanflow")
+    got = []
+    for step in range(TA + 1):
+        obs = {"robot0_eef_pos": np.full((2, 2), step, np.float32)}
+        action, states = policy.select_action(obs, return_intermediates=True)
+        assert action.shape == (2, DA)
+        got.append(states)
+    # a chunk (with its states) is predicted at steps 0 and TA, none in between
+    assert [s is None for s in got] == [False] + [True] * (TA - 1) + [False]
+    assert list(got[0]) == ["x_coarse", "z_refine", "x_final"]
+    np.testing.assert_allclose(action, got[TA]["x_final"][:, TO - 1].numpy(), rtol=1e-6)
+    policy.reset()
+    _, states = policy.select_action({"robot0_eef_pos": np.zeros(2, np.float32)},
+                                     sampling=SamplingConfig("euler", 2),
+                                     return_intermediates=True)
+    assert list(states) == ["t=0.5", "t=0"]
 
 
 def test_bad_observations():
@@ -190,7 +244,7 @@ def test_select_action_queue_and_history(monkeypatch):
     policy = make_policy("flow_matching")
     seen = []
 
-    def fake_predict(obs, generator=None):
+    def fake_predict(obs, sampling=None, generator=None, return_intermediates=False):
         seen.append(obs["robot0_eef_pos"].clone())
         base = 100 * len(seen)
         return (base + torch.arange(H, dtype=torch.float32))[None, :, None].expand(1, H, DA)
@@ -227,7 +281,7 @@ def test_select_action_batched_calls_network_once_per_chunk():
 
 @pytest.mark.parametrize("image", [False, True])
 def test_save_load_round_trip(tmp_path, image):
-    policy = make_policy("meanflow", image=image, alpha=0.2)
+    policy = make_policy("meanflow", image=image, sampling=SamplingConfig(alpha=0.2))
     obs = obs_batch(2, image=image)
     policy.save(tmp_path / "ckpt")
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
@@ -235,7 +289,12 @@ def test_save_load_round_trip(tmp_path, image):
         "model.safetensors",
     ]
     loaded = Policy.load(tmp_path / "ckpt")
-    assert loaded.alpha == 0.2 and loaded.sampler == "hybridflow"
+    assert loaded.sampling.alpha == 0.2 and loaded.sampling.sampler == "hybridflow"
+    assert loaded.sampling == policy.sampling and loaded.chunk_horizon == H
+    saved = json.loads((tmp_path / "ckpt" / "config.json").read_text())
+    assert saved["chunk_horizon"] == H and "horizon" not in saved
+    assert saved["sampling"] == {"sampler": "hybridflow", "steps": 2, "alpha": 0.2,
+                                 "refine": "reflow"}
     assert isinstance(loaded.normalizer, Normalizer)
     for p in (policy, loaded):
         p.eval()
@@ -289,6 +348,25 @@ def test_corrupted_and_mismatched_checkpoints(tmp_path):
     weights.unlink()
     with pytest.raises(FileNotFoundError, match="model.safetensors"):
         Policy.load(tmp_path)
+
+
+def test_old_style_config_json_still_loads(tmp_path):
+    # a checkpoint written before the renames: "horizon" and "sampler" (a dict of the old
+    # sampler, steps, alpha, refine keyword arguments) instead of "chunk_horizon", "sampling"
+    policy = make_policy("meanflow", sampling=SamplingConfig("meanflow", 2))
+    policy.save(tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    old = {("horizon" if k == "chunk_horizon" else "sampler" if k == "sampling" else k): v
+           for k, v in config.items()}
+    old["sampler"] = {"sampler": "meanflow", "steps": 2, "alpha": 0.15, "refine": "reflow"}
+    assert "chunk_horizon" not in old and "sampling" not in old
+    (tmp_path / "config.json").write_text(json.dumps(old, indent=2))
+    loaded = Policy.load(tmp_path)
+    assert loaded.chunk_horizon == H and loaded.sampling == SamplingConfig("meanflow", 2)
+    obs = obs_batch(2)
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    b = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)
 
 
 def test_default_network_is_used():

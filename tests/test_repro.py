@@ -1,22 +1,34 @@
 """The reproduction driver: profiles validate, every stage caches, the CLI reports bad input."""
 
 import dataclasses
+import json
 
 import pandas as pd
 import pytest
 
-from paper_repro import cli, demos, evaluate, repro, train
+from paper_repro import (
+    cli,
+    data,
+    demos,
+    evaluate,
+    losses,
+    pipeline,
+    profiles,
+    repro,
+    samplers,
+    train,
+)
 
 
-def tiny(**changes) -> repro.ReproProfile:
+def tiny(**changes) -> profiles.ReproProfile:
     """One task, two objectives, a few steps: every path of the driver in seconds."""
     fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
                   objectives=("ddpm", "meanflow"), seeds=(0,), sim_demos=3,
-                  train_overrides=("steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
+                  train_overrides=("train_steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
                                    "val_windows=16"),
                   eval_episodes=2, eval_batch=2, step_counts=(1, 16), alphas=(0.1, 0.15),
                   success_alphas=(0.15,), success_tasks=("lift",))
-    return dataclasses.replace(repro.PROFILES["smoke"], **fields | changes)
+    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
 
 
 @pytest.fixture(autouse=True)
@@ -33,11 +45,19 @@ def _forbid(monkeypatch, module, name):
 
 
 def test_presets_are_valid_and_fair():
-    for name, p in repro.PROFILES.items():
-        assert p.name == name
-        assert p.sim_tasks == repro.SIM_TASKS and p.objectives == repro.OBJECTIVES
+    for name, p in profiles.PROFILES.items():
+        assert p.name == name and profiles.get_profile(name) is p
+        assert profiles.get_profile(p) is p
+        assert p.sim_tasks == profiles.SIM_TASKS and p.objectives == profiles.OBJECTIVES
+        assert profiles.OBJECTIVES == tuple(losses.OBJECTIVES)
         assert 0.02 in p.alphas or name == "smoke"
-    full = repro.PROFILES["full"]
+    smoke = profiles.PROFILES["smoke"]
+    assert smoke.train_overrides[0] == "train_steps=100"
+    assert repro.train_config(smoke, "lift", "ddpm", 0).train_steps == 100
+    assert profiles.CALIBRATION == ("ddpm", "ddim", 16)
+    with pytest.raises(ValueError, match="unknown profile 'nope'"):
+        profiles.get_profile("nope")
+    full = profiles.PROFILES["full"]
     assert (full.sim_demos, full.real_demos, full.eval_episodes) == (200, 300, 100)
     assert full.step_counts == (1, 2, 4, 8, 16, 32)
     assert min(full.alphas) <= 0.02 and max(full.alphas) >= 0.7
@@ -57,6 +77,7 @@ def test_presets_are_valid_and_fair():
     (dict(step_counts=(0,)), "step_counts"),
     (dict(train_preset="huge"), "train_preset"),
     (dict(train_overrides=("stepz=3",)), "stepz"),
+    (dict(train_overrides=("steps=3",)), "unknown field 'steps'"),  # renamed: train_steps
     (dict(success_tasks=("can",)), "success_tasks"),
     (dict(knobs={"lift": {"cube_size": 1.0}}), "unknown knob"),
     (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
@@ -65,6 +86,28 @@ def test_presets_are_valid_and_fair():
 def test_bad_profile_raises(changes, match):
     with pytest.raises((ValueError, TypeError), match=match):
         tiny(**changes)
+
+
+def test_check_task():
+    p = tiny()
+    p.check_task("lift")
+    with pytest.raises(ValueError, match="unknown task 'can' for profile 'tiny'; known: lift"):
+        p.check_task("can")
+    with pytest.raises(ValueError, match="unknown task 'can'"):
+        repro.ensure_demos(p, "can")
+    with pytest.raises(ValueError, match="unknown task 'can'"):
+        repro.eval_points(p, ["can"])
+
+
+def test_the_default_alpha_and_refine_live_in_samplers():
+    assert not hasattr(repro, "DEFAULT_ALPHA") and not hasattr(profiles, "DEFAULT_ALPHA")
+    hybrid = [pt for pt in repro.eval_points(tiny()) if pt[2] == "hybridflow"]
+    assert (samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE) in {(pt[4], pt[5]) for pt in hybrid}
+    # each objective's multi-step sampler, at every step count of the profile
+    for objective in tiny().objectives:
+        sampler = losses.OBJECTIVES[objective].multi_step_sampler
+        assert {pt[3] for pt in repro.eval_points(tiny())
+                if pt[1] == objective and pt[2] == sampler} >= set(tiny().step_counts)
 
 
 def test_knobs_change_the_cache_names():
@@ -81,8 +124,8 @@ def test_every_stage_caches(monkeypatch):
     run = repro.ensure_run(p, "lift", "meanflow", 0)
     ev = repro.ensure_eval(p, "lift", "meanflow", "hybridflow", 2)
     val = repro.ensure_alpha_validation(p, "lift", 0)
-    for module, name in ((demos, "collect"), (train, "load_splits"),
-                         (evaluate, "rollout_batch"), (train, "validation_batch")):
+    for module, name in ((demos, "collect"), (data, "load_splits"), (train, "load_splits"),
+                         (evaluate, "rollout_batch"), (data, "validation_batch")):
         _forbid(monkeypatch, module, name)
     assert repro.ensure_demos(p, "lift") == demo
     assert repro.ensure_run(p, "lift", "meanflow", 0) == run
@@ -118,26 +161,38 @@ def test_eval_points_and_calibration():
     assert len(points) == len(set(points))
     assert ("lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) in points
     assert {pt[5] for pt in points if pt[2] == "hybridflow"} == {"reflow", "meanflow", "printed"}
-    table = repro.calibrate(p, progress=False)
+    table = pipeline.calibrate(p, progress=False)
     assert list(table["task"]) == ["lift"] and set(table["objective"]) == {"ddpm"}
     assert table.loc[0, "episodes"] == 2 and "git_sha" in table
-    again = repro.calibrate(p, progress=False)  # the same attempt is not recorded twice
+    again = pipeline.calibrate(p, progress=False)  # the same attempt is not recorded twice
     assert len(again) == 1
     with pytest.raises(ValueError, match="simulated"):
-        repro.calibrate(tiny(real_tasks=("fabric_fold",)), ["fabric_fold"], progress=False)
+        pipeline.calibrate(tiny(real_tasks=("fabric_fold",)), ["fabric_fold"], progress=False)
 
 
 def test_cli_demos_stage(monkeypatch, tmp_path):
-    monkeypatch.setitem(repro.PROFILES, "smoke", tiny(name="smoke"))
+    monkeypatch.setitem(profiles.PROFILES, "smoke", tiny(name="smoke"))
     assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
     assert (tmp_path / "cache" / "smoke" / "demos" / "lift.hdf5").is_file()
 
 
-@pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"],
-                                  ["--tasks", "nope"], ["--threads", "0"]])
-def test_cli_bad_input_exits_2(argv, capsys):
+@pytest.mark.parametrize("argv, message", [
+    (["--tasks", "nope"], "unknown task 'nope'"), (["--threads", "0"], "--threads must be >= 1"),
+    (["--knob", "lift"], "expected TASK.KNOB=VALUE")])
+def test_cli_bad_input_exits_2(argv, message, capsys):
     assert cli.main(["repro", *argv]) == 2
-    assert "paper-repro repro: error:" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("paper-repro repro: error:") and message in err
+    assert len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"]])
+def test_cli_bad_choice_exits_2(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:  # argparse's choices
+        cli.main(["repro", *argv])
+    assert exit_.value.code == 2
+    assert f"paper-repro repro: error: argument {argv[0]}: invalid choice: 'nope'" in (
+        capsys.readouterr().err)
 
 
 def test_knobs_reach_demos_and_evaluation(monkeypatch):
@@ -151,11 +206,11 @@ def test_knobs_reach_demos_and_evaluation(monkeypatch):
 
 
 def test_with_knobs():
-    p = repro.with_knobs(tiny(), ["lift.time_limit=5", "lift.cube_range=0.05"])
+    p = profiles.with_knobs(tiny(), ["lift.time_limit=5", "lift.cube_range=0.05"])
     assert p.knobs_of("lift") == {"time_limit": 5, "cube_range": 0.05}
     for bad in (["lift"], ["lift=3"], [".x=1"]):
         with pytest.raises(ValueError, match="TASK.KNOB"):
-            repro.with_knobs(tiny(), bad)
+            profiles.with_knobs(tiny(), bad)
 
 
 def test_final_validation_windows_average_to_the_logged_loss():
@@ -163,7 +218,7 @@ def test_final_validation_windows_average_to_the_logged_loss():
     df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))
     logged = pd.read_csv(repro.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
     means = df.groupby("column")["val_loss"].mean()
-    assert set(means.index) == {f"val_{s}_{k}" for s, k in train.VAL_SAMPLERS["ddpm"]}
+    assert set(means.index) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
     for col, mean in means.items():
         assert mean == pytest.approx(logged[col], rel=1e-5)
     assert df.groupby("column")["window"].nunique().nunique() == 1  # same windows per column
@@ -182,7 +237,30 @@ def test_aggregate_keeps_only_the_profiles_knobs():
     p, attempt = tiny(), tiny(knobs={"lift": {"time_limit": 2.0}})  # same cache root
     repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     repro.ensure_eval(attempt, "lift", "ddpm", "ddim", 16)
-    table = pd.read_csv(repro.aggregate(p)["success_rates"])
+    table = pd.read_csv(pipeline.aggregate(p)["success_rates"])
     assert list(table["knobs"]) == ["{}"]
-    runs = pd.read_csv(repro.aggregate(attempt)["train_runs"])
+    runs = pd.read_csv(pipeline.aggregate(attempt)["train_runs"])
     assert len(runs) == 1 and list(runs["objective"]) == ["ddpm"]
+
+
+def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
+    p = tiny()
+    run = repro.ensure_run(p, "lift", "ddpm", 0)
+    record = json.loads((run / "run.json").read_text())
+    names = {"train_steps": "steps", "chunk_horizon": "horizon"}
+    record["config"] = {names.get(k, k): v for k, v in record["config"].items()}
+    (run / "run.json").write_text(json.dumps(record))  # as written before the renames
+    _forbid(monkeypatch, train, "load_splits")  # no retraining
+    assert repro.ensure_run(p, "lift", "ddpm", 0) == run
+    runs = pd.read_csv(pipeline.aggregate(p)["train_runs"])
+    assert list(runs["steps"]) == [10]
+    df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))  # reads the config
+    assert set(df["column"]) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
+
+
+def test_run_stage_rejects_unknown_stages_and_tasks():
+    assert pipeline.STAGES == ("calibrate", "demos", "train", "eval", "all")
+    with pytest.raises(ValueError, match="unknown stage 'nope'"):
+        pipeline.run_stage(tiny(), "nope")
+    with pytest.raises(ValueError, match="unknown task 'can'"):
+        pipeline.run_stage(tiny(), "demos", ["can"])

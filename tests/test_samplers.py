@@ -64,19 +64,23 @@ def test_printed_local_refine_is_the_erratum(z1, exact):
             for m in samplers.REFINE_MODES}
     assert errs["printed"] > 10 * errs["reflow"]
     # with the exact u*, refine="meanflow" is the exact flow from z_a at t = a to t = 0
-    z_a = samplers.hybridflow_stages(net, z1, None, 0.15)["z_refine"]
+    out, stages = samplers.hybridflow(net, z1, None, 0.15, return_intermediates=True)
+    z_a = stages["z_refine"]
     torch.testing.assert_close(samplers.hybridflow(net, z1, None, 0.15, refine="meanflow"),
                                G.flow(z_a, 0.15, 0.0), atol=1e-6, rtol=0)
-    stages = samplers.hybridflow_stages(net, z1, None, 0.15)
-    assert set(stages) == {"x_coarse", "z_refine", "x_final"}
+    assert list(stages) == ["x_coarse", "z_refine", "x_final"]
+    assert torch.equal(stages["x_final"], out)
 
 
 def test_shortcut_update_and_dyadic_steps(z1, exact):
     net = toy.OracleNet(G, n_steps=100)
     torch.testing.assert_close(samplers.shortcut(net, z1, None, steps=4), exact, atol=1e-5,
                                rtol=0)
-    with pytest.raises(ValueError, match="power of two"):
+    with pytest.raises(ValueError, match=r"^shortcut steps must be a power of two <= 128 "
+                       r"\(the dyadic grid it is trained on\), got 3$"):
         samplers.shortcut(net, z1, None, steps=3)
+    with pytest.raises(ValueError, match="power of two <= 128"):
+        samplers.shortcut(net, z1, None, steps=256)
 
 
 class EpsNet(torch.nn.Module):
@@ -115,7 +119,41 @@ def test_registry_nfe():
     assert samplers.nfe("hybridflow") == 2
     assert samplers.nfe("ddim", 16) == 16
     assert samplers.nfe("meanflow", 4) == 4
-    assert set(samplers.SAMPLERS) == {"meanflow", "hybridflow", "euler", "ddim", "shortcut"}
+    assert samplers.nfe("meanflow_printed", 3) == 3
+    assert set(samplers.SAMPLERS) == {"meanflow", "hybridflow", "euler", "ddim", "shortcut",
+                                      "meanflow_printed"}
+    assert [n for n, s in samplers.SAMPLERS.items() if s.ablation] == ["meanflow_printed"]
+    assert (samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE) == (0.15, "reflow")
+    assert samplers.spec("ddim") is samplers.SAMPLERS["ddim"]
+    with pytest.raises(ValueError, match="unknown sampler 'dpm'"):
+        samplers.spec("dpm")
+
+
+def test_step_rules_of_the_specs():
+    shortcut, ddim, euler = (samplers.SAMPLERS[n] for n in ("shortcut", "ddim", "euler"))
+    assert [k for k in range(0, 300) if shortcut.allows(k)] == [1, 2, 4, 8, 16, 32, 64, 128]
+    assert [k for k in range(0, 300) if ddim.allows(k)] == list(range(1, 101))
+    assert euler.allows(1000) and not euler.allows(0)
+    for spec in (shortcut, ddim, euler):
+        assert not spec.allows(True) and not spec.allows(2.0) and not spec.allows("4")
+    assert shortcut.check_steps(64) == 64 and ddim.check_steps(100) == 100
+    with pytest.raises(ValueError, match=r"^ddim steps must be an integer in \[1, 100\], "
+                                         r"got 101$"):
+        ddim.check_steps(101)
+    with pytest.raises(ValueError, match=r"^euler steps must be an integer >= 1, got 0$"):
+        euler.check_steps(0)
+    with pytest.raises(ValueError, match=r"^meanflow steps must be an integer >= 1, got 0$"):
+        samplers.SAMPLERS["meanflow"].check_steps(0)
+    with pytest.raises(ValueError, match="ddim steps must be an integer in"):
+        samplers.nfe("ddim", 101)
+    assert samplers.check_alpha(0.5) == 0.5 and isinstance(samplers.check_alpha(0.5), float)
+    for bad in (0, 1, 0.0, 1.0, -0.1, True, "0.5", float("nan")):
+        with pytest.raises(ValueError, match="alpha must be a number in the open interval"):
+            samplers.check_alpha(bad)
+    assert [samplers.check_refine(r) for r in samplers.REFINE_MODES] == list(
+        samplers.REFINE_MODES)
+    with pytest.raises(ValueError, match="refine must be one of"):
+        samplers.check_refine("nope")
 
 
 def _net(z, r, t, cond=None):
@@ -130,6 +168,9 @@ def _net(z, r, t, cond=None):
     (lambda z, c: samplers.meanflow(_net, z, c, steps=0), "steps"),
     (lambda z, c: samplers.euler(_net, z, c, steps=2.5), "steps"),
     (lambda z, c: samplers.ddim(_net, z, c, steps=-1), "steps"),
+    (lambda z, c: samplers.ddim(_net, z, c, steps=101), r"ddim steps must be an integer in"),
+    (lambda z, c: samplers.meanflow_printed(_net, z, c, steps=0), "meanflow_printed steps"),
+    (lambda z, c: samplers.sample("shortcut", _net, z, c, steps=3), "power of two"),
     (lambda z, c: samplers.meanflow(_net, z * math.nan, c), "z1"),
     (lambda z, c: samplers.meanflow(_net, z, c * math.inf), "cond"),
     (lambda z, c: samplers.meanflow(_net, z, c[:3]), "cond"),
@@ -149,15 +190,84 @@ def test_non_finite_network_output_is_an_error():
         samplers.euler(lambda z, r, t, c: z * math.nan, torch.randn(2, 4, 2), None, steps=2)
 
 
-@pytest.mark.parametrize("name, steps, n", [("hybridflow", None, 3), ("meanflow", 4, 4),
-                                             ("euler", 8, 8), ("ddim", 4, 4),
-                                             ("shortcut", 2, 2)])
-def test_trace_records_every_intermediate_state(name, steps, n):
+@pytest.mark.parametrize("name, steps, labels", [
+    ("hybridflow", None, ["x_coarse", "z_refine", "x_final"]),
+    ("meanflow", 4, ["t=0.75", "t=0.5", "t=0.25", "t=0"]),
+    ("meanflow_printed", 2, ["t=0.5", "t=0"]),
+    ("euler", 3, ["t=0.6667", "t=0.3333", "t=0"]),
+    ("ddim", 4, ["k=75->50", "k=50->25", "k=25->0", "k=0->-1"]),
+    ("shortcut", 2, ["t=0.5", "t=0"])])
+def test_return_intermediates_gives_every_intermediate_state(name, steps, labels):
     z1 = torch.randn(3, 16, 2)
-    trace = []
     net = EpsNet()
-    out = samplers.sample(name, net, z1, None, steps=steps, trace=trace)
-    assert len(trace) == n
-    torch.testing.assert_close(trace[-1][1], out)
-    if name == "hybridflow":
-        assert [label for label, _ in trace] == ["x_coarse", "z_refine", "x_final"]
+    out, states = samplers.sample(name, net, z1, None, steps=steps, return_intermediates=True)
+    assert list(states) == labels
+    assert all(z.shape == z1.shape for z in states.values())
+    torch.testing.assert_close(states[labels[-1]], out)
+    assert torch.equal(samplers.sample(name, net, z1, None, steps=steps), out)  # same sample
+    fn = samplers.SAMPLERS[name].fn  # the sampler functions return them too
+    kwargs = {} if steps is None else {"steps": steps}
+    direct, direct_states = fn(net, z1, None, return_intermediates=True, **kwargs)
+    assert torch.equal(direct, out) and list(direct_states) == labels
+    if name in ("meanflow", "euler", "shortcut"):  # every state is one step from the last
+        grid = [1 - k / steps for k in range(steps + 1)]
+        z = z1
+        for k, state in enumerate(states.values()):
+            r = grid[k] if name == "euler" else grid[k + 1]
+            b = z.shape[0]
+            z = z - (grid[k] - grid[k + 1]) * net(z, torch.full((b,), r),
+                                                  torch.full((b,), grid[k]))
+            torch.testing.assert_close(state, z)
+
+
+class LinearNet(torch.nn.Module):
+    """An analytic ``u(z, r, t) = a(r, t) z + b(r, t)`` with time-dependent coefficients that
+    records its calls (so the multi-step recursion can be written out by hand)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    @staticmethod
+    def coef(r, t):
+        return 0.3 + 0.5 * t - 0.2 * r, 0.1 * t + 0.4 * r * r
+
+    def forward(self, z, r, t, cond=None):
+        self.calls.append((r.clone(), t.clone()))
+        a, b = self.coef(r.view(-1, 1, 1), t.view(-1, 1, 1))
+        return a * z + b
+
+
+def test_meanflow_printed_is_meanflow_at_one_step():
+    z1 = torch.randn(5, 4, 3, generator=torch.Generator().manual_seed(2))
+    for net in (LinearNet(), EpsNet()):
+        torch.testing.assert_close(samplers.meanflow_printed(net, z1, None, steps=1),
+                                   samplers.meanflow(net, z1, None, steps=1), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("steps", [2, 3, 5])
+def test_meanflow_printed_is_the_printed_recursion_by_hand(steps):
+    # the paper's printed multi-step update z_{k+1} = z_k - u(z_k, t_{k+1}, t_k): no step
+    # length, on the uniform grid t_k = 1 - k / K
+    z1 = torch.randn(5, 4, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    net = LinearNet()
+    out, states = samplers.meanflow_printed(net, z1, None, steps=steps,
+                                            return_intermediates=True)
+    z, zs = z1.clone(), []
+    for k in range(steps):
+        t_k, t_next = 1 - k / steps, 1 - (k + 1) / steps
+        a, b = LinearNet.coef(t_next, t_k)
+        z = z - (a * z + b)  # no (t_k - t_{k+1}) factor
+        zs.append(z)
+    torch.testing.assert_close(out, z, rtol=1e-12, atol=1e-12)
+    assert len(states) == steps
+    for state, expected in zip(states.values(), zs, strict=True):
+        torch.testing.assert_close(state, expected, rtol=1e-12, atol=1e-12)
+    # the network is called at (r, t) = (t_{k+1}, t_k), as by meanflow
+    assert len(net.calls) == steps
+    for k, (r, t) in enumerate(net.calls):
+        assert torch.allclose(t, torch.full_like(t, 1 - k / steps))
+        assert torch.allclose(r, torch.full_like(r, 1 - (k + 1) / steps))
+    # and it differs from the correct update (which scales each u by 1 / K)
+    assert not torch.allclose(out, samplers.meanflow(LinearNet(), z1, None, steps=steps))
+    assert torch.equal(samplers.sample("meanflow_printed", LinearNet(), z1, steps=steps), out)

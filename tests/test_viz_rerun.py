@@ -1,6 +1,9 @@
 """Tests of paper_repro.viz.rerun: recordings are read back with rerun's own chunk reader."""
 
+import functools
+import json
 import math
+import shutil
 import subprocess
 import sys
 
@@ -10,6 +13,7 @@ import pytest
 import torch
 
 from paper_repro import cli, data, demos, nets
+from paper_repro.config import SamplingConfig
 from paper_repro.policy import Policy
 from paper_repro.viz import rerun as viz
 
@@ -35,9 +39,9 @@ def dataset(tmp_path_factory):
 def policy_dir(dataset, tmp_path_factory):
     """An untrained image + low-dim MeanFlow policy (HybridFlow sampler by default)."""
     torch.manual_seed(0)
-    policy = Policy.from_dataset(data.read_episodes(dataset, KEYS), KEYS, "meanflow", horizon=H,
-                                 n_obs_steps=TO, n_action_steps=TA, encoder_kwargs=SMALL_CNN,
-                                 make_net=small_net)  # fmt: skip
+    policy = Policy.from_dataset(data.read_episodes(dataset, KEYS), KEYS, "meanflow",
+                                 chunk_horizon=H, n_obs_steps=TO, n_action_steps=TA,
+                                 encoder_kwargs=SMALL_CNN, make_net=small_net)  # fmt: skip
     return policy.save(tmp_path_factory.mktemp("viz") / "policy")
 
 
@@ -58,20 +62,19 @@ def column(table: pa.Table, name: str) -> list:
     return table.column(name).to_pylist()
 
 
-def test_predict_action_chunk_trace_is_in_raw_units(policy_dir, dataset):
+def test_predict_action_chunk_intermediates_are_in_raw_units(policy_dir, dataset):
     policy = Policy.load(policy_dir)
     ep = data.read_episodes(dataset, KEYS)[0]
     obs = {k: torch.as_tensor(v[None, :TO]) for k, v in ep["obs"].items()}
-    trace = []
-    out = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0),
-                                      trace=trace)
-    assert [label for label, _ in trace] == list(viz.HYBRIDFLOW_STAGES)
-    assert torch.equal(trace[-1][1], out)  # x_final is the returned chunk, unnormalised
+    out, states = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0),
+                                              return_intermediates=True)
+    assert list(states) == list(viz.HYBRIDFLOW_STAGES)
+    assert torch.equal(states["x_final"], out)  # x_final is the returned chunk, unnormalised
     plain = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
     assert torch.equal(plain, out)
-    trace = []
-    policy.predict_action_chunk(obs, sampler="euler", steps=3, trace=trace)
-    assert [label for label, _ in trace] == ["t=0.6667", "t=0.3333", "t=0"]
+    _, states = policy.predict_action_chunk(obs, SamplingConfig("euler", 3),
+                                            return_intermediates=True)
+    assert list(states) == ["t=0.6667", "t=0.3333", "t=0"]
 
 
 def test_viz_rollout_hybridflow(policy_dir, tmp_path, capsys):
@@ -118,8 +121,8 @@ def test_viz_rollout_hybridflow(policy_dir, tmp_path, capsys):
 
 def test_record_rollout_other_sampler_logs_every_step(policy_dir, tmp_path):
     policy = Policy.load(policy_dir)
-    info = viz.record_rollout(policy, "lift", 1, tmp_path / "euler.rrd", sampler="euler",
-                              steps=3, max_steps=5)
+    info = viz.record_rollout(policy, "lift", 1, tmp_path / "euler.rrd",
+                              sampling=SamplingConfig("euler", 3), max_steps=5)
     assert info["sampler"] == "euler" and info["steps"] == 5 and info["chunks"] == 2
     assert info["stages"] == ["t=0.6667", "t=0.3333", "t=0"] and info["latency_ms_mean"] > 0
     rec = read_recording(tmp_path / "euler.rrd")
@@ -127,7 +130,60 @@ def test_record_rollout_other_sampler_logs_every_step(policy_dir, tmp_path):
     assert stages == [f"/world/chunk/state_{k}" for k in (1, 2, 3)]
     assert column(rec["/world/chunk/state_3"], "LineStrips3D:labels")[0] == ["t=0 robot0"]
     assert "/plots/refine_shift_m" not in rec
-    assert "predict_action_chunk" not in vars(policy)  # the wrapper is gone
+    assert "predict_action_chunk" not in vars(policy)  # no wrapper on the instance
+    assert policy.sampling == SamplingConfig("hybridflow", 2)  # the policy's own is untouched
+
+
+def test_record_rollout_is_the_evaluation_rollout(policy_dir, tmp_path):
+    # the recorded episode is evaluate.rollout_batch's: the same actions for the same seed
+    from paper_repro import envs
+    from paper_repro.evaluate import rollout_batch
+
+    policy = Policy.load(policy_dir)
+    info = viz.record_rollout(policy, "lift", 2, tmp_path / "r.rrd", max_steps=6)
+    targets = np.array(column(read_recording(tmp_path / "r.rrd")["/world/robot0/target"],
+                              "Points3D:positions"))[:, 0]
+    actions = []
+    env = envs.make("lift", obs="image")
+    out = rollout_batch(policy, [env], [envs.EVAL_SEED_OFFSET + 2],
+                        torch.Generator().manual_seed(2),
+                        on_step=lambda t, b, a, *_: actions.append(a[0, :3]), max_steps=6)
+    assert info["steps"] == out[0]["episode_length"] == 6
+    np.testing.assert_allclose(targets, np.stack(actions), atol=1e-6)
+
+
+def test_viz_rollout_takes_a_training_run_and_the_sampling_flags(policy_dir, tmp_path, capsys,
+                                                                  monkeypatch):
+    run = tmp_path / "run"  # a training run directory: run.json + policy/
+    shutil.copytree(policy_dir, run / "policy")
+    (run / "run.json").write_text(json.dumps({"task": "lift"}))
+    out = tmp_path / "run.rrd"
+    seen, real = [], viz.record_rollout
+
+    @functools.wraps(real)
+    def spy(*args, **kwargs):
+        seen.append(kwargs["sampling"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(viz, "record_rollout", spy)
+    assert cli.main(["viz-rollout", "--policy", str(run), "--task", "lift", "--out", str(out),
+                     "--refine", "meanflow", "--alpha", "0.3", "--max-steps", "2"]) == 0
+    assert "2 steps, 1 chunks (hybridflow" in capsys.readouterr().out
+    assert seen == [SamplingConfig(None, None, 0.3, "meanflow")]  # the flags reach the sampler
+    assert "/world/chunk/x_final" in read_recording(out)
+    assert cli.main(["viz-rollout", "--policy", str(run), "--task", "lift", "--out", str(out),
+                     "--sampler", "euler", "--steps", "2", "--max-steps", "2"]) == 0
+    assert "(euler" in capsys.readouterr().out
+    assert sorted(e for e in read_recording(out) if e.startswith("/world/chunk/")) == [
+        "/world/chunk/state_1", "/world/chunk/state_2"]
+    for flags, message in ((["--refine", "bogus"], "unknown sampling.refine 'bogus'"),
+                           (["--sampler", "ddim"], "does not fit objective 'meanflow'"),
+                           (["--alpha", "1.5"], "sampling.alpha must be in")):
+        bad = tmp_path / "bad.rrd"
+        assert cli.main(["viz-rollout", "--policy", str(run), "--task", "lift",
+                         "--out", str(bad), *flags]) == 2
+        assert message in capsys.readouterr().err
+        assert not bad.exists()
 
 
 def test_viz_dataset(dataset, tmp_path, capsys):
@@ -160,11 +216,26 @@ def test_bad_input(dataset, policy_dir, tmp_path, capsys):
     with pytest.raises(ValueError, match="action_dim 5, task 'transport' has 10"):
         viz.record_rollout(policy, "transport", 0, out)
     with pytest.raises(ValueError, match="does not fit objective 'meanflow'"):
-        viz.record_rollout(policy, "lift", 0, out, sampler="ddim")
+        viz.record_rollout(policy, "lift", 0, out, sampling=SamplingConfig("ddim"))
     with pytest.raises(ValueError, match="max_steps"):
         viz.record_rollout(policy, "lift", 0, out, max_steps=0)
-    with pytest.raises(ValueError, match="alpha"):  # raised mid-recording: no partial file
-        viz.record_rollout(policy, "lift", 0, out, alpha=2.0)
+    with pytest.raises(ValueError, match="alpha"):
+        viz.record_rollout(policy, "lift", 0, out, sampling=SamplingConfig(alpha=2.0))
+    with pytest.raises(TypeError, match="sampling must be a config.SamplingConfig"):
+        viz.record_rollout(policy, "lift", 0, out, sampling="euler")
+    assert not out.exists()
+
+
+def test_an_error_mid_recording_leaves_no_partial_file(policy_dir, tmp_path, monkeypatch):
+    out = tmp_path / "partial.rrd"
+
+    def fail(*args, **kwargs):
+        assert out.exists()  # the recording is open when the first chunk is logged
+        raise ValueError("boom")
+
+    monkeypatch.setattr(viz, "_log_chunk", fail)
+    with pytest.raises(ValueError, match="boom"):
+        viz.record_rollout(Policy.load(policy_dir), "lift", 0, out, max_steps=2)
     assert not out.exists()
 
 

@@ -2,8 +2,7 @@
 
 ``save_figure(fig, name, meta)`` writes ``<out>/figures/<name>.png`` with byte-stable PNG
 metadata (no software version, no date: only the provenance it is given) and a sidecar
-``<name>.json`` with the full provenance; ``out_root()`` is ``$PAPER_REPRO_OUT`` (the tests
-point it at a temporary directory) or the repository root.
+``<name>.json`` with the full provenance, under ``io.out_root()``.
 """
 
 from __future__ import annotations
@@ -16,6 +15,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+from paper_repro.io import atomic_write, out_root  # noqa: E402
 
 # One colour per method, shared by every figure (the paper's: DP gray, ReFlow blue,
 # ShortCut orange, HybridFlow red; MeanFlow purple).
@@ -42,16 +43,6 @@ def use_style() -> None:
     plt.rcParams.update(STYLE)
 
 
-def out_root() -> Path:
-    return Path(os.environ.get("PAPER_REPRO_OUT", Path(__file__).resolve().parents[2]))
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def save_figure(fig, name: str, meta: dict) -> Path:
     """Save ``fig`` as ``figures/<name>.png`` (+ ``.json`` provenance); returns the PNG path."""
     figdir = out_root() / "figures"
@@ -62,21 +53,8 @@ def save_figure(fig, name: str, meta: dict) -> Path:
     fig.savefig(tmp, format="png", bbox_inches="tight",
                 metadata={"Software": None, "Source": json.dumps(short, sort_keys=True)})
     os.replace(tmp, path)
-    _atomic_write_bytes(path.with_suffix(".json"),
-                        (json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n").encode())
-    return path
-
-
-def save_table(df, name: str, meta: dict) -> Path:
-    """Write ``results/<name>.csv`` with the provenance as extra constant columns."""
-    resdir = out_root() / "results"
-    resdir.mkdir(parents=True, exist_ok=True)
-    df = df.copy()
-    for k, v in meta.items():
-        if k not in df.columns:
-            df[k] = str(v) if isinstance(v, list | dict) else v
-    path = resdir / f"{name}.csv"
-    _atomic_write_bytes(path, df.to_csv(index=False).encode())
+    atomic_write(path.with_suffix(".json"),
+                 (json.dumps(meta, indent=1, sort_keys=True, default=str) + "\n").encode())
     return path
 
 

@@ -33,8 +33,8 @@ observation seen before action ``s`` and that action (the last observation is at
 ``<stage>`` is ``x_coarse``, ``z_refine``, ``x_final`` for HybridFlow (Global Jump, ReNoise,
 Local Refine) and ``state_1`` .. ``state_K`` (the state after each of the K steps, its label
 such as ``t=0.5`` on the strip) for the other samplers. Chunk states are in raw action units
-(``Policy.predict_action_chunk(trace=...)``), so the Global Jump and its Local Refine can be
-compared against the executed path in the same 3D view.
+(``Policy.predict_action_chunk(return_intermediates=True)``), so the Global Jump and its
+Local Refine can be compared against the executed path in the same 3D view.
 
 The recording carries a blueprint (3D view, one image view per camera, time series of
 actions, gripper and latency, the text log). ``rerun`` (``pip install rerun-sdk``) is
@@ -47,7 +47,6 @@ import argparse
 import contextlib
 import json
 import os
-import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
@@ -192,13 +191,13 @@ class _StepLogger:
 
 
 def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
-                   sampler: str | None = None, steps: int | None = None,
-                   alpha: float | None = None, max_steps: int | None = None) -> dict:
+                   sampling=None, max_steps: int | None = None) -> dict:
     """Run one episode of ``policy`` on ``task`` and save a rerun recording to ``out``.
 
-    The environment renders every camera (``obs="image"``) whatever the policy observes.
-    Each chunk prediction is timed (``time.perf_counter``, CUDA synchronised) and traced:
-    its intermediate sampler states go to ``world/chunk/<stage>`` (see the module docstring).
+    The environment renders every camera (``obs="image"``) whatever the policy observes. The
+    episode is ``evaluate.rollout_batch`` on one environment; every chunk prediction is timed
+    and its intermediate sampler states go to ``world/chunk/<stage>`` (see the module
+    docstring).
 
     Args:
         policy: a ``paper_repro.policy.Policy`` whose ``action_dim`` and observation keys fit
@@ -207,7 +206,7 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
         seed: evaluation episode index: the episode seed is ``envs.EVAL_SEED_OFFSET + seed``,
             the noise generator is seeded with ``seed``.
         out: the ``.rrd`` file to write (parent directories are created).
-        sampler, steps, alpha: override the policy's sampling defaults.
+        sampling: a ``config.SamplingConfig`` (``None``: the policy's).
         max_steps: stop after this many steps (default: the task's time limit).
 
     Returns:
@@ -220,34 +219,49 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     import torch
 
     from paper_repro import envs
-    from paper_repro.policy import check_sampler
+    from paper_repro.evaluate import rollout_batch
 
     rr, rrb = _import_rerun()
     _check_int("seed", seed, 0)
     if max_steps is not None:
         _check_int("max_steps", max_steps, 1)
-    sampler = check_sampler(policy.objective, sampler or policy.sampler)
-    env = envs.make(task, seed=envs.EVAL_SEED_OFFSET + seed, obs="image")
+    sampling = policy.resolve(sampling)
+    sampler = sampling.sampler
+    env = envs.make(task, obs="image")
     with contextlib.closing(env):
         env_dim = env.action_spec().shape[0]
         if policy.action_dim != env_dim:
             raise ValueError(f"the policy has action_dim {policy.action_dim}, task {task!r} "
                              f"has {env_dim}")
-        ts = env.reset()
-        missing = [k for k in policy.obs_shapes if k not in ts.observation]
+        first = env.reset(seed=envs.EVAL_SEED_OFFSET + seed).observation
+        missing = [k for k in policy.obs_shapes if k not in first]
         if missing:
             raise ValueError(f"task {task!r} does not observe the policy's keys {missing}")
         plots = ["action", "gripper", "success", "latency_ms"]
         plots += ["refine_shift_m"] if sampler == "hybridflow" else []
         name = f"{task} seed {seed} ({sampler})"
-        with _recording(out, name, _blueprint(rrb, _cameras(ts.observation), plots)) as rec:
+        with _recording(out, name, _blueprint(rrb, _cameras(first), plots)) as rec:
             rec.log("log", rr.TextLog(f"{name}: episode seed {envs.EVAL_SEED_OFFSET + seed}, "
                                       f"n_action_steps {policy.n_action_steps}"))
+            log = _StepLogger(rec, rr, first, env_dim)
+            grippers = log.grippers if log.per_gripper else []
+            chunks: list[tuple[float, dict]] = []
+            latest = [first]
+
+            def on_step(t, before, actions, after, chunk):
+                log.observation(t, before[0])
+                latest[0] = after[0].observation
+                if chunk is not None:
+                    chunks.append(chunk)
+                    _log_chunk(rec, rr, grippers, sampler, *chunk)
+                log.action(t, actions[0], after[0].reward)
+                rec.log("plots/success", rr.Scalars(float(env.is_success())))
+
             generator = torch.Generator(device=policy.device).manual_seed(seed)
-            limit = env.horizon if max_steps is None else max_steps
-            step, chunks = _episode(rec, rr, env, ts, policy, generator, limit,
-                                    dict(sampler=sampler, steps=steps, alpha=alpha))
-            success = env.is_success()
+            result, = rollout_batch(policy, [env], [envs.EVAL_SEED_OFFSET + seed], generator,
+                                    sampling, on_step, max_steps)
+            step, success = result["episode_length"], bool(result["success"])
+            log.observation(step, latest[0])
             rec.log("log", rr.TextLog(f"{'success' if success else 'failure'} after {step} steps",
                                       level=rr.TextLogLevel.INFO if success
                                       else rr.TextLogLevel.WARN))
@@ -255,62 +269,18 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     return {"path": str(out), "task": task, "seed": seed, "steps": step, "success": success,
             "sampler": sampler, "chunks": len(chunks),
             "latency_ms_mean": float(np.mean(latencies)) if latencies else None,
-            "stages": [label for label, _ in chunks[0][1]] if chunks else []}
+            "stages": list(chunks[0][1]) if chunks else []}
 
 
-def _episode(rec, rr, env, ts, policy, generator, limit: int, overrides: dict):
-    """Step ``policy.select_action`` until the episode ends or ``limit`` steps; log everything.
-
-    While it runs, the policy's ``predict_action_chunk`` (which ``select_action`` calls when
-    its action queue is empty) is shadowed on the instance by a wrapper that applies the
-    sampler ``overrides``, collects the trace and times the call.
-
-    Returns: ``(steps taken, [(latency s, trace) per predicted chunk]``).
-    """
-    import torch
-
-    chunks: list[tuple[float, list]] = []
-    predict = policy.predict_action_chunk
-
-    def traced_predict(obs, generator=None):
-        trace: list = []
-        start = time.perf_counter()
-        chunk = predict(obs, generator=generator, trace=trace, **overrides)
-        if chunk.is_cuda:
-            torch.cuda.synchronize(chunk.device)
-        chunks.append((time.perf_counter() - start, trace))
-        return chunk
-
-    log = _StepLogger(rec, rr, ts.observation, env.action_spec().shape[0])
-    grippers = log.grippers if log.per_gripper else []
-    policy.reset()
-    policy.predict_action_chunk = traced_predict
-    step = 0
-    try:
-        while not ts.last() and step < limit:
-            log.observation(step, ts.observation)
-            n_chunks = len(chunks)
-            action = policy.select_action(ts.observation, generator=generator)
-            if len(chunks) > n_chunks:
-                _log_chunk(rec, rr, grippers, overrides["sampler"], *chunks[-1])
-            ts = env.step(action)
-            log.action(step, action, ts.reward)
-            rec.log("plots/success", rr.Scalars(float(env.is_success())))
-            step += 1
-    finally:
-        del policy.predict_action_chunk
-    log.observation(step, ts.observation)
-    return step, chunks
-
-
-def _log_chunk(rec, rr, grippers: list[str], sampler: str, latency: float, trace: list) -> None:
-    """Log one prediction (at the current step): latency, and each traced state as strips."""
+def _log_chunk(rec, rr, grippers: list[str], sampler: str, latency: float, states: dict) -> None:
+    """Log one prediction (at the current step): latency, and each intermediate state as
+    strips (``states``: label -> ``(N, H, Da)`` raw-unit chunk state)."""
     rec.log("plots/latency_ms", rr.Scalars(1e3 * latency))
     rec.log("log", rr.TextLog(f"chunk predicted in {1e3 * latency:.1f} ms ({sampler})"))
     if not grippers:  # actions are not (x, y, z, yaw, grip) per gripper: nothing to draw
         return
     xyz = {label: z[0].cpu().numpy().reshape(z.shape[1], len(grippers), 5)[..., :3]
-           for label, z in trace}  # label -> (H, grippers, 3)
+           for label, z in states.items()}  # label -> (H, grippers, 3)
     for k, (label, states) in enumerate(xyz.items(), start=1):
         stage = label if sampler == "hybridflow" else f"state_{k}"
         color = STAGE_COLORS.get(stage, _ramp(k / len(xyz)))
@@ -387,13 +357,15 @@ def add_parser(subparsers) -> None:
     """Register ``paper-repro viz-rollout`` and ``paper-repro viz-dataset``."""
     p = subparsers.add_parser("viz-rollout", help="record one policy rollout to a .rrd file",
                               description=record_rollout.__doc__.splitlines()[0])
-    p.add_argument("--policy", required=True, help="checkpoint directory (Policy.save)")
+    p.add_argument("--policy", required=True,
+                   help="training run directory (uses its policy/) or a policy directory")
     p.add_argument("--task", required=True, help="a task of paper_repro.envs.TASKS")
     p.add_argument("--seed", type=int, default=0, help="evaluation episode index (default 0)")
     p.add_argument("--out", required=True, help="output .rrd file")
     p.add_argument("--sampler", help="override the policy's sampler")
     p.add_argument("--steps", type=int, help="override the sampler's steps")
     p.add_argument("--alpha", type=float, help="override HybridFlow's t_refine")
+    p.add_argument("--refine", help="override HybridFlow's Local Refine mode")
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     p.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
     p.set_defaults(func=_main_rollout)
@@ -406,10 +378,16 @@ def add_parser(subparsers) -> None:
 
 
 def _main_rollout(args: argparse.Namespace) -> int:
+    from paper_repro.config import SamplingConfig
+    from paper_repro.evaluate import find_policy_dir
     from paper_repro.policy import Policy
 
-    info = record_rollout(Policy.load(args.policy, device=args.device), args.task, args.seed,
-                          args.out, sampler=args.sampler, steps=args.steps, alpha=args.alpha,
+    policy = Policy.load(find_policy_dir(args.policy), device=args.device)
+    own = policy.sampling  # flags override the policy's saved sampling, field by field
+    sampling = SamplingConfig(args.sampler, args.steps,
+                              own.alpha if args.alpha is None else args.alpha,
+                              args.refine or own.refine)
+    info = record_rollout(policy, args.task, args.seed, args.out, sampling=sampling,
                           max_steps=args.max_steps)
     latency = info["latency_ms_mean"]
     print(f"{info['task']} seed {info['seed']}: {'success' if info['success'] else 'failure'} "

@@ -1,0 +1,215 @@
+"""Reproduction profiles: everything one reproduction depends on, as one frozen config.
+
+``PROFILES["smoke"]`` proves every path in minutes (CI); ``PROFILES["full"]`` is the
+reproduction. A profile fixes tasks, objectives, training seeds, demonstrations per task, the
+training preset and its overrides, evaluation episodes, step counts, the alphas of the
+ablation and the tasks' difficulty knobs; every objective gets the same backbone, data,
+budget, evaluation episodes and episode seeds. ``with_knobs`` derives a calibration attempt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from types import MappingProxyType
+
+from paper_repro import config as cfgs
+from paper_repro import losses, samplers
+from paper_repro.io import parse_assignment
+
+SIM_TASKS = ("lift", "can", "square", "transport")
+REAL_TASKS = ("pick_place_color", "fabric_fold")
+OBJECTIVES = tuple(losses.OBJECTIVES)
+CALIBRATION = ("ddpm", "ddim", 16)  # the only method calibration may train and evaluate
+
+
+def _check_tuple(cfg, name: str, allowed=None, item_type=str) -> None:
+    value = getattr(cfg, name)
+    if isinstance(value, str) or not isinstance(value, tuple | list):
+        raise TypeError(f"{name} must be a tuple, got {value!r}")
+    value = tuple(value)
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, item_type):
+            raise TypeError(f"{name} items must be {item_type}, got {v!r}")
+        if allowed is not None and v not in allowed:
+            raise ValueError(f"{name}: unknown {v!r}; known: {', '.join(allowed)}")
+    if len(set(value)) != len(value):
+        raise ValueError(f"{name} has duplicates: {value}")
+    object.__setattr__(cfg, name, value)
+
+
+def _positive(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproProfile:
+    """Everything one reproduction depends on.
+
+    Attributes:
+        name: the profile's name (the cache directory and the ``profile`` provenance column).
+        sim_tasks: simulated tasks (Figs. 1, 4, 5).
+        real_tasks: real-robot stand-ins (Table 1, Figs. 6-7).
+        objectives: training objectives on the simulated tasks.
+        real_objectives: objectives on the real-robot stand-ins (the paper compares
+            HybridFlow with Diffusion Policy there).
+        seeds: training seeds (each also the noise seed of its evaluations).
+        sim_demos: successful demonstrations per simulated task.
+        real_demos: demonstrations per real-robot stand-in.
+        real_obs: observation mode of the real-robot stand-ins (the simulated tasks are
+            ``low_dim``: the training preset is sized for it).
+        train_preset: key of ``config.TRAIN``.
+        train_overrides: ``config.override`` assignments applied on top of the preset.
+        eval_episodes: episodes per evaluation point.
+        eval_batch: environments stepped together.
+        step_counts: inference steps of the multi-step samplers (Fig. 5).
+        alphas: ReNoise ratios of the validation-loss ablation (Fig. 4).
+        success_alphas: ReNoise ratios of the success-rate ablation.
+        success_tasks: tasks of the success-rate ablation.
+        knobs: ``{task: {knob: value}}`` difficulty knobs (others keep the module defaults).
+        calibration_range: target Diffusion Policy DDIM-16 success range of calibration.
+    """
+
+    name: str
+    sim_tasks: tuple[str, ...]
+    real_tasks: tuple[str, ...]
+    objectives: tuple[str, ...]
+    real_objectives: tuple[str, ...]
+    seeds: tuple[int, ...]
+    sim_demos: int
+    real_demos: int
+    real_obs: str
+    train_preset: str
+    train_overrides: tuple[str, ...]
+    eval_episodes: int
+    eval_batch: int
+    step_counts: tuple[int, ...]
+    alphas: tuple[float, ...]
+    success_alphas: tuple[float, ...]
+    success_tasks: tuple[str, ...]
+    knobs: Mapping[str, Mapping[str, object]] = dataclasses.field(default_factory=dict)
+    calibration_range: tuple[float, float] = (0.4, 0.9)
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name.isidentifier():
+            raise ValueError(f"name must be an identifier, got {self.name!r}")
+        _check_tuple(self, "sim_tasks", SIM_TASKS)
+        _check_tuple(self, "real_tasks", REAL_TASKS)
+        _check_tuple(self, "objectives", losses.OBJECTIVES)
+        _check_tuple(self, "real_objectives", losses.OBJECTIVES)
+        _check_tuple(self, "seeds", item_type=int)
+        if not self.sim_tasks or not self.objectives or not self.seeds:
+            raise ValueError("sim_tasks, objectives and seeds must not be empty")
+        if min(self.seeds) < 0:
+            raise ValueError(f"seeds must be >= 0, got {self.seeds}")
+        for name in ("sim_demos", "real_demos", "eval_episodes", "eval_batch"):
+            _positive(name, getattr(self, name))
+        if min(self.sim_demos, self.real_demos) < 2:
+            raise ValueError("sim_demos and real_demos must be >= 2 (a held-out split)")
+        if self.real_obs not in ("low_dim", "image"):
+            raise ValueError(f"real_obs must be 'low_dim' or 'image', got {self.real_obs!r}")
+        if self.train_preset not in cfgs.TRAIN:
+            raise ValueError(f"unknown train_preset {self.train_preset!r}; "
+                             f"known: {sorted(cfgs.TRAIN)}")
+        _check_tuple(self, "train_overrides")
+        cfgs.override(cfgs.TRAIN[self.train_preset], self.train_overrides)  # validates them
+        _check_tuple(self, "step_counts", item_type=int)
+        if not self.step_counts or min(self.step_counts) < 1:
+            raise ValueError(f"step_counts must be integers >= 1, got {self.step_counts}")
+        for name in ("alphas", "success_alphas"):
+            _check_tuple(self, name, item_type=float)
+            if any(not 0 < a < 1 for a in getattr(self, name)):
+                raise ValueError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
+        if samplers.DEFAULT_ALPHA not in self.alphas:
+            raise ValueError(f"alphas must contain the default {samplers.DEFAULT_ALPHA}")
+        _check_tuple(self, "success_tasks", self.sim_tasks)
+        if not isinstance(self.knobs, Mapping):
+            raise TypeError(f"knobs must be a mapping task -> knobs, got {self.knobs!r}")
+        from paper_repro import envs
+
+        for task, kn in self.knobs.items():
+            if task not in (*self.sim_tasks, *self.real_tasks):
+                raise ValueError(f"knobs for {task!r}, which is not a task of the profile")
+            envs.make(task, **kn).close()  # unknown knob names raise here
+        object.__setattr__(self, "knobs", MappingProxyType(
+            {t: MappingProxyType(dict(k)) for t, k in self.knobs.items() if k}))
+        low, high = self.calibration_range
+        if not 0 <= low < high <= 1:
+            raise ValueError(f"calibration_range must be 0 <= low < high <= 1, got "
+                             f"{self.calibration_range}")
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self.sim_tasks + self.real_tasks
+
+    def objectives_of(self, task: str) -> tuple[str, ...]:
+        return self.real_objectives if task in self.real_tasks else self.objectives
+
+    def demos_of(self, task: str) -> int:
+        return self.real_demos if task in self.real_tasks else self.sim_demos
+
+    def obs_of(self, task: str) -> str:
+        return self.real_obs if task in self.real_tasks else "low_dim"
+
+    def check_task(self, task: str) -> None:
+        """``ValueError`` unless ``task`` is a task of this profile."""
+        if task not in self.tasks:
+            raise ValueError(f"unknown task {task!r} for profile {self.name!r}; "
+                             f"known: {', '.join(self.tasks)}")
+
+    def knobs_of(self, task: str) -> dict:
+        return dict(self.knobs.get(task, {}))
+
+    def to_dict(self) -> dict:
+        """JSON-able dict (recorded with every result of the profile)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["knobs"] = {t: dict(k) for t, k in self.knobs.items()}
+        return json.loads(json.dumps(d))
+
+
+_ALPHAS = (0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.18, 0.2, 0.22, 0.25, 0.3, 0.4, 0.5, 0.7)
+PROFILES: dict[str, ReproProfile] = {
+    "smoke": ReproProfile(
+        name="smoke", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
+        real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=4, real_demos=3,
+        real_obs="image", train_preset="smoke",
+        train_overrides=("train_steps=100", "log_every=25", "val_every=50", "ckpt_every=50"),
+        eval_episodes=2, eval_batch=2, step_counts=(1, 2, 16), alphas=(0.05, 0.15, 0.3, 0.7),
+        success_alphas=(0.05, 0.15, 0.5), success_tasks=("lift", "square")),
+    "full": ReproProfile(
+        name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
+        real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
+        real_obs="image", train_preset="full", train_overrides=(),
+        eval_episodes=100, eval_batch=50, step_counts=(1, 2, 4, 8, 16, 32), alphas=_ALPHAS,
+        success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "can"),
+        # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only, 100 episodes):
+        # lift 80% at the defaults; can 17% (defaults), 20% (20 s), 26% (20 s, 2 cm radius),
+        # 18% (also a narrower start): the best attempt is kept, still below 40%; square 0-1%
+        # and transport 0% whatever the knobs tried (defaults kept). The success-rate alpha
+        # ablation runs where the baseline is above the floor: lift and can.
+        knobs={"can": {"can_radius": 0.02, "time_limit": 20.0}}),
+}
+
+
+def get_profile(profile: str | ReproProfile) -> ReproProfile:
+    """A profile by name (or the profile itself)."""
+    if isinstance(profile, ReproProfile):
+        return profile
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
+    return PROFILES[profile]
+
+
+def with_knobs(profile: ReproProfile, assignments) -> ReproProfile:
+    """A copy of ``profile`` with ``"task.knob=value"`` knob overrides (values parsed as JSON
+    when they parse, e.g. ``square.clearance=0.004``, ``square.nut_x_range=[-0.15, -0.1]``)."""
+    knobs = {t: dict(k) for t, k in profile.knobs.items()}
+    for item in assignments:
+        key, value = parse_assignment(item, "TASK.KNOB=VALUE")
+        task, dot, name = key.partition(".")
+        if not dot or not task or not name:
+            raise ValueError(f"expected TASK.KNOB=VALUE, got {item!r}")
+        knobs.setdefault(task, {})[name] = tuple(value) if isinstance(value, list) else value
+    return dataclasses.replace(profile, knobs=knobs) if assignments else profile
