@@ -12,9 +12,11 @@ export MUJOCO_GL ?= egl
 install: $(STAMP)
 
 # Re-run only when the lock or the project metadata changed (idempotent, quick otherwise).
+# The lock is the complete environment (scripts/lock.sh), so it installs with --no-deps: that
+# keeps robomimic's own requirements (a CUDA torch, torchvision, ...) out.
 $(STAMP): environment.lock pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --disable-pip-version-check -r environment.lock
+	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps -r environment.lock
 	$(BIN)/python -m pip install -q --disable-pip-version-check --no-deps \
 		--no-build-isolation -e .
 	touch $(STAMP)
@@ -25,11 +27,12 @@ lint: install
 test: lint
 	$(BIN)/python -m pytest -q
 
-# Execute the notebooks in order (PROFILE=smoke|full); figures -> figures/, tables -> results/;
-# then the claims table (results/claims.*; the full profile also rewrites README's block).
+# Execute the notebooks in order (PROFILE=smoke|full); then the claims table. Only the full
+# profile writes figures/, results/ and README's claims block; any other writes under the
+# git-ignored out/<profile>/ (notebooks/run.py, paper-repro claims --profile).
 repro: install
 	$(BIN)/python notebooks/run.py --profile $(PROFILE)
-	$(BIN)/paper-repro claims $(if $(filter full,$(PROFILE)),--readme)
+	$(BIN)/paper-repro claims --profile $(PROFILE) $(if $(filter full,$(PROFILE)),--readme)
 
 lock:
 	PY=$(PY) bash scripts/lock.sh

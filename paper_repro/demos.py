@@ -10,10 +10,18 @@ Layout (read back by ``paper_repro.data.read_episodes`` or any robomimic reader)
                           for tasks whose ``env.episode_info()`` is not empty, e.g. colours)
         obs/<key>         (T, ...) float32; ``*_image`` uint8 (T, 84, 84, 3), gzip, chunks
                           of 16 frames (readers load whole episodes)
+        next_obs/<key>    (T, ...) the observation after action ``t`` (``obs[t + 1]``, and
+                          the final observation last), as robomimic's ``SequenceDataset``
+                          reads by default; for ``*_image`` keys an HDF5 virtual dataset
+                          over ``obs/<key>[1:]`` and ``next_obs_final/<key>`` (1, 84, 84, 3)
         actions           (T, Da) float32, the expert's commands
         rewards, dones    (T,) float64 / uint8 (dones: 1 on the last step)
         states            (T, Ds) float64, ``env.get_state()`` before each action, gzip
     mask/train, mask/valid   demo names (bytes), a seeded 90/10 split
+
+``data.attrs["env_args"]`` is robomimic's env metadata: ``env_name`` (our task),
+``type`` with robomimic's meaning (``EnvType.GYM_TYPE = 2``: built by name and kwargs through
+a gym API, ours ``paper_repro.envs.gym.make``), ``env_kwargs``, and our ``package`` tag.
 
 Step ``t`` pairs the observation and state seen before action ``t`` with that action, and
 the reward observed after it. Only successful episodes are kept; attempt ``k`` uses episode
@@ -32,8 +40,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from tqdm import tqdm
 
+from paper_repro.progress import bar as progress_bar
+
+# the tasks (envs.TASKS without importing MuJoCo: the CLI's choices; tests check they agree)
+TASK_NAMES = ("lift", "can", "square", "transport", "pick_place_color", "fabric_fold")
 VALID_FRACTION = 0.1
 IMAGE_COMPRESSION = ("gzip", 4)
 IMAGE_CHUNK_FRAMES = 16  # frames per HDF5 chunk: ~3x smaller files than one frame per chunk
@@ -50,7 +61,7 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
         seed: first episode seed, offset by ``envs.DEMO_SEED_OFFSET``; the demo seed range
             ends before ``envs.EVAL_SEED_OFFSET``.
         obs: ``"low_dim"`` or ``"image"``.
-        progress: show a tqdm bar.
+        progress: show progress (``paper_repro.progress``: a line every ~30 s headless).
         **knobs: task difficulty knobs, passed to ``envs.make``.
 
     Returns:
@@ -75,7 +86,7 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     if out.is_dir():
         raise ValueError(f"out must be a file path, got the directory {out}")
     names, attempts, total = [], 0, 0
-    bar = tqdm(total=episodes, desc=f"demos {task}", unit="demo", disable=not progress)
+    bar = progress_bar(total=episodes, desc=f"demos {task}", unit="demo", disable=not progress)
     with _atomic_h5(out) as f:
         data = f.create_group("data")
         while len(names) < episodes:
@@ -110,7 +121,7 @@ def _rollout(env, expert, ep_seed: int) -> dict | None:
     """One episode of ``expert`` (from ``envs.scripted_expert``); its arrays if it succeeded."""
     ts = env.reset(seed=ep_seed)
     obs = {k: [] for k in ts.observation}
-    actions, rewards, states = [], [], []
+    actions, rewards, states, last = [], [], [], None
     while not ts.last():
         for k, v in ts.observation.items():
             obs[k].append(v)
@@ -119,12 +130,15 @@ def _rollout(env, expert, ep_seed: int) -> dict | None:
         ts = env.step(action)
         actions.append(action)
         rewards.append(ts.reward)
+        last = ts.observation
     if not env.is_success():
         return None
     dones = np.zeros(len(actions), np.uint8)
     dones[-1] = 1
     return {"seed": ep_seed, "info": env.episode_info(),
             "obs": {k: np.stack(v) for k, v in obs.items()},
+            "next_obs": {k: np.concatenate([v[1:], last[k][None]]) for k, v in
+                         ((k, np.stack(v)) for k, v in obs.items())},
             "actions": np.stack(actions).astype(np.float32),
             "rewards": np.asarray(rewards, np.float64), "dones": dones,
             "states": np.stack(states)}
@@ -143,10 +157,28 @@ def _write_demo(g: h5py.Group, demo: dict) -> None:
                       compression=IMAGE_COMPRESSION[0],
                       compression_opts=IMAGE_COMPRESSION[1])
         g.create_dataset(f"obs/{key}", data=value, **kw)
+        if kw:  # camera frames are not stored twice: next_obs points into obs
+            _virtual_next_obs(g, key, demo["next_obs"][key][-1:])
+        else:
+            g.create_dataset(f"next_obs/{key}", data=demo["next_obs"][key])
     for key in ("actions", "rewards", "dones"):
         g.create_dataset(key, data=demo[key])
     g.create_dataset("states", data=demo["states"], compression=IMAGE_COMPRESSION[0],
                      compression_opts=IMAGE_COMPRESSION[1])  # cloth states: ~1 kB per step
+
+
+def _virtual_next_obs(g: h5py.Group, key: str, final: np.ndarray) -> None:
+    """``next_obs/<key>`` as an HDF5 virtual dataset: ``obs/<key>[1:]`` then the episode's
+    final frame (stored in ``next_obs_final/<key>``), so image files do not double; h5py
+    (and robomimic through it) reads it as a plain array."""
+    obs = g[f"obs/{key}"]
+    last = g.create_dataset(f"next_obs_final/{key}", data=final)
+    n = obs.shape[0]
+    layout = h5py.VirtualLayout(shape=obs.shape, dtype=obs.dtype)
+    if n > 1:
+        layout[: n - 1] = h5py.VirtualSource(obs)[1:n]
+    layout[n - 1: n] = h5py.VirtualSource(last)
+    g.create_virtual_dataset(f"next_obs/{key}", layout)
 
 
 @contextlib.contextmanager
@@ -167,15 +199,30 @@ def _atomic_h5(out: Path):
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro demos``."""
-    p = subparsers.add_parser("demos", help="generate scripted demonstrations (robomimic HDF5)",
-                              description=__doc__.splitlines()[0])
-    p.add_argument("--task", required=True,
-                   help="a task of paper_repro.envs.TASKS, or 'all' (then --out is a directory)")
-    p.add_argument("--episodes", type=int, required=True, help="successful demos per task")
+    from paper_repro import cli
+
+    p = subparsers.add_parser(
+        "demos", help=cli.COMMANDS["demos"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(cli.summary(__doc__), "Only successful episodes are kept; "
+                                 "the same arguments give the same bytes. robomimic's "
+                                 "SequenceDataset reads the files at its defaults."),
+        epilog=cli.examples(
+            "paper-repro demos --task lift --episodes 200 --out data/lift.hdf5",
+            "paper-repro demos --task all --episodes 200 --out data/      # one file per task",
+            "paper-repro demos --task pick_place_color --episodes 50 --obs image "
+            "--out data/ppc_image.hdf5"))
+    p.add_argument("--task", required=True, choices=(*TASK_NAMES, "all"), metavar="TASK",
+                   help="a task, or 'all' for every task (then --out is a directory): "
+                        "%(choices)s")
+    p.add_argument("--episodes", type=int, required=True,
+                   help="successful demonstrations to keep per task")
     p.add_argument("--out", required=True, help="output .hdf5 file (directory for --task all)")
-    p.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
-    p.add_argument("--obs", default="low_dim", help="low_dim (default) or image")
-    p.set_defaults(func=main)
+    p.add_argument("--seed", type=int, default=0,
+                   help="first episode seed, offset by envs.DEMO_SEED_OFFSET (default 0)")
+    p.add_argument("--obs", default="low_dim", choices=("low_dim", "image"),
+                   help="observations: low_dim (default) or image (adds 84 px cameras)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main, out_kind=lambda a: "dir" if a.task == "all" else "file")
     return p
 
 
@@ -197,7 +244,8 @@ def main(args: argparse.Namespace) -> int:
     if args.obs not in ("low_dim", "image"):
         raise ValueError(f"--obs must be low_dim or image, got {args.obs!r}")
     for task, path in zip(tasks, paths, strict=True):
-        info = collect(task, args.episodes, path, seed=args.seed, obs=args.obs, progress=True)
+        info = collect(task, args.episodes, path, seed=args.seed, obs=args.obs,
+                       progress=not args.quiet)
         print(f"{task}: {info['episodes']} demos ({info['attempts']} attempts, "
               f"{info['total']} samples) -> {info['path']}")
     return 0

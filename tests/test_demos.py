@@ -82,9 +82,7 @@ def test_image_demos_compressed(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [
-    ["demos", "--task", "nope", "--episodes", "1", "--out", "x.hdf5"],
     ["demos", "--task", "lift", "--episodes", "0", "--out", "x.hdf5"],
-    ["demos", "--task", "lift", "--episodes", "1", "--out", "x.hdf5", "--obs", "depth"],
     ["demos", "--task", "lift", "--episodes", "1", "--out", "x.hdf5", "--seed", "-3"],
     ["demos", "--task", "all", "--episodes", "1", "--out", "x.hdf5"],
 ])
@@ -92,6 +90,18 @@ def test_cli_bad_input_exits_2(argv, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert cli.main(argv) == 2
     assert "error" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("argv", [
+    ["demos", "--task", "nope", "--episodes", "1", "--out", "x.hdf5"],
+    ["demos", "--task", "lift", "--episodes", "1", "--out", "x.hdf5", "--obs", "depth"],
+])
+def test_cli_bad_choice_is_a_usage_error(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 2 and "invalid choice" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
 
 

@@ -38,6 +38,22 @@ def test_every_dependency_is_pinned_in_the_lock_and_satisfies_pyproject():
     assert "paper-repro" not in pins
 
 
+def test_no_deps_extra_is_pinned_and_the_lock_installs_without_dependencies():
+    """robomimic is installed without its dependencies (they would replace the CPU torch):
+    its extra pins it exactly, the lock has that pin, and make installs the complete lock
+    with --no-deps."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    pins = _lock()
+    for spec in project["optional-dependencies"]["robomimic"]:
+        req = Requirement(spec)
+        assert str(req.specifier).startswith("=="), f"{spec}: pin it exactly"
+        assert req.specifier.contains(pins[canonicalize_name(req.name)])
+    makefile = (ROOT / "Makefile").read_text()
+    assert "--no-deps -r environment.lock" in makefile
+    assert "robomimic" in (ROOT / "scripts" / "lock.sh").read_text()
+    assert not {"torchvision", "tensorboard", "egl-probe"} & set(pins)
+
+
 def test_notebooks_are_committed_without_outputs():
     notebooks = sorted((ROOT / "notebooks").glob("*.ipynb"))
     assert notebooks, "no notebooks found"
@@ -47,6 +63,21 @@ def test_notebooks_are_committed_without_outputs():
             if cell["cell_type"] == "code":
                 assert not cell.get("outputs") and cell.get("execution_count") is None, (
                     f"{path.name} has outputs; clear them before committing")
+
+
+def test_notebook_parameters_are_literals_papermill_can_replace():
+    """The parameters cell holds PROFILE, RECOMPUTE, OUT_ROOT and CACHE_ROOT as plain
+    values (no environment lookups), and the next cell hands them to the package."""
+    for path in sorted((ROOT / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+        cells = [c for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
+        params = next(c for c in cells if "parameters" in c["metadata"].get("tags", []))
+        source = "".join(params["source"])
+        for line in ('PROFILE = "full"', "RECOMPUTE = False", "OUT_ROOT = None",
+                     "CACHE_ROOT = None"):
+            assert line in source, f"{path.name}: parameters cell lacks {line!r}"
+        assert "environ" not in source, f"{path.name}: parameters must not read the environment"
+        following = "".join(cells[cells.index(params) + 1]["source"])
+        assert "io.use_roots(PROFILE, OUT_ROOT, CACHE_ROOT)" in following, path.name
 
 
 def test_readme_starts_with_the_two_commands():
