@@ -10,12 +10,22 @@ Every encoder maps ``obs = {key: (B, n_obs_steps, ...)}`` (already normalised by
   (robomimic's ``ResNet18Conv + SpatialSoftmax`` shrunk, trained from scratch), concatenated
   with the low-dim (proprioception) keys. Training draws a random crop per image (84 -> 76 by
   default); eval takes the centre crop.
+- ``KeypointNet``: the camera encoder that ``paper_repro.pretrain`` pretrains once per task,
+  self-supervised (a deep spatial autoencoder, Finn et al. 2016), then freezes: images ->
+  ``K`` spatial-softmax keypoints per image, one network shared by every camera.
+- ``FrozenEncoder``: a frozen ``KeypointNet`` + the per-feature affine map the policy was
+  trained with + the proprioception keys, in the trained policy's concatenation order. It is
+  the inference-time encoder of a policy trained on cached features
+  (``paper_repro.features.compose_policy``): the same cond as the cached features, computed
+  from the cameras, so rollouts and latency include the encoder.
 
 Cost (dev machine, 2-core CPU shared with other jobs, 1 torch thread, min of 10 runs):
 the default ``ImageEncoder`` for two 84x84 cameras + 9 proprioception dims at
 ``n_obs_steps=2`` has 134,208 parameters (67,104 per camera) and cond_dim 274; its eval
 forward takes ~4 ms at batch 1 and ~175 ms at batch 64 (256 images), a training
-forward + backward at batch 64 ~0.5 s. The plain ``LowDimEncoder`` has no parameters.
+forward + backward at batch 64 ~0.5 s. The plain ``LowDimEncoder`` has no parameters. The
+default ``FrozenEncoder`` (16,160 frozen parameters) takes ~1.4 ms at batch 1 for two 84x84
+cameras at ``n_obs_steps=2`` (~1.9 ms for three): ~12% of a DDIM-16 chunk of the full MLP.
 """
 
 from __future__ import annotations
@@ -229,13 +239,149 @@ class ImageEncoder(nn.Module):
         return torch.cat(features, dim=-1).flatten(1)
 
 
-def make_encoder(config: Mapping) -> LowDimEncoder | ImageEncoder:
+@dataclasses.dataclass(frozen=True)
+class KeypointNetConfig:
+    """Config of ``KeypointNet``.
+
+    Attributes:
+        channels: conv widths; every conv is followed by a ReLU.
+        kernels: conv kernel sizes, one per width.
+        strides: conv strides, one per width (84 -> 42 -> 21 -> 21 by default).
+        num_keypoints: ``K``, spatial-softmax keypoints per image.
+    """
+
+    channels: tuple = (16, 32, 32)
+    kernels: tuple = (5, 3, 3)
+    strides: tuple = (2, 2, 1)
+    num_keypoints: int = 32
+
+    def __post_init__(self):
+        for name in ("channels", "kernels", "strides"):
+            value = tuple(int(v) for v in getattr(self, name))
+            if not value or min(value) < 1:
+                raise ValueError(f"{name} must be positive integers, got {value}")
+            object.__setattr__(self, name, value)
+        if not len(self.channels) == len(self.kernels) == len(self.strides):
+            raise ValueError("channels, kernels and strides need one entry per conv layer")
+        if isinstance(self.num_keypoints, bool) or int(self.num_keypoints) < 1:
+            raise ValueError(f"num_keypoints must be >= 1, got {self.num_keypoints}")
+
+    @property
+    def feature_dim(self) -> int:
+        """Features per image: ``2 K`` (an ``(x, y)`` per keypoint)."""
+        return 2 * self.num_keypoints
+
+
+class KeypointNet(nn.Module):
+    """``(N, H, W, 3)`` float images in ``[0, 1]`` -> ``(N, 2 K)`` keypoints in ``[-1, 1]``.
+
+    ``x = 2 img - 1`` (channels first) -> convs with ReLU -> ``SpatialSoftmax``: keypoint
+    ``k`` is the expected pixel position ``sum_ij softmax(a_k)_ij (x_j, y_i)`` of heat map
+    ``a_k``, so the features say *where* things are, not what colour they have.
+    """
+
+    def __init__(self, cfg: KeypointNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c, k, s in zip(cfg.channels, cfg.kernels, cfg.strides, strict=True):
+            layers += [nn.Conv2d(c_in, c, kernel_size=k, stride=s, padding=k // 2), nn.ReLU()]
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.keypoints = SpatialSoftmax(c_in, cfg.num_keypoints)
+        self.feature_dim = cfg.feature_dim
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"images must be (N, H, W, 3), got {tuple(images.shape)}")
+        return self.keypoints(self.convs(images.permute(0, 3, 1, 2) * 2.0 - 1.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class FrozenEncoderConfig:
+    """Config of ``FrozenEncoder``.
+
+    Attributes:
+        obs_shapes: ``{key: shape}`` in concatenation order: ``*_image`` keys ``(H, W, 3)``
+            stand where the trained policy had their cached features, low-dim keys ``(D,)``.
+        n_obs_steps: observation steps in the window.
+        net: the ``KeypointNetConfig`` (a dict is converted).
+    """
+
+    obs_shapes: dict
+    n_obs_steps: int = 2
+    net: KeypointNetConfig = KeypointNetConfig()
+
+    def __post_init__(self):
+        object.__setattr__(self, "obs_shapes", _shapes(self.obs_shapes))
+        if isinstance(self.net, Mapping):
+            object.__setattr__(self, "net", KeypointNetConfig(**self.net))
+        if not isinstance(self.net, KeypointNetConfig):
+            raise TypeError(f"net must be a KeypointNetConfig, got {self.net!r}")
+        if not any(is_image_key(k) for k in self.obs_shapes):
+            raise ValueError("FrozenEncoderConfig.obs_shapes has no '*_image' key")
+        for key, shape in self.obs_shapes.items():
+            ok = (len(shape) == 3 and shape[2] == 3) if is_image_key(key) else len(shape) == 1
+            if not ok:
+                raise ValueError(f"obs key {key!r} has a bad shape {shape}")
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+
+
+class FrozenEncoder(nn.Module):
+    """Cameras + proprioception -> ``(B, cond_dim)`` through a frozen ``KeypointNet``.
+
+    Per step, camera ``c`` gives ``f_c = KeypointNet(img_c) * scale_c + offset_c`` (the
+    min/max normalisation the policy's normalizer fitted on the cached features); the
+    ``f_c`` and the (normalised) low-dim keys are concatenated in ``obs_shapes`` order and
+    the window flattened: ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``, exactly the
+    ``LowDimEncoder`` cond of the cached features. All cameras go through the network in
+    one call. No parameter requires a gradient.
+    """
+
+    def __init__(self, cfg: FrozenEncoderConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_shapes = cfg.obs_shapes
+        self.n_obs_steps = cfg.n_obs_steps
+        self.image_keys = [k for k in cfg.obs_shapes if is_image_key(k)]
+        self.net = KeypointNet(cfg.net).requires_grad_(False)
+        dim = cfg.net.feature_dim
+        self.register_buffer("feature_scale", torch.ones(len(self.image_keys), dim))
+        self.register_buffer("feature_offset", torch.zeros(len(self.image_keys), dim))
+        lowdim = sum(s[0] for k, s in cfg.obs_shapes.items() if not is_image_key(k))
+        self.cond_dim = cfg.n_obs_steps * (len(self.image_keys) * dim + lowdim)
+
+    @property
+    def config(self) -> dict:
+        return {"kind": "frozen", **dataclasses.asdict(self.cfg)}
+
+    def train(self, mode: bool = True):  # the frozen network always runs in eval mode
+        super().train(mode)
+        self.net.eval()
+        return self
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Args: obs: ``{key: (B, To, ...)}`` normalised. Returns: ``(B, cond_dim)``."""
+        batch, steps = obs[self.image_keys[0]].shape[:2]
+        images = torch.cat([obs[k].flatten(0, 1) for k in self.image_keys])
+        with torch.no_grad():
+            feats = self.net(images).view(len(self.image_keys), batch, steps, -1)
+        feats = feats * self.feature_scale[:, None, None] + self.feature_offset[:, None, None]
+        cam = {k: feats[i] for i, k in enumerate(self.image_keys)}
+        return torch.cat([cam[k] if k in cam else obs[k] for k in self.obs_shapes],
+                         dim=-1).flatten(1)
+
+
+def make_encoder(config: Mapping) -> LowDimEncoder | ImageEncoder | FrozenEncoder:
     """Rebuild an encoder from its ``.config``."""
     config = dict(config)
     kind = config.pop("kind", None)
     kinds = {
         "lowdim": (LowDimEncoder, LowDimEncoderConfig),
         "image": (ImageEncoder, ImageEncoderConfig),
+        "frozen": (FrozenEncoder, FrozenEncoderConfig),
     }
     if kind not in kinds:
         raise ValueError(f"unknown encoder kind {kind!r}; expected one of {sorted(kinds)}")

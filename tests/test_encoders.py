@@ -88,3 +88,66 @@ def test_default_encoder_and_validation():
         make_encoder({"kind": "vit"})
     with pytest.raises(ValueError, match="bad lowdim encoder config"):
         make_encoder({"kind": "lowdim", "obs_shapes": {"a": [2]}, "width": 3})
+
+
+# ----------------------------------------------------------------------------- frozen keypoints
+
+TINY_KP = dict(channels=(4, 8), kernels=(5, 3), strides=(2, 2), num_keypoints=3)
+
+
+def test_keypoint_net_shape_range_and_determinism():
+    from paper_repro.encoders import KeypointNet, KeypointNetConfig
+
+    net = KeypointNet(KeypointNetConfig(**TINY_KP)).eval()
+    x = torch.rand(5, 20, 24, 3)
+    out = net(x)
+    assert out.shape == (5, 6) and net.feature_dim == 6
+    assert out.abs().max() <= 1.0 and torch.equal(out, net(x))
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
+        net(torch.rand(5, 3, 20, 24))
+    with pytest.raises(ValueError, match="one entry per conv"):
+        KeypointNetConfig(channels=(4, 8), kernels=(3,), strides=(1, 1))
+    with pytest.raises(ValueError, match="num_keypoints"):
+        KeypointNetConfig(num_keypoints=0)
+
+
+def test_keypoints_follow_a_bright_spot():
+    """A spatial-softmax keypoint is an expected pixel position: with a heat map that
+    grows with brightness it moves with the bright spot."""
+    from paper_repro.encoders import SpatialSoftmax
+
+    ss = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        ss.heatmaps.weight.fill_(50.0)
+        ss.heatmaps.bias.zero_()
+    left = torch.zeros(1, 1, 9, 9)
+    left[..., 4, 0] = 1.0
+    right = torch.zeros(1, 1, 9, 9)
+    right[..., 4, 8] = 1.0
+    assert ss(left)[0, 0] < -0.9 and ss(right)[0, 0] > 0.9
+    assert abs(ss(left)[0, 1]) < 1e-4
+
+
+def test_frozen_encoder_matches_the_lowdim_concatenation():
+    from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig
+
+    shapes = {"agentview_image": (20, 20, 3), "robot0_eef_pos": (3,), "wrist_image": (20, 20, 3)}
+    enc = FrozenEncoder(FrozenEncoderConfig(shapes, n_obs_steps=2, net=TINY_KP))
+    enc.train()  # the network stays in eval mode and frozen
+    assert not enc.net.training and not any(p.requires_grad for p in enc.parameters())
+    with torch.no_grad():
+        enc.feature_scale.uniform_(0.5, 2.0)
+        enc.feature_offset.uniform_(-1.0, 1.0)
+    obs = {k: torch.rand(4, 2, *s) for k, s in shapes.items()}
+    cond = enc(obs)
+    assert cond.shape == (4, enc.cond_dim) and enc.cond_dim == 2 * (6 + 3 + 6)
+    feats = {k: enc.net(obs[k].flatten(0, 1)).view(4, 2, -1) * enc.feature_scale[i]
+             + enc.feature_offset[i] for i, k in enumerate(["agentview_image", "wrist_image"])}
+    expected = torch.cat([feats["agentview_image"], obs["robot0_eef_pos"],
+                          feats["wrist_image"]], dim=-1).flatten(1)
+    torch.testing.assert_close(cond, expected)
+    again = make_encoder(json.loads(json.dumps(enc.config)))
+    again.load_state_dict(enc.state_dict())
+    assert torch.equal(again(obs), cond)
+    with pytest.raises(ValueError, match="no '\\*_image' key"):
+        FrozenEncoderConfig({"robot0_eef_pos": (3,)})

@@ -5,6 +5,7 @@ The generic per-task checks (spec, determinism, state round trip, expert on 5 se
 limit, bad actions) run over every registered task in ``test_envs.py``.
 """
 
+import colorsys
 import json
 
 import h5py
@@ -270,3 +271,39 @@ def test_filmstrip_bad_input():
         filmstrip.capture(env, camera="nope")
     with pytest.raises(ValueError, match="size"):
         filmstrip.capture(env, size=4096)
+
+
+# ----------------------------------------------------------------------------- pretraining scenes
+
+
+def test_pick_place_pretraining_scenes_vary_and_replay():
+    env = envs.make("pick_place_color", obs="image")
+    a = [env.pretraining_scene(np.random.default_rng(7)) for _ in range(2)]
+    assert np.array_equal(a[0]["block_xyz"], a[1]["block_xyz"])  # a pure function of the rng
+    rng = np.random.default_rng(0)
+    scenes = [env.pretraining_scene(rng) for _ in range(30)]
+    hues = [colorsys.rgb_to_hsv(*s["object_rgb"])[0] for s in scenes]
+    assert max(hues) - min(hues) > 0.7  # the whole colour wheel, not two training colours
+    block = np.array([s["block_xyz"] for s in scenes])
+    assert block[:, :2].std(0).min() > 0.05 and (block[:, 2] > 0.05).any()  # some held
+    assert env.render().shape == (84, 84, 3)
+    rng = np.random.default_rng(1)
+    for _ in range(20):  # a held block sits between the pads, at the grasp point
+        s = env.pretraining_scene(rng)
+        if s["block_xyz"][2] > pick_place_color.BLOCK_HALF[2] + 1e-6:
+            eef = env.grippers[0].eef_pos(env.data)
+            assert np.allclose(eef, s["block_xyz"], atol=1e-6)
+
+
+def test_fabric_pretraining_scenes_fold_and_recolour():
+    env = envs.make("fabric_fold", obs="image")
+    rng = np.random.default_rng(0)
+    scenes = [env.pretraining_scene(rng) for _ in range(20)]
+    heights = [s["keypoints"][:, 2].max() for s in scenes]
+    assert max(heights) > 0.05 and min(heights) < 0.01  # lifted and flat cloths
+    assert all(s["keypoints"].shape == (8, 3) for s in scenes)
+    env.pretraining_scene(rng)
+    first = env.model.flex_rgba[0, :3].copy()
+    env.pretraining_scene(rng)
+    assert not np.allclose(first, env.model.flex_rgba[0, :3])
+    assert env.render("robot1_eye_in_hand").shape == (84, 84, 3)

@@ -43,9 +43,11 @@ Phases (:meth:`FabricFold.phase`): ``initial``, ``left_grasp``, ``right_grasp``,
 
 from __future__ import annotations
 
+import colorsys
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 
 from paper_repro.envs import base, primitives, scene
@@ -153,6 +155,80 @@ class FabricFold(base.ManipulationEnv):
             self.data.qpos[self._qadr[v]: self._qadr[v] + 2] = xy[v] - self._rest[v, :2]
             self.data.qpos[self._qadr[v] + 2] = 0.0
             self.data.qvel[self._dofadr[v]: self._dofadr[v] + 3] = 0.0
+
+    # -- encoder pretraining --------------------------------------------------------------
+    def pretraining_appearance(self, rng, hue_exclude: tuple[float, float] | None = None):
+        """Redraw the look only (model fields) for encoder pretraining: the cloth colour
+        uniform in HSV (hue over the whole wheel; hues inside ``hue_exclude`` with saturation
+        > 0.2 redrawn), a random table colour, key light and ambient light. Changes the
+        model's look, so use an env dedicated to it (episodes keep one look). Returns the
+        cloth's RGB (3,)."""
+        m = self.model
+        while True:
+            h, sat, val = rng.uniform(), rng.uniform(), rng.uniform(0.05, 1.0)
+            if hue_exclude is None or sat <= 0.2 or not hue_exclude[0] <= h <= hue_exclude[1]:
+                break
+        rgb = np.array(colorsys.hsv_to_rgb(h, sat, val))
+        m.flex_rgba[0, :3] = rgb
+        m.geom_rgba[m.geom("table").id, :3] = colorsys.hsv_to_rgb(
+            rng.uniform(), rng.uniform(0, 0.4), rng.uniform(0.3, 0.8))
+        light = m.light("top").id
+        m.light_diffuse[light] = rng.uniform(0.25, 0.75)
+        m.light_pos[light] = (*rng.uniform(-0.6, 0.6, 2), rng.uniform(1.0, 1.8))
+        m.light_dir[light] = -m.light_pos[light] / np.linalg.norm(m.light_pos[light])
+        m.vis.headlight.ambient[:] = rng.uniform(0.2, 0.45)
+        return rgb
+
+    def pretraining_scene(self, rng, hue_exclude: tuple[float, float] | None = None) -> dict:
+        """A random scene for encoder pretraining (``paper_repro.pretrain``), not an episode.
+
+        Appearance: ``pretraining_appearance``. Cloth: centre within
+        ``2 * CLOTH_POS_RANGE``, yaw within ``2 * CLOTH_YAW_RANGE``; its near half rotated
+        about the centre line by an angle uniform in [0, pi] (flat to folded) in 70% of the
+        scenes, one near corner lifted by up to 12 cm in 30% of the rest. Each gripper
+        pinches a near corner (closed) or floats anywhere in its workspace, half the time
+        each. Physics is not stepped. Returns ``{"cloth_xy": (2,), "keypoints": (8, 3),
+        "object_rgb": (3,)}`` (diagnosis only).
+        """
+        m, d, n = self.model, self.data, CLOTH_COUNT
+        mujoco.mj_resetData(m, d)
+        rgb = self.pretraining_appearance(rng, hue_exclude)
+        verts = self._pretraining_cloth(rng)
+        for v in range(n * n):
+            d.qpos[self._qadr[v]: self._qadr[v] + 3] = verts[v] - self._rest[v]
+        tips = verts[self.grid[0, [n - 1, 0]]]  # near-edge corners, robot0's then robot1's
+        for g, tip in zip(self.grippers, tips, strict=True):
+            if rng.uniform() < 0.5:
+                eef, grip = tip + [0.0, 0.0, scene.FINGER_HALF[2]], 0.002
+            else:
+                eef, grip = rng.uniform(g.low[:3], g.high[:3]), rng.uniform(0, scene.FINGER_OPEN)
+            eef = np.clip(eef, g.low[:3], g.high[:3])
+            d.qpos[g.qpos] = [*(eef - g.home), math.pi / 2 + rng.uniform(-0.5, 0.5), grip, grip]
+        mujoco.mj_forward(m, d)
+        p = self.vertices()
+        return {"cloth_xy": p.reshape(-1, 3)[:, :2].mean(0),
+                "keypoints": np.stack([p[i, j] for i, j in KEYPOINTS]), "object_rgb": rgb}
+
+    def _pretraining_cloth(self, rng) -> np.ndarray:
+        """World positions (n * n, 3) of a random flat, folding or corner-lifted cloth."""
+        rest = self._rest[:, :2]  # centred grid, u = x along the fold direction, v = y
+        u, v = rest[:, 0], rest[:, 1]
+        z = np.full(len(u), CLOTH_RADIUS)
+        u2 = u.copy()
+        if rng.uniform() < 0.7:  # near half (u < 0) rotated about u = 0 by theta
+            theta = rng.uniform(0.0, math.pi)
+            near = u < 0
+            u2[near] = u[near] * math.cos(theta)
+            z[near] += -u[near] * math.sin(theta) + 2 * CLOTH_RADIUS * theta / math.pi
+        elif rng.uniform() < 0.3:  # one near corner lifted
+            corner = rest[self.grid[0, rng.choice([0, CLOTH_COUNT - 1])]]
+            z += rng.uniform(0.0, 0.12) * np.clip(1 - np.linalg.norm(rest - corner, axis=1)
+                                                  / 0.12, 0, None)
+        yaw = rng.uniform(-2 * CLOTH_YAW_RANGE, 2 * CLOTH_YAW_RANGE)
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        centre = rng.uniform(-2 * CLOTH_POS_RANGE, 2 * CLOTH_POS_RANGE, 2)
+        xy = np.stack([c * u2 - s_ * v, s_ * u2 + c * v], axis=1) + centre
+        return np.column_stack([xy, z])
 
     # -- cloth state --------------------------------------------------------------------
     def vertices(self) -> np.ndarray:

@@ -37,6 +37,7 @@ import colorsys
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 
 from paper_repro.envs import base, geometry, primitives, scene
@@ -67,6 +68,7 @@ AMBIENT = (0.2, 0.45)  # headlight ambient intensity range
 TABLE_TEXTURES = ("plain", "checker", "speckle")
 TABLE_SATURATION = 0.3  # max HSV saturation of the table tint
 TABLE_VALUE = (0.35, 0.75)  # HSV value range of the table tint
+PRETRAIN_XY = (0.2, 0.25)  # m, block and plate range of the encoder-pretraining scenes
 TIME_LIMIT = 15.0  # s (300 control steps; the expert needs 5.7 s on average, 10.3 s at most)
 
 PHASES = ("initial", "grasp", "transport", "place")
@@ -156,6 +158,12 @@ class PickPlaceColor(base.ManipulationEnv):
         drawn = TRAIN_COLORS[rng.integers(len(TRAIN_COLORS))]  # drawn in every mode
         color = drawn if k.color == "train" else k.color
         m.geom_rgba[self._block_geom, :3] = COLORS[color]
+        self._info = {"color": color, "object_rgb": list(COLORS[color])}
+        self._info |= self._randomize_light_and_table(rng)
+
+    def _randomize_light_and_table(self, rng) -> dict:
+        """Key light, ambient light and table look (model fields); returns their record."""
+        m = self.model
         diffuse = rng.uniform(*LIGHT_DIFFUSE)
         pos = np.array([*rng.uniform(-LIGHT_OFFSET, LIGHT_OFFSET, 2), rng.uniform(1.0, 1.8)])
         m.light_diffuse[self._light] = diffuse
@@ -169,11 +177,58 @@ class PickPlaceColor(base.ManipulationEnv):
         mat = self._materials[texture]
         m.geom_matid[self._table_geom] = mat
         m.mat_rgba[mat] = (*tint, 1.0)
-        self._info = {"color": color, "object_rgb": list(COLORS[color]),
-                      "light_diffuse": round(float(diffuse), 6),
-                      "light_pos": [round(float(x), 6) for x in pos],
-                      "ambient": round(float(ambient), 6), "table_texture": texture,
-                      "table_rgb": [round(float(x), 6) for x in tint]}
+        return {"light_diffuse": round(float(diffuse), 6),
+                "light_pos": [round(float(x), 6) for x in pos],
+                "ambient": round(float(ambient), 6), "table_texture": texture,
+                "table_rgb": [round(float(x), 6) for x in tint]}
+
+    def pretraining_appearance(self, rng, hue_exclude: tuple[float, float] | None = None):
+        """Redraw the look only (model fields) for encoder pretraining: the block's colour
+        uniform in HSV (hue over the whole colour wheel, saturation in [0, 1], value in
+        [0.05, 1]; hues inside ``hue_exclude = (lo, hi)`` with saturation > 0.2 are redrawn)
+        and the episodes' lighting and table draws. Returns the block's RGB (3,)."""
+        while True:
+            h, sat, val = rng.uniform(), rng.uniform(), rng.uniform(0.05, 1.0)
+            if hue_exclude is None or sat <= 0.2 or not hue_exclude[0] <= h <= hue_exclude[1]:
+                break
+        rgb = np.array(colorsys.hsv_to_rgb(h, sat, val))
+        self.model.geom_rgba[self._block_geom, :3] = rgb
+        self._randomize_light_and_table(rng)
+        return rgb
+
+    def pretraining_scene(self, rng, hue_exclude: tuple[float, float] | None = None) -> dict:
+        """A random scene for encoder pretraining (``paper_repro.pretrain``), not an episode.
+
+        Appearance (``pretraining_appearance``) broader than any episode's. Poses: block
+        (any yaw) and plate anywhere in ``PRETRAIN_XY``; the gripper anywhere in its
+        workspace (half the scenes), hovering near the block (30%) or holding it (20%, the
+        block between the closed pads), at any yaw and finger opening. Physics is not
+        stepped. Returns ``{"block_xyz": (3,), "plate_xy": (2,), "object_rgb": (3,)}``
+        (diagnosis only).
+        """
+        m, d, g = self.model, self.data, self.grippers[0]
+        mujoco.mj_resetData(m, d)
+        rgb = self.pretraining_appearance(rng, hue_exclude)
+        px, py = PRETRAIN_XY
+        block = np.array([*rng.uniform((-px, -py), (px, py)), BLOCK_HALF[2]])
+        yaw = rng.uniform(-math.pi, math.pi)
+        self.data.mocap_pos[self._plate] = (*rng.uniform((-px, -py), (px, py)), 0.0)
+        mode = rng.choice(3, p=(0.5, 0.3, 0.2))
+        if mode == 0:
+            eef = rng.uniform(g.low[:3], g.high[:3])
+        else:
+            eef = block + [*rng.uniform(-0.05, 0.05, 2), rng.uniform(0.03, 0.15)]
+        grip, wrist = rng.uniform(0.0, scene.FINGER_OPEN), rng.uniform(-math.pi, math.pi)
+        if mode == 2:  # held: block centre at the grasp point, pads closed on its faces
+            eef[2] = rng.uniform(BLOCK_HALF[2], 0.2)
+        eef = np.clip(eef, g.low[:3], g.high[:3])
+        if mode == 2:
+            block, yaw, grip = eef, wrist, BLOCK_HALF[1]
+        d.qpos[g.qpos] = [*(eef - g.home), wrist, grip, grip]
+        geometry.set_free_pose(m, d, "block", block, yaw)
+        mujoco.mj_forward(m, d)
+        return {"block_xyz": self.block_pose()[:3], "plate_xy": self.plate_xy(),
+                "object_rgb": rgb}
 
     def episode_info(self) -> dict:
         """The current episode's appearance (JSON-able): colour name and RGB, key light

@@ -1,0 +1,285 @@
+"""Frozen-encoder features: the cached feature datasets, the image policy, the linear probe.
+
+With a frozen encoder (``paper_repro.pretrain``) a frame's features never change, so they
+are computed once per demo file and stored beside it; both policies then train on features
++ proprioception exactly like low-dim policies (a training step costs a low-dim step).
+
+Feature file (``write_features``), robomimic layout, so ``data.read_episodes`` and
+``train.train`` read it like any dataset::
+
+    data/        attrs: env_args, total, successes (copied from the demos), feature_format,
+                 source_sha256 (sha256 of the demo file), encoder_sha256
+                 (``pretrain.encoder_sha256``), content_sha256 (of every array below)
+      demo_<i>/  attrs copied (num_samples, seed, episode_info)
+        obs/<camera>_keypoints   (T, 2K) float32: the encoder's keypoints of <camera>_image
+        obs/<low-dim key>        copied (proprioception)
+        actions, rewards, dones  copied
+    mask/train, mask/valid       copied
+
+``ensure_features`` returns the file when its format, both source hashes and its content
+hash check out, and otherwise rebuilds it (atomically: ``<out>.tmp`` then a rename): a stale
+file (other demos or another encoder) or a corrupt one (a changed array, a truncated file)
+is never used.
+
+``compose_policy`` turns a policy trained on the cached features into one that takes the
+cameras (``encoders.FrozenEncoder``): the same network, normalizer and cond, so evaluation
+and latency run the encoder on every chunk.
+
+Cost (dev machine, 1 torch thread): the features of the ``full`` demos, 34,887 frames x 2
+cameras of ``pick_place_color`` in 26-35 s, 39,815 x 3 of ``fabric_fold`` in 55 s. A
+training step on them (the ``full`` MLP, batch 256) ~49 ms: a 5,000-step run 220-244 s.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from paper_repro import pretrain
+from paper_repro.data import IMAGE_SUFFIX, Normalizer, is_image_key
+from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointNet, LowDimEncoder
+from paper_repro.io import atomic_write, sha256_file
+
+FEATURE_FORMAT = "paper_repro.features/1"
+FEATURE_SUFFIX = "_keypoints"
+SOURCE_FILE = "source.json"  # next to a composed image policy: what it was composed from
+
+
+def feature_key(image_key: str) -> str:
+    """``agentview_image`` -> ``agentview_keypoints``."""
+    if not is_image_key(image_key):
+        raise ValueError(f"{image_key!r} is not a camera key (*{IMAGE_SUFFIX})")
+    return image_key[: -len(IMAGE_SUFFIX)] + FEATURE_SUFFIX
+
+
+def image_key(key: str) -> str:
+    """``agentview_keypoints`` -> ``agentview_image``."""
+    if not key.endswith(FEATURE_SUFFIX):
+        raise ValueError(f"{key!r} is not a feature key (*{FEATURE_SUFFIX})")
+    return key[: -len(FEATURE_SUFFIX)] + IMAGE_SUFFIX
+
+
+@torch.no_grad()
+def encode(net: KeypointNet, images: np.ndarray, batch: int = 256) -> np.ndarray:
+    """``(N, H, W, 3)`` uint8 images -> ``(N, 2K)`` float32 keypoints."""
+    out = [net(torch.from_numpy(images[i:i + batch]).float() / 255.0).numpy()
+           for i in range(0, len(images), batch)]
+    return np.concatenate(out).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- the cache
+
+
+def _content_sha256(f: h5py.File) -> str:
+    """sha256 over every dataset's name, dtype, shape and bytes, in sorted order."""
+    h = hashlib.sha256()
+    names: list[str] = []
+    f.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) else None)
+    for name in sorted(names):
+        value = np.ascontiguousarray(f[name][()])
+        h.update(f"{name}|{value.dtype}|{value.shape}|".encode())
+        h.update(value.tobytes())
+    return h.hexdigest()
+
+
+def write_features(demos: str | os.PathLike, encoder_dir: str | os.PathLike,
+                   out: str | os.PathLike, progress: bool = False) -> Path:
+    """Encode every camera frame of the demo file ``demos``; write the feature file ``out``."""
+    from tqdm import tqdm
+
+    net, _ = pretrain.load_encoder(encoder_dir)
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with h5py.File(demos, "r") as src, h5py.File(tmp, "w") as dst:
+            data = dst.create_group("data")
+            for key in ("env_args", "total", "successes"):
+                data.attrs[key] = src["data"].attrs[key]
+            names = [n for n in src["data"] if n.startswith("demo_")]
+            for name in tqdm(names, desc="features", disable=not progress):
+                _copy_demo(src["data"][name], data.create_group(name), net)
+            for split in src["mask"]:
+                dst.create_dataset(f"mask/{split}", data=src["mask"][split][()])
+            data.attrs["feature_format"] = FEATURE_FORMAT
+            data.attrs["source_sha256"] = sha256_file(demos)
+            data.attrs["encoder_sha256"] = pretrain.encoder_sha256(encoder_dir)
+            data.attrs["content_sha256"] = _content_sha256(dst)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def _copy_demo(src: h5py.Group, dst: h5py.Group, net: KeypointNet) -> None:
+    for key, value in src.attrs.items():
+        dst.attrs[key] = value
+    for key in src["obs"]:
+        if is_image_key(key):
+            dst.create_dataset(f"obs/{feature_key(key)}", data=encode(net, src["obs"][key][()]))
+        else:
+            dst.create_dataset(f"obs/{key}", data=src["obs"][key][()])
+    for key in ("actions", "rewards", "dones"):
+        if key in src:
+            dst.create_dataset(key, data=src[key][()])
+
+
+def features_valid(path: str | os.PathLike, demos: str | os.PathLike,
+                   encoder_dir: str | os.PathLike) -> bool:
+    """Whether ``path`` is an intact feature file of exactly these demos and this encoder."""
+    path = Path(path)
+    if not path.is_file() or not h5py.is_hdf5(path):
+        return False
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = f["data"].attrs
+            return (attrs.get("feature_format") == FEATURE_FORMAT
+                    and attrs.get("source_sha256") == sha256_file(demos)
+                    and attrs.get("encoder_sha256") == pretrain.encoder_sha256(encoder_dir)
+                    and attrs.get("content_sha256") == _content_sha256(f))
+    except (OSError, KeyError):  # truncated or damaged HDF5
+        return False
+
+
+def ensure_features(demos: str | os.PathLike, encoder_dir: str | os.PathLike,
+                    out: str | os.PathLike, progress: bool = False) -> Path:
+    """``out`` if it is a valid feature file of ``demos`` and the encoder, else rebuilt."""
+    if features_valid(out, demos, encoder_dir):
+        return Path(out)
+    return write_features(demos, encoder_dir, out, progress)
+
+
+# --------------------------------------------------------------------------- image policy
+
+
+def compose_policy(policy, net: KeypointNet, image_shape=(84, 84, 3)):
+    """A ``Policy`` on cameras from ``policy`` (trained on ``*_keypoints`` features).
+
+    The encoder becomes ``encoders.FrozenEncoder`` (``net`` + the feature fields of the
+    normalizer, in the trained concatenation order); the camera fields of the new normalizer
+    map uint8 to [0, 1]; network, objective, shapes and sampling are copied. For the same
+    frames and noise both policies give the same chunks (up to float summation order)."""
+    from paper_repro.policy import Policy
+
+    enc = policy.encoder
+    if not isinstance(enc, LowDimEncoder) or enc.cfg.hidden_dims:
+        raise ValueError("compose_policy needs a policy with the plain low-dim encoder")
+    cams = [k for k in enc.obs_shapes if k.endswith(FEATURE_SUFFIX)]
+    if not cams:
+        raise ValueError(f"the policy has no *{FEATURE_SUFFIX} key: {list(enc.obs_shapes)}")
+    shapes = {image_key(k) if k in cams else k: (tuple(image_shape) if k in cams else s)
+              for k, s in enc.obs_shapes.items()}
+    frozen = FrozenEncoder(FrozenEncoderConfig(shapes, policy.n_obs_steps, net.cfg))
+    frozen.net.load_state_dict(net.state_dict())
+    fields = policy.normalizer.fields
+    with torch.no_grad():
+        frozen.feature_scale.copy_(torch.stack([fields[k].scale for k in cams]))
+        frozen.feature_offset.copy_(torch.stack([fields[k].offset for k in cams]))
+    names = ("scale", "offset", "min", "max")
+    params = {k: {n: getattr(f, n) for n in names} for k, f in fields.items() if k not in cams}
+    one, zero = torch.ones(1), torch.zeros(1)
+    params |= {image_key(k): {"scale": one / 255, "offset": zero, "min": zero,
+                              "max": one * 255} for k in cams}
+    return Policy(Normalizer(params), frozen, copy.deepcopy(policy.net), policy.objective,
+                  policy.action_dim, policy.chunk_horizon, policy.n_obs_steps,
+                  policy.n_action_steps, policy.sampling)
+
+
+def ensure_image_policy(run: str | os.PathLike, encoder_dir: str | os.PathLike) -> Path:
+    """``<run>/image_policy``: the run's feature policy composed with the encoder (made when
+    missing or when ``source.json`` names other weights or another encoder)."""
+    from paper_repro.policy import Policy
+
+    run = Path(run)
+    out = run / "image_policy"
+    source = {"policy_sha256": json.loads((run / "policy" / "config.json").read_text())
+              ["weights_sha256"], "encoder_sha256": pretrain.encoder_sha256(encoder_dir)}
+    try:
+        if json.loads((out / SOURCE_FILE).read_text()) == source:
+            Policy.load(out)  # intact
+            return out
+    except (FileNotFoundError, ValueError):
+        pass
+    net, _ = pretrain.load_encoder(encoder_dir)
+    compose_policy(Policy.load(run / "policy"), net).save(out)
+    atomic_write(out / SOURCE_FILE, (json.dumps(source, indent=1) + "\n").encode())
+    return out
+
+
+# --------------------------------------------------------------------------- linear probe
+
+PROBE_SEED_OFFSET = 500_000  # probe scenes: demo-range seeds far above any demo file's
+
+
+def _probe_labels(env) -> dict[str, float]:
+    """What the features should locate, m: the block and plate (``pick_place_color``), the
+    cloth centre and its near-left corner (``fabric_fold``), the gripper otherwise."""
+    if env.name == "pick_place_color":
+        (bx, by), (px, py) = env.block_pose()[:2], env.plate_xy()
+        return {"block_x": bx, "block_y": by, "plate_x": px, "plate_y": py}
+    if env.name == "fabric_fold":
+        p = env.vertices()
+        (cx, cy), (kx, ky) = p.reshape(-1, 3)[:, :2].mean(0), p[0, -1, :2]
+        return {"cloth_x": cx, "cloth_y": cy, "corner_x": kx, "corner_y": ky}
+    (gx, gy, gz) = env.grippers[0].eef_pos(env.data)
+    return {"eef_x": gx, "eef_y": gy, "eef_z": gz}
+
+
+def probe_data(task: str, net: KeypointNet, n: int, **knobs) -> tuple[np.ndarray, dict]:
+    """Initial scenes ``PROBE_SEED_OFFSET + i`` (``i < n``): ``(features (n, C * 2K),
+    {label: (n,)})``; the features of every camera concatenated."""
+    from paper_repro import envs
+
+    env = envs.make(task, obs="image", **knobs)
+    feats, labels = [], []
+    try:
+        for i in range(n):
+            obs = env.reset(seed=PROBE_SEED_OFFSET + i).observation
+            feats.append(np.stack([obs[f"{c}_image"] for c in env.cameras]))
+            labels.append(_probe_labels(env))
+    finally:
+        env.close()
+    x = encode(net, np.concatenate(feats)).reshape(n, -1)
+    return x, {k: np.array([lab[k] for lab in labels]) for k in labels[0]}
+
+
+def linear_probe(task: str, encoder_dir: str | os.PathLike, n_fit: int = 1500,
+                 n_test: int = 500, ridge: float = 1e-3) -> list[dict]:
+    """Ridge regression of the probe labels on the frozen features (diagnosis only).
+
+    Fit on ``n_fit`` scenes at the task's default knobs (``pick_place_color``: the
+    training colours), tested on ``n_test`` other scenes, and for ``pick_place_color`` also
+    on the same test scenes with the pink block. Per (condition, label): ``rmse_cm``,
+    ``r2 = 1 - MSE / Var`` and ``std_cm`` (the RMSE of predicting the mean)."""
+    net, _ = pretrain.load_encoder(encoder_dir)
+    x, y = probe_data(task, net, n_fit + n_test)
+    mu, sd = x[:n_fit].mean(0), x[:n_fit].std(0) + 1e-6
+    z = np.column_stack([(x - mu) / sd, np.ones(len(x))])
+    names = list(y)
+    targets = np.column_stack([y[k] for k in names])
+    a = z[:n_fit].T @ z[:n_fit] + ridge * n_fit * np.eye(z.shape[1])
+    beta = np.linalg.solve(a, z[:n_fit].T @ targets[:n_fit])
+    tests = {"train_colors" if task == "pick_place_color" else "default":
+             (z[n_fit:], targets[n_fit:])}
+    if task == "pick_place_color":
+        xp, yp = probe_data(task, net, n_fit + n_test, color="pink")
+        zp = np.column_stack([(xp - mu) / sd, np.ones(len(xp))])
+        tests["pink"] = (zp[n_fit:], np.column_stack([yp[k] for k in names])[n_fit:])
+    rows = []
+    for condition, (zt, yt) in tests.items():
+        err = zt @ beta - yt
+        for j, name in enumerate(names):
+            var = yt[:, j].var()
+            rows.append({"task": task, "condition": condition, "label": name,
+                         "n_fit": n_fit, "n_test": len(yt),
+                         "rmse_cm": 100 * float(np.sqrt((err[:, j] ** 2).mean())),
+                         "std_cm": 100 * float(np.sqrt(var)),
+                         "r2": float(1 - (err[:, j] ** 2).mean() / var)})
+    return rows

@@ -1,0 +1,180 @@
+"""The frozen self-supervised encoder: pretraining, its files, the feature cache (stale and
+corrupt files are rebuilt, never used), the composed image policy and the linear probe."""
+
+import colorsys
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from paper_repro import demos, features, pretrain
+from paper_repro.data import read_episodes
+from paper_repro.encoders import FrozenEncoder, KeypointNetConfig
+from paper_repro.policy import Policy
+
+TINY_NET = KeypointNetConfig(channels=(4, 8), kernels=(5, 3), strides=(4, 2), num_keypoints=4)
+TINY = pretrain.PretrainConfig(scenes=8, val_scenes=4, steps=3, batch_size=4, net=TINY_NET)
+
+
+@pytest.fixture(scope="module")
+def encoder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("enc") / "encoder"
+    pretrain.pretrain("pick_place_color", TINY, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos") / "ppc.hdf5"
+    demos.collect("pick_place_color", 2, path, obs="image")
+    return path
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="scenes"):
+        pretrain.PretrainConfig(scenes=0)
+    with pytest.raises(ValueError, match="hue_exclude"):
+        pretrain.PretrainConfig(hue_exclude=(0.9, 0.1))
+    with pytest.raises(ValueError, match="lr"):
+        pretrain.PretrainConfig(lr=2.0)
+    cfg = pretrain.PretrainConfig(net={"num_keypoints": 8})
+    assert cfg.net.feature_dim == 16 and cfg.to_dict()["net"]["num_keypoints"] == 8
+
+
+def test_render_scenes_shapes_determinism_and_hue_band():
+    a, cams, labels = pretrain.render_scenes("pick_place_color", 6, seed=3)
+    b, _, _ = pretrain.render_scenes("pick_place_color", 6, seed=3)
+    assert a.shape == (6, 1, len(cams), 84, 84, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    two, _, lab2 = pretrain.render_scenes("pick_place_color", 6, seed=3, views=2)
+    assert np.array_equal(two[0, 0], a[0, 0])  # view 0 is the scene as drawn, view 1 relit
+    assert np.array_equal(lab2["block_xyz"][0], labels["block_xyz"][0])
+    assert all(not np.array_equal(two[i, 0], two[i, 1]) for i in range(6))
+    assert labels["block_xyz"].shape == (6, 3) and labels["plate_xy"].shape == (6, 2)
+    _, _, lab = pretrain.render_scenes("pick_place_color", 40, seed=0, hue_exclude=(0.7, 1.0))
+    hsv = np.array([colorsys.rgb_to_hsv(*rgb) for rgb in lab["object_rgb"]])
+    assert not np.any((hsv[:, 1] > 0.2) & (hsv[:, 0] >= 0.7))
+
+
+def test_render_scenes_default_for_tasks_without_a_hook():
+    images, cams, labels = pretrain.render_scenes("lift", 2, seed=0, views=2)
+    assert images.shape == (2, 2, len(cams), 84, 84, 3) and labels == {}
+    assert np.array_equal(images[:, 0], images[:, 1])  # no look to redraw
+
+
+def test_pretrain_record_and_round_trip(encoder):
+    net, record = pretrain.load_encoder(encoder)
+    assert record["task"] == "pick_place_color" and record["pretrain"] == TINY.to_dict()
+    assert np.isfinite([record["val_loss"], record["val_loss_mean_image"],
+                        record["val_invariance"]]).all()
+    assert not any(p.requires_grad for p in net.parameters()) and not net.training
+    x = torch.rand(3, 84, 84, 3)
+    assert net(x).shape == (3, 8) and net(x).abs().max() <= 1
+    assert pretrain.encoder_sha256(encoder) == pretrain.encoder_sha256(encoder)
+
+
+def test_damaged_encoder_is_rejected(encoder, tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in (pretrain.RECORD_FILE, pretrain.WEIGHTS_FILE):
+        (bad / name).write_bytes((encoder / name).read_bytes())
+    blob = bytearray((bad / pretrain.WEIGHTS_FILE).read_bytes())
+    blob[-1] ^= 1
+    (bad / pretrain.WEIGHTS_FILE).write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="sha256"):
+        pretrain.load_encoder(bad)
+    assert not pretrain.is_encoder(bad) and not pretrain.is_encoder(tmp_path / "none")
+
+
+def test_features_are_the_encoder_of_every_frame(encoder, demo_file, tmp_path):
+    out = features.ensure_features(demo_file, encoder, tmp_path / "f.hdf5")
+    net, _ = pretrain.load_encoder(encoder)
+    src, feats = read_episodes(demo_file), read_episodes(out)
+    assert [e["name"] for e in src] == [e["name"] for e in feats]
+    for s, f in zip(src, feats, strict=True):
+        assert set(f["obs"]) == {features.feature_key(k) if k.endswith("_image") else k
+                                 for k in s["obs"]}
+        assert np.array_equal(f["actions"], s["actions"])
+        got = f["obs"]["agentview_keypoints"]
+        assert got.shape == (len(s["actions"]), 8)
+        np.testing.assert_allclose(got, features.encode(net, s["obs"]["agentview_image"]),
+                                   atol=1e-6)
+    with h5py.File(out) as f, h5py.File(demo_file) as d:
+        assert list(f["mask/valid"][()]) == list(d["mask/valid"][()])
+
+
+def test_cached_features_reused_stale_or_corrupt_rebuilt(encoder, demo_file, tmp_path):
+    path = tmp_path / "f.hdf5"
+    features.ensure_features(demo_file, encoder, path)
+    stamp = path.stat().st_mtime_ns
+    assert features.ensure_features(demo_file, encoder, path) == path
+    assert path.stat().st_mtime_ns == stamp  # valid: reused
+    with h5py.File(path, "r+") as f:  # corrupt one value
+        f["data/demo_0/obs/agentview_keypoints"][0, 0] += 0.5
+    assert not features.features_valid(path, demo_file, encoder)
+    features.ensure_features(demo_file, encoder, path)
+    assert features.features_valid(path, demo_file, encoder)
+    path.write_bytes(path.read_bytes()[:1000])  # truncated
+    assert not features.features_valid(path, demo_file, encoder)
+    other = tmp_path / "other_encoder"  # stale: features of another encoder
+    pretrain.pretrain("pick_place_color", pretrain.PretrainConfig(
+        scenes=4, val_scenes=2, steps=1, batch_size=2, seed=1, net=TINY_NET), other)
+    features.ensure_features(demo_file, encoder, path)
+    assert not features.features_valid(path, demo_file, other)
+    features.ensure_features(demo_file, other, path)
+    assert features.features_valid(path, demo_file, other)
+
+
+def test_composed_policy_matches_the_feature_policy(encoder, demo_file, tmp_path):
+    path = features.ensure_features(demo_file, encoder, tmp_path / "f.hdf5")
+    feats, images = read_episodes(path), read_episodes(demo_file)
+    keys = list(feats[0]["obs"])
+    torch.manual_seed(0)
+    policy = Policy.from_dataset(feats, keys, "ddpm", chunk_horizon=8, n_action_steps=4)
+    net, _ = pretrain.load_encoder(encoder)
+    composed = features.compose_policy(policy, net)
+    assert isinstance(composed.encoder, FrozenEncoder)
+    assert composed.encoder.cond_dim == policy.encoder.cond_dim
+    t = np.array([3, 4])
+    obs_f = {k: torch.from_numpy(feats[0]["obs"][k][t])[None] for k in keys}
+    obs_i = {k: torch.from_numpy(images[0]["obs"][k][t])[None] for k in composed.obs_shapes}
+    a = policy.predict_action_chunk(obs_f, generator=torch.Generator().manual_seed(1))
+    b = composed.predict_action_chunk(obs_i, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    composed.save(tmp_path / "p")
+    again = Policy.load(tmp_path / "p")
+    c = again.predict_action_chunk(obs_i, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(b, c)
+
+
+def test_compose_policy_rejects_a_policy_without_features(demo_file, encoder):
+    eps = read_episodes(demo_file, ["robot0_eef_pos"])
+    policy = Policy.from_dataset(eps, ["robot0_eef_pos"], "ddpm", chunk_horizon=8,
+                                 n_action_steps=4)
+    net, _ = pretrain.load_encoder(encoder)
+    with pytest.raises(ValueError, match="_keypoints"):
+        features.compose_policy(policy, net)
+
+
+def test_image_policy_cache(encoder, demo_file, tmp_path):
+    path = features.ensure_features(demo_file, encoder, tmp_path / "f.hdf5")
+    feats = read_episodes(path)
+    run = tmp_path / "run"
+    Policy.from_dataset(feats, list(feats[0]["obs"]), "meanflow", chunk_horizon=8,
+                        n_action_steps=4).save(run / "policy")
+    out = features.ensure_image_policy(run, encoder)
+    source = json.loads((out / features.SOURCE_FILE).read_text())
+    assert source["encoder_sha256"] == pretrain.encoder_sha256(encoder)
+    stamp = (out / "model.safetensors").stat().st_mtime_ns
+    assert features.ensure_image_policy(run, encoder) == out
+    assert (out / "model.safetensors").stat().st_mtime_ns == stamp
+    assert "agentview_image" in Policy.load(out).obs_shapes
+
+
+def test_linear_probe_rows(encoder):
+    rows = features.linear_probe("pick_place_color", encoder, n_fit=12, n_test=6)
+    assert {r["condition"] for r in rows} == {"train_colors", "pink"}
+    assert {r["label"] for r in rows} == {"block_x", "block_y", "plate_x", "plate_y"}
+    assert all(np.isfinite(r["rmse_cm"]) and r["std_cm"] > 0 for r in rows)
