@@ -207,3 +207,79 @@ def test_can_upside_down_with_a_drifted_quaternion_is_a_failure_not_a_crash():
     env.data.qpos[adr + 3: adr + 7] = (0.0, 1.0 + 1e-7, 0.0, 0.0)
     assert env.is_success() is False
     env.close()
+
+
+def test_binary_grip_never_half_closes_the_fingers():
+    """With ``binary_grip`` a command under 0.5 keeps the fingers open, 0.5 and above closes
+    them fully; without it the finger target moves linearly with the command."""
+    from paper_repro.envs import scene
+
+    for binary, grip, expected in ((True, 0.45, scene.FINGER_OPEN),
+                                   (True, 0.5, scene.FINGER_CLOSED),
+                                   (False, 0.5, (scene.FINGER_OPEN + scene.FINGER_CLOSED) / 2)):
+        env = envs.make("transport", binary_grip=binary)
+        assert env.grippers[0].ctrl(np.array([0, 0, 0.2, 0, grip]))[4] == pytest.approx(expected)
+
+
+def test_square_chamfer_is_a_frustum_on_the_peg():
+    import mujoco
+
+    sharp, chamfered = envs.make("square", chamfer=0.0), envs.make("square", chamfer=0.005)
+    assert "peg_tip" not in [sharp.model.geom(i).name for i in range(sharp.model.ngeom)]
+    tip = chamfered.model.geom("peg_tip")
+    assert tip.type[0] == mujoco.mjtGeom.mjGEOM_MESH
+    half = sorted(chamfered.model.geom_aabb[tip.id][3:])  # the tip's box (principal axes)
+    assert half == pytest.approx([0.0025, chamfered.knobs.peg_half, chamfered.knobs.peg_half])
+    mujoco.mj_forward(chamfered.model, chamfered.data)
+    z = chamfered.data.geom_xpos[tip.id][2]  # its centroid: between the cut and the top
+    assert chamfered.knobs.peg_height - 0.005 < z < chamfered.knobs.peg_height
+    with pytest.raises(ValueError, match="chamfer"):
+        envs.make("square", chamfer=0.02)
+
+
+def test_square_handle_taller_than_the_nut_stands_on_the_nut_bottom():
+    env = envs.make("square", handle_half_height=0.02)
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.array([-0.25, 0.25, 0.3, 0.0, 0.0], np.float32))
+    tilt = 1 - 2 * np.sum(env.nut_pose()[4:6] ** 2)  # cos of the nut axis to +z
+    assert tilt > 0.999  # lies flat
+
+
+@pytest.mark.parametrize("task", ("lift", "can", "square", "transport"))
+def test_the_calibrated_experts_stay_at_least_95_percent_successful(task):
+    """On 20 unseen episode seeds (outside the demo, test and calibration episodes) at the
+    ``full`` profile's knobs: the calibration never made a task its expert cannot solve."""
+    from paper_repro import profiles
+
+    env = envs.make(task, **profiles.PROFILES["full"].knobs_of(task))
+    seeds = [envs.CALIBRATION_SEED_OFFSET + 500_000 + i for i in range(20)]
+    assert sum(_rollout(env, s) is not None and env.is_success() for s in seeds) >= 19
+
+
+def test_rate_limited_binary_grip_moves_the_target_step_by_step_and_replays_exactly():
+    """``grip_steps = n``: the finger target travels open <-> closed in n control steps, from
+    the last target stored in the physics state, so a restored state replays exactly."""
+    from paper_repro.envs import scene
+
+    env = envs.make("transport", binary_grip=True, grip_steps=4)
+    ts = env.reset(seed=0)
+    a = np.array([*env.grippers[0].pose(env.data), 1.0,
+                  *env.grippers[1].pose(env.data), 0.0], np.float32)
+    rate = (scene.FINGER_OPEN - scene.FINGER_CLOSED) / 4
+    targets = []
+    for _ in range(5):
+        ts = env.step(a)
+        targets.append(env.data.ctrl[env.grippers[0].act[4]])
+    assert targets == pytest.approx([scene.FINGER_OPEN - rate * k for k in (1, 2, 3, 4, 4)])
+    assert env.data.ctrl[env.grippers[1].act[4]] == pytest.approx(scene.FINGER_OPEN)
+    state = env.get_state()
+    a[4] = 0.2  # open again: one step back
+    ref = env.step(a).observation
+    other = envs.make("transport", binary_grip=True, grip_steps=4)
+    other.reset(seed=3)
+    other.set_state(state)
+    for key, value in other.step(a).observation.items():
+        np.testing.assert_array_equal(value, ref[key])
+    assert other.data.ctrl[other.grippers[0].act[4]] == pytest.approx(scene.FINGER_CLOSED + rate)
+    assert not ts.last()

@@ -11,15 +11,18 @@ Modules: ``base`` (:class:`~base.ManipulationEnv`, the task registry, the contro
 ``scene`` (MJCF builders: table, cameras, free bodies, bins, the floating gripper and its
 physical constants), ``gripper`` (the runtime :class:`~gripper.Gripper` bindings),
 ``geometry`` (yaw / quaternion / planar pose helpers, free-body poses), ``primitives``
-(the scripted experts' motion primitives), one module per task (``lift``, ``can``,
+(the scripted experts' motion primitives), ``diagnostics`` (failure modes of an episode from
+the tasks' phase signals), one module per task (``lift``, ``can``,
 ``square``, ``transport``, ``pick_place_color``, ``fabric_fold``) and ``filmstrip``.
 
 To add a task: write ``envs/<task>.py`` with a :class:`base.ManipulationEnv` subclass decorated
 ``@register("<task>")`` (imitate ``lift.py``), and add its module name to ``_TASK_MODULES``.
 
-Seeds: demonstrations use episode seeds in ``[DEMO_SEED_OFFSET, EVAL_SEED_OFFSET)``,
-evaluation rollouts use seeds from ``EVAL_SEED_OFFSET`` on, so no evaluation episode is
-ever a training demonstration.
+Seeds: demonstrations use episode seeds in ``[DEMO_SEED_OFFSET, EVAL_SEED_OFFSET)``; test
+evaluations use ``[EVAL_SEED_OFFSET, CALIBRATION_SEED_OFFSET)`` and calibration evaluations
+(choosing a task's knobs) ``[CALIBRATION_SEED_OFFSET, CALIBRATION_SEED_OFFSET + SEED_BLOCK)``.
+The three blocks are disjoint, so no evaluation episode is a training demonstration and the
+knobs are never chosen on a test episode. ``SEED_BLOCKS`` maps a block name to its first seed.
 """
 
 from __future__ import annotations
@@ -36,7 +39,10 @@ import numpy as np  # noqa: E402
 from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register  # noqa: E402
 
 DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
-EVAL_SEED_OFFSET = 1_000_000  # evaluation episode seeds start here
+SEED_BLOCK = 1_000_000  # episode seeds per block
+EVAL_SEED_OFFSET = 1_000_000  # test evaluation episode seeds start here
+CALIBRATION_SEED_OFFSET = 2_000_000  # calibration evaluation episode seeds start here
+SEED_BLOCKS = {"test": EVAL_SEED_OFFSET, "calibration": CALIBRATION_SEED_OFFSET}
 
 _TASK_MODULES = ("lift", "can", "square", "transport", "pick_place_color", "fabric_fold")
 for _mod in _TASK_MODULES:
@@ -44,8 +50,9 @@ for _mod in _TASK_MODULES:
 
 TASKS: tuple[str, ...] = tuple(REGISTRY)
 
-__all__ = ["CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET", "TASKS", "ManipulationEnv",
-           "make", "register", "scripted_expert"]
+__all__ = ["CALIBRATION_SEED_OFFSET", "CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET",
+           "SEED_BLOCK", "SEED_BLOCKS", "TASKS", "ManipulationEnv", "make", "register",
+           "scripted_expert"]
 
 
 def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> ManipulationEnv:

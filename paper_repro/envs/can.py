@@ -8,6 +8,25 @@ anywhere. The expert picks at a random wrist yaw and carries the can on one of f
 
 Observation ``"object"`` (10,): can position (3), quaternion (x, y, z, w) (4), eef minus can
 position (3).
+
+Knobs added for calibration (issue 13; defaults keep the task as it was): ``grasp_dwell``
+(the expert holds still and open at the grasp before closing), ``binary_grip`` and
+``grip_steps`` (robosuite's gripper semantics: the command's side of 0.5 drives the fingers,
+the target travelling open <-> closed in ``grip_steps`` control steps). The success test's
+height bound is now "on the bin floor" (``can_half_height + 1 cm``), the old "below the wall
+top" for the default can, so a taller can could be tried.
+
+Calibration (Diffusion Policy DDIM-16 only, ``full`` budget, 100 calibration-seed episodes).
+At the previous session's knobs (2 cm radius, 20 s) 17/100: 31 never grasped the can (the
+policy closes at step 32 where the expert closes at 56, 2.7 cm higher in the median and
+10 cm higher in one in ten episodes), 17 dropped it on the way, 22 knocked it out of reach (a
+dropped can rolls), 12 timed out holding it, 1 tipped over in the bin. A 0.4 s dwell: 24/100
+(40 no grasp); a 10 cm tall can: 13/100 (tipping 9-10); the rate-limited binary grip (8
+steps) with the dwell: 22/100 (20 no grasp, 21 timed out); the same policy (identical
+weights) with a 30 s limit: 28/100 [20, 37] (19 no grasp, 20 dropped, 16 knocked off, 11
+tipped over, 6 timed out). The ``full`` profile keeps that last setting, the closest to the
+40-90% target, which can does not reach: grasping and carrying stay the failures. Experts
+stay at 100% on unseen seeds (``tests/test_envs.py``).
 """
 
 from __future__ import annotations
@@ -17,7 +36,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base, geometry, primitives, scene
+from paper_repro.envs import base, diagnostics, geometry, primitives, scene
 
 CAN_RADIUS = 0.025  # m
 CAN_HALF_HEIGHT = 0.04  # m
@@ -30,6 +49,9 @@ START_MARGIN = 0.06  # m, can centre keeps this far from the source bin walls
 UPRIGHT_TOL = math.radians(20)  # rad, max tilt of a successfully placed can
 REST_SPEED = 0.05  # m/s, max can speed that counts as resting
 TIME_LIMIT = 12.0  # s (240 control steps)
+GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
+BINARY_GRIP = False  # grip >= 0.5 closes the fingers fully (no half-closed pads)
+GRIP_STEPS = 0  # binary grip: control steps of a full open <-> closed travel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +63,9 @@ class CanKnobs:
     wall_height: float = WALL_HEIGHT
     start_margin: float = START_MARGIN
     upright_tol: float = UPRIGHT_TOL
+    grasp_dwell: float = GRASP_DWELL
+    binary_grip: bool = BINARY_GRIP
+    grip_steps: int = GRIP_STEPS
     time_limit: float = TIME_LIMIT
 
 
@@ -61,8 +86,13 @@ class Can(base.ManipulationEnv):
             type="cylinder", size=(k.can_radius, k.can_half_height), density=500,
             rgba=(0.75, 0.75, 0.2, 1), condim=4, friction=(1.0, 0.01, 0.0005))])
         spec = scene.GripperSpec("robot0", home=(-0.1, 0.0, 0.22), low=(-0.25, -0.3, 0.015),
-                                 high=(0.25, 0.3, 0.35))
+                                 high=(0.25, 0.3, 0.35), binary_grip=k.binary_grip,
+                                 grip_steps=k.grip_steps)
         return [scene.add_gripper(root, spec)]
+
+    def _bind(self):
+        for g in self.grippers:  # a rate-limited grip reads its last target from the state
+            g.bind(self.data)
 
     def _init_episode(self, rng):
         k = self.knobs
@@ -81,13 +111,47 @@ class Can(base.ManipulationEnv):
     def is_success(self) -> bool:
         k = self.knobs
         p = self.can_pose()
-        w, x, y, _ = p[3:]
-        # angle of the can axis to +z; clipped: a drifting unnormalised quaternion can give < -1
-        tilt = math.acos(min(1.0, max(-1.0, 1 - 2 * (x * x + y * y))))
+        tilt = self._tilt()
+        # on the bin's floor (within 1 cm of its resting height; the default 4 cm can's test
+        # used to be "below the 5 cm wall top", the same bound)
         inside = bool(np.all(np.abs(p[:2] - TARGET_BIN) < k.target_half)) and \
-            p[2] < k.wall_height
+            p[2] < k.can_half_height + 0.01
         return (inside and tilt < k.upright_tol and self.body_speed("can") < REST_SPEED
                 and self.grippers[0].touching(self.data, self.geom_ids("can")) == 0)
+
+    def _tilt(self) -> float:
+        """Angle (rad) of the can's axis to +z; clipped: a drifting quaternion can give < -1."""
+        _, x, y, _ = self.can_pose()[3:]
+        return math.acos(min(1.0, max(-1.0, 1 - 2 * (x * x + y * y))))
+
+    def phase_signals(self) -> dict[str, float]:
+        """``held`` (both pads on the can), ``height`` (can centre above its resting height,
+        m), ``target_dist`` (largest |x|, |y| offset of the can from the target bin's centre,
+        m), ``tilt`` (rad), ``out_of_reach``: ``envs.diagnostics``."""
+        p = self.can_pose()
+        return {"held": diagnostics.held(self, 0, "can"),
+                "height": p[2] - self.knobs.can_half_height,
+                "target_dist": float(np.max(np.abs(p[:2] - TARGET_BIN))), "tilt": self._tilt(),
+                "out_of_reach": float(diagnostics.out_of_reach(self, p[:2]))}
+
+    def failure_mode(self, trace, success: bool) -> str:
+        """Success; knocked off; no grasp (never held 1 cm up); timed out (held at the end);
+        at the target bin (the can overlaps its opening): tipped over (tilt over
+        ``upright_tol``) or misaligned position (resting on a wall, or still moving);
+        elsewhere: dropped in transit."""
+        k = self.knobs
+        if success:
+            return "success"
+        if diagnostics.ever(trace, "out_of_reach"):
+            return "knocked_off_table"
+        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
+            return "no_grasp"
+        if diagnostics.last(trace, "held"):
+            return "timed_out"
+        if diagnostics.last(trace, "target_dist") < k.target_half + k.can_radius:
+            return ("tipped_over" if diagnostics.last(trace, "tilt") >= k.upright_tol
+                    else "misaligned_position")
+        return "dropped_in_transit"
 
     def make_expert(self, rng):
         k = self.knobs
@@ -101,7 +165,8 @@ class Can(base.ManipulationEnv):
         grasp = np.array([*(p[:2] + rng.uniform(-0.002, 0.002, 2)),
                           k.can_half_height + rng.uniform(0.0, 0.01), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
-        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng)
+        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng,
+                                                 dwell=k.grasp_dwell)
         # carry: up, over the arc apex (beside the straight line), down over the target bin
         slack = k.target_half - k.can_radius - 0.012
         place_xy = np.add(TARGET_BIN, rng.uniform(-slack, slack, 2))

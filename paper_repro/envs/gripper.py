@@ -35,11 +35,25 @@ class Gripper:
         self.home = np.array(spec.home)
         self.low = np.array([*spec.low, -YAW_LIMIT, 0.0])
         self.high = np.array([*spec.high, YAW_LIMIT, 1.0])
+        self._data = None
 
     def ctrl(self, action: np.ndarray) -> np.ndarray:
-        """Servo targets (6,) for an action ``(x, y, z, yaw, grip)`` (5,)."""
-        q_finger = FINGER_OPEN - action[4] * (FINGER_OPEN - FINGER_CLOSED)
+        """Servo targets (6,) for an action ``(x, y, z, yaw, grip)`` (5,): the finger target
+        moves linearly from open (grip 0) to closed (grip 1), or, with the spec's
+        ``binary_grip``, jumps to closed at grip >= 0.5 (a command in between never half-closes
+        the fingers, as robosuite's grippers act on the command's sign)."""
+        grip = float(action[4] >= 0.5) if self.spec.binary_grip else action[4]
+        q_finger = FINGER_OPEN - grip * (FINGER_OPEN - FINGER_CLOSED)
+        if self.spec.binary_grip and self.spec.grip_steps > 1 and self._data is not None:
+            prev = self._data.ctrl[self.act[4]]  # last target: in the physics state (replay)
+            rate = (FINGER_OPEN - FINGER_CLOSED) / self.spec.grip_steps
+            q_finger = prev + np.clip(q_finger - prev, -rate, rate)
         return np.array([*(action[:3] - self.home), action[3], q_finger, q_finger])
+
+    def bind(self, data) -> None:
+        """Give the gripper the episode's ``MjData`` (a rate-limited binary grip reads its
+        last finger target from ``data.ctrl``); tasks that use ``grip_steps`` call it."""
+        self._data = data
 
     def eef_pos(self, data) -> np.ndarray:
         return data.site_xpos[self.site].copy()

@@ -6,6 +6,11 @@ cube's two face axes (wrist yaws 90 deg apart: two modes) at a random speed.
 
 Observation ``"object"`` (10,): cube position (3), cube quaternion (x, y, z, w) (4),
 eef position minus cube position (3).
+
+Calibration (issue 13; Diffusion Policy DDIM-16 only, the ``full`` budget, 100 episodes on
+the calibration seeds): 80/100 [71, 87] at the defaults, inside the 40-90% target, so nothing
+changed. Its failures (``phase_signals`` / ``failure_mode``): 14 timed out holding the cube
+below the lift height, 5 never grasped it, 1 dropped it.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base, geometry, primitives, scene
+from paper_repro.envs import base, diagnostics, geometry, primitives, scene
 
 CUBE_HALF = 0.02  # m, half side of the cube
 CUBE_RANGE = 0.08  # m, cube x and y uniform in [-CUBE_RANGE, CUBE_RANGE]
@@ -63,6 +68,24 @@ class Lift(base.ManipulationEnv):
     def is_success(self) -> bool:
         lifted = self.cube_pose()[2] > self.knobs.lift_height
         return bool(lifted and self.grippers[0].touching(self.data, self.geom_ids("cube")) == 2)
+
+    def phase_signals(self) -> dict[str, float]:
+        """``held`` (both pads on the cube), ``height`` (cube centre above its resting height,
+        m), ``out_of_reach`` (cube outside the gripper's workspace): ``envs.diagnostics``."""
+        p = self.cube_pose()
+        return {"held": diagnostics.held(self, 0, "cube"), "height": p[2] - self.knobs.cube_half,
+                "out_of_reach": float(diagnostics.out_of_reach(self, p[:2]))}
+
+    def failure_mode(self, trace, success: bool) -> str:
+        """Success; knocked off (out of reach); no grasp (never held 1 cm up); dropped (held
+        1 cm up, not held at the end); timed out (held at the end, below the lift height)."""
+        if success:
+            return "success"
+        if diagnostics.ever(trace, "out_of_reach"):
+            return "knocked_off_table"
+        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
+            return "no_grasp"
+        return "timed_out" if diagnostics.last(trace, "held") else "dropped_in_transit"
 
     def make_expert(self, rng):
         p = self.cube_pose()

@@ -83,13 +83,15 @@ def wait_until_reached(env: ManipulationEnv, gripper: int, pose: Pose, grip: flo
 def approach_and_close(env: ManipulationEnv, gripper: int, start: Pose, pre: Pose,
                        grasp: Pose, speed: float, rng: np.random.Generator,
                        tol: float = 0.004, close_time: tuple[float, float] = (0.25, 0.45),
-                       settle: float = 0.2) -> Iterator[np.ndarray]:
+                       settle: float = 0.2, dwell: float = 0.0) -> Iterator[np.ndarray]:
     """Open gripper ``start -> pre`` at ``speed``, down to ``grasp`` at 0.6x, wait until
-    reached (``tol``), close over U(``close_time``) s (drawn from ``rng``) and hold
-    ``settle`` s."""
+    reached (``tol``), hold open ``dwell`` s, close over U(``close_time``) s (drawn from
+    ``rng``) and hold ``settle`` s."""
     yield from move(start, pre, 0.0, travel_time(start, pre, speed))
     yield from move(pre, grasp, 0.0, travel_time(pre, grasp, speed * 0.6))
     yield from wait_until_reached(env, gripper, grasp, 0.0, tol=tol)
+    if dwell > 0:  # a still, open gripper at the grasp pose before it closes
+        yield from hold(grasp, 0.0, dwell)
     yield from grip_to(grasp, 0.0, 1.0, rng.uniform(*close_time))
     yield from hold(grasp, 1.0, settle)
 

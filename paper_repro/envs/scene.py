@@ -116,6 +116,8 @@ class GripperSpec:
     low: tuple[float, float, float]  # workspace lower bound of the eef position
     high: tuple[float, float, float]  # workspace upper bound
     home_yaw: float = 0.0  # initial wrist yaw, rad
+    binary_grip: bool = False  # grip >= 0.5 closes, < 0.5 opens (robosuite's sign semantics)
+    grip_steps: int = 0  # binary grip: control steps of a full open <-> closed travel (0: one)
 
 
 def add_gripper(root, spec: GripperSpec, rgba=(0.2, 0.25, 0.3, 1)) -> GripperSpec:

@@ -11,6 +11,26 @@ the peg closed-loop from the nut's measured pose, lowers it onto the peg and rel
 
 Observation ``"object"`` (10,): nut position (3), quaternion (x, y, z, w) (4), eef minus nut
 position (3). The nut frame sits at the hole's centre, handle along the nut's +x.
+
+Knobs added for calibration (issue 13; defaults keep the task as it was): ``chamfer`` (a 45
+deg frustum on the peg's top edges, a convex mesh), ``handle_half_height`` (a handle taller
+than the nut stands on the nut's bottom), ``grasp_dwell`` (the expert holds still and open at
+the grasp before closing), ``binary_grip`` and ``grip_steps`` (robosuite's gripper semantics:
+the command's side of 0.5 drives the fingers, their target travelling open <-> closed in
+``grip_steps`` control steps, so a wavering command neither half-closes nor drops).
+
+Calibration (Diffusion Policy DDIM-16 only, ``full`` budget, 100 calibration-seed episodes;
+``results/calibration.csv``, ``results/calibration_failures.csv``). The policy fails before
+the precision part: at the defaults 0/100, 64 never grasped the handle (it closes ~1.2 cm
+above the expert's grasp height on a handle 1.9 cm tall, and early), 24 dropped the nut on the
+way, 7 knocked it out of reach, 5 timed out; none reached the peg. A 4 mm clearance and a
+0.4 s dwell: 0/100 (64 no grasp); a 4 cm handle: 1/100 (46 no grasp, 33 dropped); with a
+binary grip: 0/100 (29 no grasp, 48 dropped); rate-limited over 8 steps: 2/100 [1, 7] (37 no
+grasp, 36 dropped, 14 timed out, 5 at the peg misaligned or jammed). The task stays outside
+the 40-90% target: the ``full`` profile keeps that last, closest setting and the claims
+table treats square as uncalibrated. Making it reachable would take a different grasp (the
+nut carried by its body, not a thin handle), i.e. a different task. The experts stay at 100%
+on unseen seeds (``tests/test_envs.py``).
 """
 
 from __future__ import annotations
@@ -20,9 +40,10 @@ import math
 
 import numpy as np
 
-from paper_repro.envs import base, geometry, primitives, scene
+from paper_repro.envs import base, diagnostics, geometry, primitives, scene
 
 CLEARANCE = 0.001  # m, per side between the nut hole and the peg
+CHAMFER = 0.0  # m, 45 deg chamfer of the peg's top edges (0: a sharp square top)
 PEG_HALF = 0.015  # m, half side of the square peg
 PEG_HEIGHT = 0.07  # m
 PEG_POS = (0.1, 0.0)  # m, peg axis on the table
@@ -30,20 +51,29 @@ NUT_WALL = 0.012  # m, wall thickness around the hole
 NUT_HALF_HEIGHT = 0.012  # m
 HANDLE_LENGTH = 0.07  # m, beyond the nut's outer wall
 HANDLE_HALF_WIDTH = 0.01  # m
+HANDLE_HALF_HEIGHT = 0.0096  # m (0.8 of the nut's half height)
 NUT_X_RANGE = (-0.18, -0.06)  # m, nut start x
 NUT_Y_RANGE = (-0.12, 0.12)  # m, nut start y
 DOWN_HEIGHT = 0.03  # m, nut centre below this (and centred) = down around the peg
 TIME_LIMIT = 15.0  # s (300 control steps)
+GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
+BINARY_GRIP = False  # grip >= 0.5 closes the fingers fully (no half-closed pads)
+GRIP_STEPS = 0  # binary grip: control steps of a full open <-> closed travel
 
 
 @dataclasses.dataclass(frozen=True)
 class SquareKnobs:
     clearance: float = CLEARANCE
+    chamfer: float = CHAMFER
+    handle_half_height: float = HANDLE_HALF_HEIGHT
     peg_half: float = PEG_HALF
     peg_height: float = PEG_HEIGHT
     nut_x_range: tuple[float, float] = NUT_X_RANGE
     nut_y_range: tuple[float, float] = NUT_Y_RANGE
     down_height: float = DOWN_HEIGHT
+    grasp_dwell: float = GRASP_DWELL
+    binary_grip: bool = BINARY_GRIP
+    grip_steps: int = GRIP_STEPS
     time_limit: float = TIME_LIMIT
 
 
@@ -56,9 +86,7 @@ class Square(base.ManipulationEnv):
 
     def _build(self, root):
         k = self.knobs
-        root.worldbody.add("geom", name="peg", type="box", pos=(*PEG_POS, k.peg_height / 2),
-                           size=(k.peg_half, k.peg_half, k.peg_height / 2),
-                           rgba=(0.5, 0.5, 0.55, 1))
+        self._build_peg(root)
         hole = k.peg_half + k.clearance
         out = hole + NUT_WALL
         h = NUT_HALF_HEIGHT
@@ -66,14 +94,39 @@ class Square(base.ManipulationEnv):
         geoms = [dict(type="box", pos=p, size=s) for p, s in (
             ((hole + w, 0, 0), (w, out, h)), ((-hole - w, 0, 0), (w, out, h)),
             ((0, hole + w, 0), (hole, w, h)), ((0, -hole - w, 0), (hole, w, h)))]
-        geoms.append(dict(type="box", pos=(out + HANDLE_LENGTH / 2, 0, 0),
-                          size=(HANDLE_LENGTH / 2, HANDLE_HALF_WIDTH, h * 0.8)))
+        hh = k.handle_half_height  # a handle taller than the nut stands on the nut's bottom
+        geoms.append(dict(type="box", pos=(out + HANDLE_LENGTH / 2, 0, max(0.0, hh - h)),
+                          size=(HANDLE_LENGTH / 2, HANDLE_HALF_WIDTH, hh)))
         for g in geoms:
             g.update(rgba=(0.75, 0.45, 0.1, 1), density=500)
         scene.add_free_body(root, "nut", geoms)
         spec = scene.GripperSpec("robot0", home=(-0.05, 0.0, 0.22), low=(-0.3, -0.3, 0.015),
-                                 high=(0.3, 0.3, 0.35))
+                                 high=(0.3, 0.3, 0.35), binary_grip=k.binary_grip,
+                                 grip_steps=k.grip_steps)
         return [scene.add_gripper(root, spec)]
+
+    def _build_peg(self, root) -> None:
+        """The peg: a box whose top ``chamfer`` m is cut to a 45 deg frustum (a convex mesh:
+        a nut within ``chamfer + clearance`` of the axis lands on the slope and slides on)."""
+        k = self.knobs
+        if not 0 <= k.chamfer < k.peg_half:
+            raise ValueError(f"chamfer must be in [0, peg_half={k.peg_half}), got {k.chamfer}")
+        body = k.peg_height - k.chamfer
+        grey = (0.5, 0.5, 0.55, 1)
+        root.worldbody.add("geom", name="peg", type="box", pos=(*PEG_POS, body / 2),
+                           size=(k.peg_half, k.peg_half, body / 2), rgba=grey)
+        if k.chamfer > 0:
+            corners = ((1, 1), (1, -1), (-1, -1), (-1, 1))
+            top = k.peg_half - k.chamfer
+            vertex = [(sx * k.peg_half, sy * k.peg_half, 0.0) for sx, sy in corners]
+            vertex += [(sx * top, sy * top, k.chamfer) for sx, sy in corners]
+            root.asset.add("mesh", name="peg_tip", vertex=np.ravel(vertex).tolist())
+            root.worldbody.add("geom", name="peg_tip", type="mesh", mesh="peg_tip",
+                               pos=(*PEG_POS, body), rgba=grey)
+
+    def _bind(self):
+        for g in self.grippers:  # a rate-limited grip reads its last target from the state
+            g.bind(self.data)
 
     def _init_episode(self, rng):
         k = self.knobs
@@ -97,6 +150,42 @@ class Square(base.ManipulationEnv):
         centred = np.linalg.norm(p[:2] - PEG_POS) < self.knobs.clearance + 0.003
         return bool(centred and p[2] < self.knobs.down_height)
 
+    def yaw_fit(self) -> float:
+        """Largest nut yaw error (rad, mod 90 deg) at which a centred hole still passes the
+        peg: ``p (cos a + sin a) <= p + c`` for peg half side ``p`` and clearance ``c``."""
+        p, c = self.knobs.peg_half, self.knobs.clearance
+        return math.asin(min(1.0, (1 + c / p) / math.sqrt(2))) - math.pi / 4
+
+    def phase_signals(self) -> dict[str, float]:
+        """``held`` (both pads on the nut), ``height`` (nut centre above its resting height,
+        m), ``peg_dist`` (nut centre to the peg axis, m), ``yaw_err`` (|yaw| to the nearest of
+        the four fitting orientations, rad), ``out_of_reach``: ``envs.diagnostics``."""
+        p = self.nut_planar()
+        return {"held": diagnostics.held(self, 0, "nut"),
+                "height": self.nut_pose()[2] - NUT_HALF_HEIGHT,
+                "peg_dist": float(np.linalg.norm(p[:2] - PEG_POS)),
+                "yaw_err": abs(geometry.wrap_angle(4 * p[2]) / 4),
+                "out_of_reach": float(diagnostics.out_of_reach(self, p[:2]))}
+
+    def failure_mode(self, trace, success: bool) -> str:
+        """Success; knocked off; no grasp (never held 1 cm up); at the peg (the peg under the
+        nut's footprint): jammed (nut centre below the peg top but not down), misaligned yaw
+        (on the peg top, yaw error over ``yaw_fit``) or misaligned position (on the peg top,
+        in yaw); elsewhere: timed out (held at the end) or dropped in transit."""
+        k = self.knobs
+        if success:
+            return "success"
+        if diagnostics.ever(trace, "out_of_reach"):
+            return "knocked_off_table"
+        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
+            return "no_grasp"
+        if diagnostics.last(trace, "peg_dist") < k.peg_half + k.clearance + NUT_WALL:
+            if diagnostics.last(trace, "height") + NUT_HALF_HEIGHT < k.peg_height - 0.002:
+                return "jammed"
+            return ("misaligned_yaw" if diagnostics.last(trace, "yaw_err") > self.yaw_fit()
+                    else "misaligned_position")
+        return "timed_out" if diagnostics.last(trace, "held") else "dropped_in_transit"
+
     def make_expert(self, rng):
         k = self.knobs
         g = self.grippers[0]
@@ -110,7 +199,8 @@ class Square(base.ManipulationEnv):
         start = g.pose(self.data)
         grasp = np.array([*gxy, scene.FINGER_HALF[2] + 0.003 + rng.uniform(0, 0.004), yaw])
         pre = grasp + [0.0, 0.0, rng.uniform(0.06, 0.12), 0.0]
-        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng, tol=0.003)
+        yield from primitives.approach_and_close(self, 0, start, pre, grasp, speed, rng, tol=0.003,
+                                                 dwell=k.grasp_dwell)
         lift = grasp + [0.0, 0.0, rng.uniform(0.1, 0.14), 0.0]
         yield from primitives.move(grasp, lift, 1.0, primitives.travel_time(grasp, lift, speed))
         # one of the nut orientations that fit the peg (mode), within the wrist's range
