@@ -163,7 +163,7 @@ def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy
         cfg = cfgs.override(train_cfg, [f"dataset={json.dumps(dataset)}",
                                         f"objective={json.dumps(objective)}"])
         train_eps, _, keys = load_splits(cfg)
-        out.append(build_policy(cfg, train_eps, keys))
+        out.append(build_policy(cfg, train_eps, keys).eval())  # as Policy.load returns them
     return out
 
 
@@ -172,21 +172,35 @@ def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro bench``."""
-    p = subparsers.add_parser("bench", help="per-call latency of every sampler (p50/p95)",
-                              description=__doc__.splitlines()[0])
+    from paper_repro import cli
+
+    p = subparsers.add_parser(
+        "bench", help=cli.COMMANDS["bench"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            cli.summary(__doc__), "Every case is timed in rounds that call all cases once, "
+            "in a rotated order, so the load of a shared machine hits them alike. Writes one "
+            "CSV row per case with provenance and prints the table."),
+        epilog=cli.examples(
+            "paper-repro bench --policy runs/lift/meanflow/0 --policy runs/lift/ddpm/0 "
+            "--out lat.csv",
+            "paper-repro bench --dataset data/lift.hdf5 --out lat.csv --preset smoke  "
+            "# untrained",
+            "paper-repro bench --dataset data/lift.hdf5 --out lat.csv --steps 1 2 16 "
+            "--repeats 200"))
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--policy", action="append",
                      help="trained run or policy directory (repeatable)")
     src.add_argument("--dataset", help="build untrained policies of every objective from it")
-    p.add_argument("--out", required=True, help="output CSV")
+    p.add_argument("--out", required=True, help="output CSV (one row per case)")
     p.add_argument("--preset", default="full", choices=sorted(cfgs.BENCH),
                    help="BenchConfig preset and, with --dataset, TrainConfig architecture")
     p.add_argument("--steps", type=int, nargs="+", help="step counts (default: the preset's)")
-    p.add_argument("--repeats", type=int)
-    p.add_argument("--warmup", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--threads", type=int)
-    p.set_defaults(func=main)
+    p.add_argument("--repeats", type=int, help="timed rounds (default: the preset's)")
+    p.add_argument("--warmup", type=int, help="untimed calls per case first (default: the "
+                                               "preset's)")
+    p.add_argument("--batch-size", type=int, help="observations per call (default 1: one robot)")
+    p.add_argument("--threads", type=int, help="torch intra-op threads (default 1)")
+    p.set_defaults(func=main, out_kind="file")
     return p
 
 

@@ -34,7 +34,7 @@ import safetensors.torch
 import torch
 from safetensors import SafetensorError
 
-from paper_repro.io import atomic_write
+from paper_repro.io import atomic_write, read_json
 
 CHECKPOINT_FORMAT = "paper_repro.train.checkpoint/1"
 POLICY_FORMAT = "paper_repro.policy/1"  # Policy.save: WEIGHTS_FILE + CONFIG_FILE
@@ -173,7 +173,7 @@ def finished_run(out_dir: Path, key: dict) -> dict | None:
     path = out_dir / RUN_FILE
     if not path.exists():
         return None
-    run = migrate_key(json.loads(path.read_text()))
+    run = migrate_key(read_json(path))  # a corrupt file: ValueError naming it
     if {k: run.get(k) for k in key} != key:
         raise ValueError(f"{out_dir} holds a finished run with a different config or dataset; "
                          "use another --out or remove it")

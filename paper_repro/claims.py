@@ -206,7 +206,8 @@ def alpha_optimum(tables: dict) -> list[dict]:
         worse = {}
         for a, g in d.set_index("seed").groupby("alpha"):  # per seed: a minus the pooled best
             diff = (g["minus_best"] - ref.reindex(g.index)).dropna()
-            worse[float(a)] = stats.hierarchical_mean(diff, g["minus_best_se"][diff.index])[1] > 0
+            se = g["minus_best_se"][diff.index]  # NaN with a single held-out episode
+            worse[float(a)] = bool(se.notna().all()) and stats.hierarchical_mean(diff, se)[1] > 0
         per = d.loc[d.groupby("seed")["val_loss"].idxmin()].set_index("seed")["alpha"]
         rows.append(_alpha_row(spec, f"{task}: validation loss", best, worse,
                                ev.per_seed(per.items(), lambda a: f"alpha {a:g}"), d))
@@ -416,17 +417,35 @@ def write(readme: Path | None = None) -> pd.DataFrame:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro claims``."""
-    p = subparsers.add_parser("claims", help="build the claims table from results/",
-                              description=__doc__.splitlines()[0])
+    from paper_repro import cli
+
+    p = subparsers.add_parser(
+        "claims", help=cli.COMMANDS["claims"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            cli.summary(__doc__), "Reads the results/*.csv of the profile's output root (the "
+            "repository for full, out/<profile>/ otherwise) and writes results/claims.csv "
+            "and results/claims.md there; prints the count of each verdict."),
+        epilog=cli.examples(
+            "paper-repro claims                     # from the committed results/",
+            "paper-repro claims --readme            # also rewrite README.md's claims block",
+            "paper-repro claims --profile smoke     # from out/smoke/results/"))
+    p.add_argument("--profile", default="full",
+                   help="whose results: full (default, the repository's results/) or another "
+                        "profile's (out/<profile>/results/)")
     p.add_argument("--readme", nargs="?", const="README.md", default=None, metavar="PATH",
-                   help="also rewrite the claims block of this README (default README.md)")
+                   help="also rewrite the claims block of this README (default README.md; "
+                        "full profile only)")
     p.set_defaults(func=main)
     return p
 
 
 def main(args: argparse.Namespace) -> int:
     """Run ``paper-repro claims``."""
-    table = write(Path(args.readme) if args.readme else None)
+    if args.readme and args.profile != "full":
+        raise ValueError(f"--readme shows the full profile's claims; got --profile "
+                         f"{args.profile}")
+    with io.roots(args.profile):
+        table = write(Path(args.readme) if args.readme else None)
     print(table.groupby("verdict").size().to_string())
     return 0
 

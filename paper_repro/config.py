@@ -307,7 +307,8 @@ class EvalConfig:
 
     Attributes:
         task: environment (a name of ``envs.TASKS``).
-        episodes: episodes; episode ``i`` starts from seed ``envs.EVAL_SEED_OFFSET + i``.
+        episodes: episodes; episode ``i`` starts from seed
+            ``envs.SEED_BLOCKS[seed_block] + i`` (at most ``envs.SEED_BLOCK`` episodes).
         batch_size: environments stepped together (the policy runs once per chunk on all).
         sampling: the sampler and its knobs; ``sampling.sampler = None`` is the policy's
             objective's default sampler.
@@ -315,6 +316,9 @@ class EvalConfig:
             ``(seed, first episode of the batch)``.
         knobs: task difficulty knobs passed to ``envs.make`` (fields of the task's
             ``Knobs``, e.g. ``{"time_limit": 10.0}``); ``{}`` for the task's defaults.
+        seed_block: episode-seed block, ``"test"`` (``envs.EVAL_SEED_OFFSET`` on: every
+            reported result) or ``"calibration"`` (``envs.CALIBRATION_SEED_OFFSET`` on:
+            choosing a task's knobs, never reported as a result); disjoint blocks.
     """
 
     task: str = "lift"
@@ -323,6 +327,7 @@ class EvalConfig:
     sampling: SamplingConfig = SamplingConfig()
     seed: int = 0
     knobs: dict = dataclasses.field(default_factory=dict)
+    seed_block: str = "test"
 
     def __post_init__(self):
         _choice("task", self.task, _tasks())
@@ -331,11 +336,15 @@ class EvalConfig:
         object.__setattr__(self, "knobs", dict(self.knobs))
         from paper_repro import envs
 
+        _choice("seed_block", self.seed_block, envs.SEED_BLOCKS)
         known = [f.name for f in dataclasses.fields(envs.REGISTRY[self.task].Knobs)]
         unknown = sorted(set(self.knobs) - set(known))
         if unknown:
             raise ValueError(f"unknown knob(s) {unknown} for task {self.task!r}; known: {known}")
         _int("episodes", self.episodes, 1)
+        if self.episodes > envs.SEED_BLOCK:
+            raise ValueError(f"episodes must be <= {envs.SEED_BLOCK} (one seed block), got "
+                             f"{self.episodes}")
         _int("batch_size", self.batch_size, 1)
         if isinstance(self.sampling, Mapping):
             object.__setattr__(self, "sampling", SamplingConfig(**self.sampling))

@@ -42,6 +42,37 @@ def is_image_key(key: str) -> bool:
     return key.endswith(IMAGE_SUFFIX)
 
 
+# robomimic's env names of its simulated tasks -> our stand-ins of them
+ROBOMIMIC_ENV_NAMES = {"Lift": "lift", "PickPlaceCan": "can", "NutAssemblySquare": "square",
+                       "TwoArmTransport": "transport"}
+
+
+def task_name(env_name: str) -> str:
+    """Our task for an ``env_args["env_name"]``: robomimic's names (``ROBOMIMIC_ENV_NAMES``,
+    e.g. ``"PickPlaceCan"`` -> ``"can"``) are mapped, ours are returned as they are."""
+    return ROBOMIMIC_ENV_NAMES.get(env_name, env_name)
+
+
+def dataset_task(path: str | os.PathLike) -> str | None:
+    """The task of a robomimic-layout file (``data.attrs["env_args"]["env_name"]`` through
+    ``task_name``), ``None`` when it records none; ``ValueError`` naming the file when its
+    ``env_args`` is not JSON."""
+    try:
+        with h5py.File(path, "r") as f:
+            raw = f["data"].attrs.get("env_args") if "data" in f else None
+    except FileNotFoundError:
+        raise
+    except OSError as err:  # h5py: not an HDF5 file, truncated
+        raise ValueError(f"cannot read dataset {path}: {err}") from None
+    if raw is None:
+        return None
+    try:
+        name = json.loads(raw).get("env_name")
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise ValueError(f"{path}: data.attrs['env_args'] is not a JSON object: {err}") from None
+    return None if name is None else task_name(name)
+
+
 # --------------------------------------------------------------------------- reading
 
 
@@ -315,9 +346,11 @@ def load_splits(cfg) -> tuple[list[dict], list[dict], list[str]]:
         raise ValueError(f"cannot read dataset {cfg.dataset}: {err}") from None
     with h5py.File(cfg.dataset, "r") as f:
         env_args = json.loads(f["data"].attrs.get("env_args", "{}"))
-    if env_args.get("env_name", cfg.task) != cfg.task:
-        raise ValueError(f"{cfg.dataset} holds {env_args['env_name']!r} demos but the config's "
-                         f"task is {cfg.task!r} (pass --task {env_args['env_name']})")
+    recorded = task_name(env_args.get("env_name", cfg.task))
+    if recorded != cfg.task:
+        ours = "" if recorded == env_args["env_name"] else f" (our {recorded!r})"
+        raise ValueError(f"{cfg.dataset} holds {env_args['env_name']!r} demos{ours} but the "
+                         f"config's task is {cfg.task!r} (pass --task {recorded})")
     for ep in (*train_eps, *valid_eps):
         arrays = {"actions": ep["actions"]} | {
             f"obs/{k}": v for k, v in ep["obs"].items() if not is_image_key(k)}
@@ -339,8 +372,12 @@ def gather_windows(ds: SequenceDataset, indices) -> dict:
 
 def validation_batch(episodes: list[dict], keys: list[str], cfg) -> dict:
     """``val_windows`` evenly spaced windows of the held-out episodes, collated (``cfg`` a
-    ``config.TrainConfig``)."""
+    ``config.TrainConfig``), plus ``"episode": (W,)`` the held-out episode each window comes
+    from (its index among the episodes that have windows): windows of one episode overlap
+    and are correlated, so intervals resample episodes (``stats.clustered_bootstrap``)."""
     ds = SequenceDataset(episodes, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                          cfg.n_action_steps)
     idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.val_windows, len(ds))).round())
-    return gather_windows(ds, idx.astype(np.int64))
+    idx = idx.astype(np.int64)
+    episode = np.searchsorted(np.unique(ds.windows[:, 0]), ds.windows[idx, 0])
+    return gather_windows(ds, idx) | {"episode": torch.from_numpy(episode)}

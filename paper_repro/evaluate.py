@@ -5,7 +5,8 @@
 
 ``evaluate(policy_path, cfg, out_csv)`` steps ``cfg.batch_size`` environments together in one
 process and calls ``Policy.select_action`` on the whole batch (the network runs once per
-chunk for all of them). Episode ``i`` starts from seed ``envs.EVAL_SEED_OFFSET + i``, disjoint
+chunk for all of them). Episode ``i`` starts from seed ``envs.EVAL_SEED_OFFSET + i`` (the test
+block; ``cfg.seed_block = "calibration"``: ``envs.CALIBRATION_SEED_OFFSET + i``), disjoint
 from every demonstration seed; batch ``b`` draws its noise from a generator seeded by
 ``(cfg.seed, first episode of b)``, so the same config gives the same outcomes. A finished
 episode's environment is not stepped again; it stays in the batch until the batch ends.
@@ -14,10 +15,11 @@ recordings): it returns per episode the outcome and the task's ``episode_info()`
 
 Environments render cameras when the policy has image keys. The CSV (written to a temporary
 file and renamed) has one row per episode: task, knobs (JSON), objective, sampler, steps,
-nfe, alpha, refine, seed, batch_size, policy_sha256, episode, episode_seed,
-success, episode_length, policy_ms_per_call (mean wall time of the batched chunk predictions
-while the episode ran), ``episode_info`` (JSON; only for tasks that report any, e.g. the
-object colour of ``pick_place_color``), then the provenance columns. It doubles as the
+nfe, alpha, refine, seed, batch_size, policy_sha256, ``seed_block`` (only off the test
+block), episode, episode_seed, success, episode_length, policy_ms_per_call (mean wall time
+of the batched chunk predictions while the episode ran), ``episode_info`` (JSON; only for
+tasks that report any, e.g. the object colour of ``pick_place_color``), then the provenance
+columns. It doubles as the
 cache: an existing CSV whose config columns match and which has ``cfg.episodes`` rows is
 returned without rolling out. The summary is the success rate with its Wilson 95% interval.
 """
@@ -28,16 +30,14 @@ import argparse
 import csv
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from paper_repro import config as cfgs
-from paper_repro import provenance, rng, samplers
+from paper_repro import progress, provenance, rng, samplers
 from paper_repro.config import EvalConfig
 from paper_repro.data import is_image_key
 from paper_repro.io import parse_assignment, write_csv
@@ -173,12 +173,65 @@ def _read_cached(path: Path, expected: dict, episodes: int) -> list[dict] | None
     return rows
 
 
+def video_dir(out_csv: str | os.PathLike) -> Path:
+    """Where ``evaluate(videos=N)`` films go: ``<out_csv without .csv>_videos/``."""
+    out_csv = Path(out_csv)
+    return out_csv.with_name(f"{out_csv.stem}_videos")
+
+
+def _batch_videos(environments: list, ids: list[int], seeds: list[int], videos: int,
+                  out_csv: Path, fmt: str = "gif"):
+    """A ``viz.video.BatchVideos`` hook filming the episodes ``ids`` below ``videos``, or
+    None when the batch has none."""
+    if not videos or ids[0] >= videos:
+        return None
+    from paper_repro.viz import video
+
+    paths = {j: video.video_path(video_dir(out_csv), i, fmt)
+             for j, i in enumerate(ids) if i < videos}
+    return video.BatchVideos(environments, seeds, paths)
+
+
+def _roll_out(policy: Policy, cfg: EvalConfig, sampling, expected: dict, quiet: bool,
+              film) -> tuple[list[dict], list[dict]]:
+    """Every episode of ``cfg``, batch by batch: ``(rows, films)``; ``film(environments, ids,
+    seeds)`` gives a batch's ``BatchVideos`` hook or None."""
+    from paper_repro import envs
+
+    obs_mode = "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
+    environments = [envs.make(cfg.task, obs=obs_mode, **cfg.knobs)
+                    for _ in range(min(cfg.batch_size, cfg.episodes))]
+    rows, films = [], []
+    bar = progress.bar(total=cfg.episodes, desc=f"eval {sampling.sampler}", unit="ep",
+                       disable=quiet)
+    for first in range(0, cfg.episodes, cfg.batch_size):
+        ids = list(range(first, min(first + cfg.batch_size, cfg.episodes)))
+        seeds = [envs.SEED_BLOCKS[cfg.seed_block] + i for i in ids]
+        hook = film(environments[:len(ids)], ids, seeds)
+        results = rollout_batch(policy, environments[:len(ids)], seeds,
+                                rng.generator(cfg.seed, first), sampling,
+                                on_step=hook.on_step if hook else None)
+        rows += [expected | {"episode": i, "episode_seed": s} | r
+                 for i, s, r in zip(ids, seeds, results, strict=True)]
+        films += [v | {"episode": ids[j], "episode_seed": seeds[j]}
+                  for j, v in (hook.close() if hook else {}).items()]
+        bar.update(len(ids))
+    bar.close()
+    for env in environments:
+        env.close()
+    return rows, films
+
+
 def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.PathLike,
-             quiet: bool = False) -> dict:
+             quiet: bool = False, videos: int = 0, video_format: str = "gif") -> dict:
     """Evaluate the policy in ``policy_path`` (a ``Policy.save`` directory) under ``cfg``.
 
     Returns the summary (``summarize``) plus ``cached``, ``wall_s``, ``env_steps`` and
-    ``env_steps_per_s``.
+    ``env_steps_per_s``. ``videos = N`` also films the first N episodes as GIFs (or
+    ``video_format="mp4"``; ``viz.video``: agentview and wrist camera, step and success
+    overlaid) into ``video_dir(out_csv)``, with ``videos.json``; when the CSV is cached,
+    only the batches of those episodes are rolled out again (same seeds and noise, so the
+    same episodes).
 
     Raises:
         FileNotFoundError: no policy there; ValueError: a sampler that does not fit the
@@ -186,8 +239,6 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
         ``out_csv`` that is a directory; KeyError: the task's observations lack a key the
         policy needs.
     """
-    from paper_repro import envs
-
     out_csv = Path(out_csv)
     if out_csv.is_dir():
         raise ValueError(f"--out {out_csv} is a directory; give the CSV file to write")
@@ -199,31 +250,33 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
                 "steps": sampling.steps, "nfe": sampling.nfe, "alpha": sampling.alpha,
                 "refine": sampling.refine, "seed": cfg.seed, "batch_size": cfg.batch_size,
                 "policy_sha256": weights}
+    if cfg.seed_block != "test":  # only off the test block, so cached test CSVs still match
+        expected["seed_block"] = cfg.seed_block
     cached = _read_cached(out_csv, expected, cfg.episodes)
+    from paper_repro.envs import SEED_BLOCKS  # imports MuJoCo
+
+    first_seed = SEED_BLOCKS[cfg.seed_block]
+    if cached is not None and any(int(r["episode_seed"]) != first_seed + int(r["episode"])
+                                  for r in cached):
+        cached = None  # another seed block's episodes (a CSV without the seed_block column)
     if cached is not None:
+        if videos:  # the same batches, seeds and noise again: the same episodes, filmed
+            from paper_repro.viz import video
+
+            video.record_policy(policy, cfg, video_dir(out_csv), videos, video_format)
         return summarize(cached) | {"cached": True}
 
-    obs_mode = "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
-    environments = [envs.make(cfg.task, obs=obs_mode, **cfg.knobs)
-                    for _ in range(min(cfg.batch_size, cfg.episodes))]
-    rows = []
     start = time.perf_counter()
-    bar = tqdm(total=cfg.episodes, desc=f"eval {sampling.sampler}", unit="ep",
-               disable=quiet or not sys.stderr.isatty())
-    for first in range(0, cfg.episodes, cfg.batch_size):
-        ids = list(range(first, min(first + cfg.batch_size, cfg.episodes)))
-        seeds = [envs.EVAL_SEED_OFFSET + i for i in ids]
-        results = rollout_batch(policy, environments[:len(ids)], seeds,
-                                rng.generator(cfg.seed, first), sampling)
-        rows += [expected | {"episode": i, "episode_seed": s} | r
-                 for i, s, r in zip(ids, seeds, results, strict=True)]
-        bar.update(len(ids))
-    bar.close()
+    rows, films = _roll_out(policy, cfg, sampling, expected, quiet,
+                            lambda *batch: _batch_videos(*batch, videos, out_csv, video_format))
     wall = time.perf_counter() - start
-    for env in environments:
-        env.close()
     meta = provenance.collect(wall_time_s=wall)
-    columns = (*CONFIG_COLUMNS, *EPISODE_COLUMNS)
+    if films:
+        from paper_repro.viz import video
+
+        video.write_index(video_dir(out_csv), films, **expected)
+    columns = (*CONFIG_COLUMNS, *(("seed_block",) if "seed_block" in expected else ()),
+               *EPISODE_COLUMNS)
     if any(r["episode_info"] for r in rows):  # only tasks that report episode facts
         rows = [r | {"episode_info": json.dumps(r["episode_info"], sort_keys=True)} for r in rows]
         columns += ("episode_info",)
@@ -239,15 +292,31 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro eval``."""
-    p = subparsers.add_parser("eval", help="closed-loop evaluation of a trained policy",
-                              description=__doc__.splitlines()[0])
+    from paper_repro import cli
+    from paper_repro.demos import TASK_NAMES
+
+    p = subparsers.add_parser(
+        "eval", help=cli.COMMANDS["eval"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            cli.summary(__doc__), "Episode i starts from seed envs.EVAL_SEED_OFFSET + i; the "
+            "CSV doubles as the cache (a matching one is returned without rolling out). "
+            "Prints the success rate with its Wilson 95% interval."),
+        epilog=cli.examples(
+            "paper-repro eval --policy runs/lift/meanflow/0 --out lift_hf.csv",
+            "paper-repro eval --policy runs/lift/meanflow/0 --out lift_mf2.csv "
+            "--sampler meanflow --steps 2",
+            "paper-repro eval --policy runs/lift/ddpm/0/policy --task lift --sampler ddim "
+            "--steps 16 \\\n    --out lift_dp.csv --videos 4     # + lift_dp_videos/*.gif",
+            "paper-repro eval --policy runs/ppc/meanflow/0 --out pink.csv --knob color=pink"))
     p.add_argument("--policy", required=True,
-                   help="training run directory (uses its policy/ and task) or a policy dir")
+                   help="training run directory (uses its policy/ and task) or a policy "
+                        "directory (then give --task)")
     p.add_argument("--out", required=True, help="per-episode CSV (cached if it matches)")
     p.add_argument("--preset", default="full", choices=sorted(cfgs.EVAL),
                    help="EvalConfig preset (default full: 100 episodes)")
-    p.add_argument("--task", help="task (default: the training run's)")
-    p.add_argument("--episodes", type=int)
+    p.add_argument("--task", choices=TASK_NAMES, metavar="TASK",
+                   help="task (default: the training run's): %(choices)s")
+    p.add_argument("--episodes", type=int, help="episodes (default: the preset's)")
     p.add_argument("--batch-size", type=int, help="environments stepped together")
     p.add_argument("--sampler", choices=sorted(samplers.SAMPLERS),
                    help="sampler (default: the policy's)")
@@ -256,12 +325,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"HybridFlow ReNoise ratio (default {samplers.DEFAULT_ALPHA})")
     p.add_argument("--refine", choices=samplers.REFINE_MODES,
                    help=f"HybridFlow Local Refine mode (default {samplers.DEFAULT_REFINE})")
-    p.add_argument("--seed", type=int, help="noise seed")
+    p.add_argument("--seed", type=int, help="noise seed (default 0)")
     p.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
                    help="task difficulty knob, e.g. --knob time_limit=10 (repeatable)")
+    p.add_argument("--videos", type=int, default=0, metavar="N",
+                   help="also film the first N episodes as GIFs (agentview + wrist camera, "
+                        "step and success overlaid) into <out>_videos/ (default 0)")
+    p.add_argument("--video-format", default="gif", choices=("gif", "mp4"),
+                   help="gif (default: Pillow, plays anywhere) or mp4 (~15x smaller; needs "
+                        "imageio-ffmpeg)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=main)
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main, out_kind="file")
     return p
 
 
@@ -284,9 +359,13 @@ def main(args: argparse.Namespace) -> int:
     cfg = cfgs.override(cfgs.EVAL[args.preset],
                         [f"{k}={json.dumps(v)}" for k, v in flags.items()
                          if v is not None and v != {}])
-    s = evaluate(policy_dir, cfg, args.out, quiet=args.quiet)
+    if args.videos < 0:
+        raise ValueError(f"--videos must be >= 0, got {args.videos}")
+    s = evaluate(policy_dir, cfg, args.out, quiet=args.quiet, videos=args.videos,
+                 video_format=args.video_format)
     speed = "cached" if s["cached"] else (f"{s['wall_s']:.1f} s, "
                                           f"{s['env_steps_per_s']:.0f} env-steps/s")
     print(f"{args.out}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
-          f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}] (Wilson 95%); {speed}")
+          f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}] (Wilson 95%); {speed}"
+          + (f"; videos in {video_dir(args.out)}" if args.videos else ""))
     return 0

@@ -4,12 +4,18 @@ Every file the package writes goes through ``atomic_write`` (a fsynced temporary
 same directory, then ``os.replace``), so a crash or a kill never leaves a half-written file
 under the final name.
 
-``out_root()`` is ``$PAPER_REPRO_OUT`` (the tests point it at a temporary directory) or the
-repository root; ``save_table`` writes ``<out_root>/results/<name>.csv``.
+``out_root()`` is where ``figures/``, ``results/`` and ``runs/`` go: the root set by
+``use_roots`` (the notebooks' parameters, ``paper-repro repro``), else ``$PAPER_REPRO_OUT``
+(the tests point it at a temporary directory), else the repository root. Only the ``full``
+profile writes into the repository (``default_out_root``): any other profile writes under the
+git-ignored ``out/<profile>/``, so a quick run never overwrites the committed results.
+``save_table`` writes ``<out_root>/results/<name>.csv``; ``cache_base()`` holds the cached
+artefacts (``repro.cache_root``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -53,9 +59,79 @@ def write_csv(path: str | os.PathLike, rows: list[dict]) -> Path:
     return atomic_write(path, buf.getvalue().encode())
 
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+_ROOTS: dict[str, Path] = {}  # set by use_roots: "out", "cache"
+ENV_VARS = ("PAPER_REPRO_OUT", "PAPER_REPRO_CACHE")
+
+
 def out_root() -> Path:
-    """Where ``figures/`` and ``results/`` go: ``$PAPER_REPRO_OUT`` or the repository root."""
-    return Path(os.environ.get("PAPER_REPRO_OUT", Path(__file__).resolve().parents[1]))
+    """Where ``figures/``, ``results/`` and ``runs/`` go: ``use_roots``' output root, else
+    ``$PAPER_REPRO_OUT``, else the repository root."""
+    if "out" in _ROOTS:
+        return _ROOTS["out"]
+    return Path(os.environ.get("PAPER_REPRO_OUT", REPO_ROOT))
+
+
+def cache_base() -> Path:
+    """Where cached artefacts go (``repro.cache_root`` adds the profile): ``use_roots``'
+    cache root, else ``$PAPER_REPRO_CACHE``, else ``<out_root>/cache``."""
+    if "cache" in _ROOTS:
+        return _ROOTS["cache"]
+    return Path(os.environ.get("PAPER_REPRO_CACHE") or out_root() / "cache")
+
+
+def default_out_root(profile: str) -> Path:
+    """The repository root for the ``full`` profile (its figures and results are committed),
+    the git-ignored ``<repository>/out/<profile>/`` for any other."""
+    if not isinstance(profile, str) or not profile or "/" in profile:
+        raise ValueError(f"profile must be a profile name, got {profile!r}")
+    return REPO_ROOT if profile == "full" else REPO_ROOT / "out" / profile
+
+
+def use_roots(profile: str, out: str | os.PathLike | None = None,
+              cache: str | os.PathLike | None = None) -> tuple[Path, Path]:
+    """Point this process's outputs at ``out`` (default ``$PAPER_REPRO_OUT``, else
+    ``default_out_root(profile)``) and its cache at ``cache`` (default
+    ``$PAPER_REPRO_CACHE``, else ``<out>/cache``); returns ``(out_root, cache_base)``. The
+    notebooks call it from their parameters, ``paper-repro repro`` and ``claims`` from
+    ``--profile``."""
+    root = Path(out) if out else Path(os.environ.get("PAPER_REPRO_OUT")
+                                      or default_out_root(profile))
+    base = Path(cache) if cache else Path(os.environ.get("PAPER_REPRO_CACHE")
+                                          or root / "cache")
+    _ROOTS.update(out=root.resolve(), cache=base.resolve())
+    return _ROOTS["out"], _ROOTS["cache"]
+
+
+@contextlib.contextmanager
+def roots(profile: str, out: str | os.PathLike | None = None,
+          cache: str | os.PathLike | None = None):
+    """``use_roots`` for the ``with`` block only (the command line: nothing leaks into a
+    test that calls ``cli.main`` in-process), also as ``$PAPER_REPRO_OUT`` and
+    ``$PAPER_REPRO_CACHE`` so spawned workers inherit it; yields ``(out_root, cache_base)``."""
+    saved, env = dict(_ROOTS), {k: os.environ.get(k) for k in ENV_VARS}
+    try:
+        roots_ = use_roots(profile, out, cache)
+        os.environ.update(zip(ENV_VARS, map(str, roots_), strict=True))
+        yield roots_
+    finally:
+        _ROOTS.clear()
+        _ROOTS.update(saved)
+        for k, v in env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def read_json(path: str | os.PathLike):
+    """The JSON in ``path``; a ``ValueError`` naming the file when it is not JSON (a
+    ``FileNotFoundError`` naming it when it is missing)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); remove or restore it") from None
 
 
 def save_table(df, name: str, meta: dict) -> Path:

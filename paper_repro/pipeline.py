@@ -2,82 +2,143 @@
 
     paper-repro repro --profile full --stage calibrate [--tasks lift square]
     paper-repro repro --profile full --stage all        # calibrate, demos, train, eval
-    paper-repro repro --profile smoke --stage demos
+    paper-repro repro --profile smoke --stage demos --workers 2
 
-Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the simulated tasks: appends to
-``results/calibration.csv``), ``demos``, ``train``, ``eval`` (then aggregates
+Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the calibration seeds: appends to
+``results/calibration.csv``), ``demos``, ``pretrain`` (the real-robot stand-ins' frozen
+camera encoders, ``repro.ensure_encoder``, and their linear probes: appends to
+``results/encoder_probe.csv``), ``features`` (each demo file's cached features,
+``repro.ensure_features``), ``train``, ``eval`` (then aggregates
 ``results/success_rates.csv`` and ``results/train_runs.csv``), ``all``. Results tables of a
 profile other than ``full`` get the suffix ``_<profile>``. Each stage asks ``repro`` for its
 artefacts, so a killed stage resumes where it stopped.
+
+Scheduling (``--workers N``, default the machine's cores): a stage is a sequence of phases of
+independent jobs (demos, then trainings, then evaluations; calibration: demos, then one
+train-and-evaluate job per task), each phase run on N spawned processes of one torch thread
+each (never more threads than cores), one progress line per finished job on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
 import json
+import multiprocessing
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import pandas as pd
 import torch
-from tqdm import tqdm
 
-from paper_repro import checkpoint, evaluate, provenance, repro
+from paper_repro import calibration, checkpoint, evaluate, io, provenance, repro
 from paper_repro.io import out_root, save_table
 from paper_repro.profiles import CALIBRATION, PROFILES, ReproProfile, get_profile, with_knobs
 
-STAGES = ("calibrate", "demos", "train", "eval", "all")
+STAGES = ("calibrate", "demos", "pretrain", "features", "train", "eval", "all")
 
 
 def _table_name(profile: ReproProfile, base: str) -> str:
     return base if profile.name == "full" else f"{base}_{profile.name}"
 
 
-def calibrate(profile: str | ReproProfile, tasks=None, progress: bool = True) -> pd.DataFrame:
-    """Train and evaluate Diffusion Policy DDIM-16 (only) on each simulated task; after each
-    task append its row to ``results/calibration.csv`` (every attempt is kept: one row per
-    distinct task, knobs, policy and episode count). Returns the whole table."""
+def _calibration_tasks(profile: ReproProfile, tasks) -> tuple[str, ...]:
+    tasks = tuple(tasks or profile.tasks)
+    for task in tasks:
+        profile.check_task(task)
+    return tasks
+
+
+def calibrate(profile: str | ReproProfile, tasks=None, progress: bool = True,
+              workers: int = 1) -> pd.DataFrame:
+    """``calibrate_task`` on each simulated task (``workers`` processes); returns
+    ``results/calibration.csv`` (every attempt is kept: one row per distinct task, knobs,
+    seed block, policy and episode count)."""
+    profile = get_profile(profile)
+    run_stage(profile, "calibrate", _calibration_tasks(profile, tasks), progress, workers)
+    return pd.read_csv(out_root() / "results" / f"{_table_name(profile, 'calibration')}.csv")
+
+
+def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = False) -> dict:
+    """Train Diffusion Policy (only) on ``task`` and evaluate DDIM-16 on the calibration
+    episode seeds (``envs.CALIBRATION_SEED_OFFSET`` on, never the test seeds); append its row
+    to ``results/calibration.csv`` and its failure modes (``calibration.ensure_failures``) to
+    ``results/calibration_failures.csv``. Returns the row."""
     profile = get_profile(profile)
     objective, sampler, steps = CALIBRATION
-    tasks = tuple(tasks or profile.sim_tasks)
-    for task in tasks:
-        if task not in profile.sim_tasks:
-            raise ValueError(f"calibration is for the simulated tasks {profile.sim_tasks}, "
-                             f"got {task!r}")
-    table = None
-    for task in tqdm(tasks, desc="calibrate", disable=not progress):
-        seed = profile.seeds[0]
-        path = repro.ensure_eval(profile, task, objective, sampler, steps, seed=seed)
-        run = checkpoint.migrate_key(json.loads(
-            (repro.run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE).read_text()))
-        s = evaluate.summarize_csv(path)
-        low, high = profile.calibration_range
-        row = s | {"knobs": json.dumps(profile.knobs_of(task), sort_keys=True),
-                   "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
-                   "point_in_range": bool(low <= s["success_rate"] <= high),
-                   "demos": profile.sim_demos, "train_preset": profile.train_preset,
-                   "train_overrides": json.dumps(profile.train_overrides),
-                   "train_steps": run["config"]["train_steps"],
-                   "batch_size": run["config"]["batch_size"],
-                   "train_time_s": run["train_time_s"],
-                   "val_ddim_16": run["final"]["val_ddim_16"]}
-        meta = provenance.collect(profile=profile.name, seeds=[seed],
-                                  episodes=profile.eval_episodes,
-                                  wall_time_s=round(run["train_time_s"]
-                                                    + float(s["eval_wall_time_s"]), 1))
-        table = _append_row(_table_name(profile, "calibration"), row | meta,
-                            ["task", "knobs", "policy_sha256", "episodes"])
-    return table
+    seed = profile.seeds[0]
+    path = repro.ensure_eval(profile, task, objective, sampler, steps, seed=seed,
+                             seed_block="calibration", recompute=recompute)
+    run = checkpoint.migrate_key(json.loads(
+        (repro.run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE).read_text()))
+    s = evaluate.summarize_csv(path)
+    low, high = profile.calibration_range
+    from paper_repro import envs
+
+    resolved = dataclasses.asdict(envs.REGISTRY[task].Knobs(**profile.knobs_of(task)))
+    row = s | {"knobs": json.dumps(profile.knobs_of(task), sort_keys=True),
+               "task_knobs": json.dumps(resolved, sort_keys=True),  # every knob's value
+               "seed_block": "calibration",
+               "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
+               "point_in_range": bool(low <= s["success_rate"] <= high),
+               "demos": profile.demos_of(task), "train_preset": profile.train_preset,
+               "train_overrides": json.dumps(profile.train_overrides),
+               "train_steps": run["config"]["train_steps"],
+               "batch_size": run["config"]["batch_size"],
+               "train_time_s": run["train_time_s"],
+               "val_ddim_16": run["final"]["val_ddim_16"]}
+    meta = provenance.collect(profile=profile.name, seeds=[seed],
+                              episodes=profile.eval_episodes,
+                              wall_time_s=round(run["train_time_s"]
+                                                + float(s["eval_wall_time_s"]), 1))
+    _append_rows(_table_name(profile, "calibration"), pd.DataFrame([row | meta]),
+                 ["task", "knobs", "seed_block", "policy_sha256", "episodes"])
+    if not hasattr(envs.REGISTRY[task], "phase_signals"):  # no failure modes defined
+        return row | meta
+    modes = calibration.mode_counts(calibration.ensure_failures(profile, task, seed))
+    _append_rows(_table_name(profile, "calibration_failures"),
+                 modes.assign(**{k: str(v) if isinstance(v, list) else v
+                                 for k, v in meta.items() if k not in modes}),
+                 ["task", "knobs", "seed_block", "policy_sha256", "episodes", "mode"])
+    return row | meta
 
 
-def _append_row(name: str, row: dict, key: list[str]) -> pd.DataFrame:
-    """Append ``row`` to ``results/<name>.csv``, replacing an earlier row with the same
-    ``key`` values; returns the table. Holds a lock on the directory, so concurrent
-    calibration attempts never drop each other's rows."""
-    new = pd.DataFrame([row])
+def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = False) -> dict:
+    """Pretrain ``task``'s frozen encoder (``repro.ensure_encoder``), probe it
+    (``repro.ensure_probe``) and append the probe's rows, with the pretraining record, to
+    ``results/encoder_probe.csv`` (one row per task, encoder, condition and label)."""
+    import colorsys
+
+    from paper_repro import pretrain
+    from paper_repro.envs.pick_place_color import COLORS
+
+    profile = get_profile(profile)
+    encoder = repro.ensure_encoder(profile, task, recompute=recompute)
+    probe = pd.read_csv(repro.ensure_probe(profile, task, recompute=recompute))
+    record = json.loads((encoder / pretrain.RECORD_FILE).read_text())
+    cfg = profile.real_encoder
+    info = {k: record[k] for k in ("val_loss", "val_loss_mean_image", "val_invariance",
+                                   "render_s", "train_s")} | {
+        "scenes": cfg.scenes, "pretrain_steps": cfg.steps, "invariance": cfg.invariance,
+        "hue_exclude": json.dumps(cfg.hue_exclude),
+        "pink_hues_in_pretraining": cfg.hue_exclude is None or not (
+            cfg.hue_exclude[0] <= colorsys.rgb_to_hsv(*COLORS["pink"])[0]
+            <= cfg.hue_exclude[1])}
+    rows = probe.drop(columns=[c for c in probe if c in provenance.collect()]).assign(**info)
+    _append_rows(_table_name(profile, "encoder_probe"),
+                 rows.assign(**provenance.collect(profile=profile.name)),
+                 ["task", "encoder_sha256", "condition", "label"])
+    return info
+
+
+def _append_rows(name: str, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
+    """Append the rows ``new`` to ``results/<name>.csv``, replacing earlier rows whose ``key``
+    values equal one of theirs; returns the table. Holds a lock on the directory, so
+    concurrent calibration attempts never drop each other's rows."""
     path = out_root() / "results" / f"{name}.csv"
     path.parent.mkdir(parents=True, exist_ok=True)
     lock = os.open(path.parent, os.O_RDONLY)  # flock on the directory: no lock file left
@@ -85,9 +146,9 @@ def _append_row(name: str, row: dict, key: list[str]) -> pd.DataFrame:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             prev = pd.read_csv(path, dtype={k: str for k in key})
-            same = (prev[key] == new[key].astype(str).iloc[0]).all(axis=1)
-            new = pd.concat([prev[~same], new.astype({k: str for k in key})],
-                            ignore_index=True)
+            new = new.astype({k: str for k in key})
+            same = prev[key].apply(tuple, axis=1).isin(set(new[key].apply(tuple, axis=1)))
+            new = pd.concat([prev[~same], new], ignore_index=True)
         save_table(new, name, {})
     finally:
         os.close(lock)
@@ -126,34 +187,141 @@ def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
     return out
 
 
-def run_stage(profile: str | ReproProfile, stage: str, tasks=None,
-              progress: bool = True) -> dict:
-    """Run one stage (``STAGES``) of the profile, optionally on some ``tasks`` only.
+def default_workers() -> int:
+    """The machine's cores available to this process (``--workers`` default)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
+
+def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...]) -> list[tuple]:
+    """The stage's jobs as ordered phases ``(kind, [args, ...])``: the jobs of one phase are
+    independent; a phase needs the artefacts of the phases before it (demos before the
+    trainings that read them, trainings before their evaluations)."""
+    demos = ("demos", [(t,) for t in tasks])
+    if stage == "demos":
+        return [demos]
+    encoded = [(t,) for t in tasks if profile.uses_encoder(t)]  # frozen-encoder tasks
+    if stage == "pretrain":
+        return [("pretrain", encoded)]
+    features = [demos, ("pretrain", encoded), ("features", encoded)]  # before any training
+    if stage in ("features", "calibrate"):
+        return features + ([("calibrate", [(t,) for t in tasks])] if stage == "calibrate"
+                           else [])
+    runs = [(t, o, s) for t in tasks for o in profile.objectives_of(t) for s in profile.seeds]
+    if stage == "train":
+        return [*features, ("run", runs)]
+    points = repro.eval_points(profile, tasks)
+    needed = {(p[0], p[1], p[6]) for p in points}
+    return [*features, ("run", [r for r in runs if r in needed]), ("eval", points)]
+
+
+def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
+    """The cache paths a job builds (deleted once up front with ``recompute``)."""
+    if kind == "demos":
+        return [repro.cache_root(profile) / "demos" / f"{repro.task_dir(profile, args[0])}.hdf5"]
+    if kind == "pretrain":
+        return [repro.encoder_dir(profile, args[0])]
+    if kind == "features":
+        return [repro.features_path(profile, args[0])]
+    if kind == "run":
+        return [repro.run_dir(profile, *args)]
+    if kind == "eval":
+        return [repro.eval_path(profile, *args)]
+    objective, sampler, steps = CALIBRATION
+    seed = profile.seeds[0]
+    return [repro.run_dir(profile, args[0], objective, seed),
+            repro.eval_path(profile, args[0], objective, sampler, steps, 0.15, "reflow", seed,
+                            seed_block="calibration")]
+
+
+def _do_job(profile: ReproProfile | dict, kind: str, args: tuple,
+            recompute: bool = False) -> float:
+    """Build one job's artefact (in this process or a worker); returns its wall seconds."""
+    if isinstance(profile, dict):  # sent to a worker as to_dict()
+        profile = ReproProfile(**profile | {"knobs": {t: {k: tuple(v) if isinstance(v, list)
+                                                          else v for k, v in kn.items()}
+                                                      for t, kn in profile["knobs"].items()}})
+    t0 = time.perf_counter()
+    if kind == "demos":
+        repro.ensure_demos(profile, *args, recompute=recompute)
+    elif kind == "pretrain":
+        pretraining_row(profile, *args, recompute=recompute)
+    elif kind == "features":
+        repro.ensure_features(profile, *args, recompute=recompute)
+    elif kind == "run":
+        repro.ensure_run(profile, *args, recompute=recompute)
+    elif kind == "eval":
+        repro.ensure_eval(profile, *args, recompute=recompute)
+    else:
+        calibrate_task(profile, *args, recompute=recompute)
+    return time.perf_counter() - t0
+
+
+def _init_worker() -> None:
+    """A worker: one torch thread (``recompute`` stays off: the parent deleted the targets)."""
+    torch.set_num_threads(1)
+
+
+def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int = 1,
+             progress: bool = True, recompute: bool = False) -> None:
+    """Run independent ``repro`` jobs of one ``kind`` on ``workers`` processes (spawned, one
+    torch thread each; ``workers = 1``: in this process). Prints one line per finished job
+    to stderr (headless-safe); the first failure cancels the jobs not started and raises."""
+    if not jobs:
+        return
+    t0 = time.perf_counter()
+
+    def done(i: int, job: tuple, seconds: float) -> None:
+        if progress:
+            print(f"[{kind} {i}/{len(jobs)}] {'/'.join(map(str, job))}: {seconds:.0f} s "
+                  f"(elapsed {time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+    if workers == 1 or len(jobs) == 1:
+        for i, job in enumerate(jobs, 1):
+            done(i, job, _do_job(profile, kind, job, recompute))
+        return
+    for job in jobs:  # recompute: delete each target once, here; workers only rebuild
+        for path in _target(profile, kind, job):
+            repro._recompute(path, recompute)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # inherited by the spawned workers
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
+                             initializer=_init_worker) as pool:
+        futures = {pool.submit(_do_job, profile.to_dict(), kind, job): job for job in jobs}
+        try:
+            for i, future in enumerate(as_completed(futures), 1):
+                done(i, futures[future], future.result())
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
+def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: bool = True,
+              workers: int = 1, recompute: bool = False) -> dict:
+    """Run one stage (``STAGES``) of the profile, optionally on some ``tasks`` only, its
+    independent jobs on ``workers`` processes (``run_jobs``).
+
+    ``recompute``: rebuild every artefact the stage needs, once (``repro``'s ``recompute``).
     Returns ``{stage: wall seconds}`` for the stages run."""
     profile = get_profile(profile)
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; known: {', '.join(STAGES)}")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     for task in tasks or ():
         profile.check_task(task)
     if stage == "all":
-        return {k: v for s in STAGES[:-1] for k, v in run_stage(profile, s, tasks,
-                                                                 progress).items()}
+        return {k: v for s in STAGES[:-1] for k, v in run_stage(profile, s, tasks, progress,
+                                                                 workers, recompute).items()}
     tasks = tuple(tasks or profile.tasks)
-    t0 = time.perf_counter()
     if stage == "calibrate":
-        calibrate(profile, [t for t in tasks if t in profile.sim_tasks], progress)
-    elif stage == "demos":
-        for task in tqdm(tasks, desc="demos", disable=not progress):
-            repro.ensure_demos(profile, task)
-    elif stage == "train":
-        jobs = [(t, o, s) for t in tasks for o in profile.objectives_of(t) for s in profile.seeds]
-        for task, objective, seed in tqdm(jobs, desc="train", disable=not progress):
-            repro.ensure_run(profile, task, objective, seed)
-    else:
-        for point in tqdm(repro.eval_points(profile, tasks), desc="eval",
-                          disable=not progress):
-            repro.ensure_eval(profile, *point)
+        tasks = _calibration_tasks(profile, tasks)
+    t0 = time.perf_counter()
+    for kind, jobs in _phases(profile, stage, tasks):
+        run_jobs(profile, kind, jobs, workers, progress, recompute)
+    if stage == "eval":
         aggregate(profile)
     return {stage: round(time.perf_counter() - t0, 1)}
 
@@ -163,17 +331,38 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None,
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro repro``."""
-    p = subparsers.add_parser("repro", help="run the reproduction stage by stage (cached)",
-                              description=__doc__.splitlines()[0])
+    from paper_repro import cli
+    from paper_repro.demos import TASK_NAMES
+
+    p = subparsers.add_parser(
+        "repro", help=cli.COMMANDS["repro"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            cli.summary(__doc__), "Every artefact is cached under cache/<profile>/ and reused "
+            "when it matches, so a killed stage resumes where it stopped. Only the full "
+            "profile writes the repository's results/; any other writes under out/<profile>/."),
+        epilog=cli.examples(
+            "paper-repro repro --profile smoke --stage all     # minutes, under out/smoke/",
+            "paper-repro repro --profile full --stage calibrate --tasks lift square",
+            "paper-repro repro --profile full --stage train --workers 2",
+            "paper-repro repro --profile full --stage eval --recompute  # roll out again",
+            "paper-repro repro --profile full --stage calibrate --knob square.time_limit=20"))
     p.add_argument("--profile", default="full", choices=list(PROFILES),
                    help="reproduction profile (default full)")
     p.add_argument("--stage", default="all", choices=STAGES, help="stage to run (default all)")
-    p.add_argument("--tasks", nargs="*", help="only these tasks (default: the profile's)")
+    p.add_argument("--tasks", nargs="*", choices=TASK_NAMES, metavar="TASK",
+                   help="only these tasks (default: the profile's): %(choices)s")
     p.add_argument("--knob", action="append", default=[], metavar="TASK.KNOB=VALUE",
                    help="override a task's difficulty knob (a calibration attempt; its cache "
                         "and results are kept apart by the knobs' hash), repeatable")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads of this process (default 1; workers use 1)")
+    p.add_argument("--workers", type=int, default=default_workers(),
+                   help="processes running a stage's independent jobs, one torch thread each "
+                        f"(default: this machine's cores, {default_workers()})")
+    p.add_argument("--recompute", action="store_true",
+                   help="delete and rebuild every cached artefact the stage needs (once per "
+                        "run): demos re-collected, runs retrained, evaluations rolled out")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=main)
     return p
 
@@ -182,11 +371,15 @@ def main(args: argparse.Namespace) -> int:
     """Run ``paper-repro repro``."""
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
     torch.set_num_threads(args.threads)
     profile = with_knobs(get_profile(args.profile), args.knob)
-    times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet)
-    print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
-          + f"; cache {repro.cache_root(profile)}")
+    with io.roots(profile.name) as (out, _):  # only full writes results/ of the repository
+        times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
+                          workers=args.workers, recompute=args.recompute)
+        print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
+              + f"; results {out / 'results'}; cache {repro.cache_root(profile)}")
     return 0
 
 

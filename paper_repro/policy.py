@@ -173,18 +173,13 @@ class Policy(nn.Module):
         missing = [k for k in self.obs_shapes if k not in obs]
         if missing:
             raise ValueError(f"obs lacks keys {missing}; the policy needs {list(self.obs_shapes)}")
-        out, batch = {}, None
+        out, batch, device = {}, None, self.device
+        lead = () if steps is None else (steps,)
         for key, shape in self.obs_shapes.items():
             value = _as_tensor(obs[key])
-            lead = (-1,) if steps is None else (-1, steps)
-            dims = ["B", *map(str, lead[1:]), *map(str, shape)]
-            if value.ndim != len(lead) + len(shape) or any(
-                want not in (-1, got)
-                for want, got in zip((*lead, *shape), value.shape, strict=True)
-            ):
-                raise ValueError(
-                    f"obs[{key!r}] must be ({', '.join(dims)}), got {tuple(value.shape)}"
-                )
+            if value.ndim != 1 + len(lead) + len(shape) or value.shape[1:] != (*lead, *shape):
+                dims = ", ".join(["B", *map(str, lead), *map(str, shape)])
+                raise ValueError(f"obs[{key!r}] must be ({dims}), got {tuple(value.shape)}")
             if batch is not None and value.shape[0] != batch:
                 raise ValueError(
                     f"obs[{key!r}] has batch {value.shape[0]}, other keys have {batch}"
@@ -192,7 +187,7 @@ class Policy(nn.Module):
             batch = value.shape[0]
             if value.is_floating_point() and not torch.isfinite(value).all():
                 raise ValueError(f"obs[{key!r}] contains NaN or inf")
-            out[key] = value.to(self.device)
+            out[key] = value.to(device)
         if not batch:
             raise ValueError("obs has batch size 0")
         return out, batch
@@ -345,7 +340,7 @@ class Policy(nn.Module):
 
     @classmethod
     def load(cls, directory: str | os.PathLike, device: str | torch.device = "cpu") -> Policy:
-        """Rebuild a policy saved by ``save``; never unpickles.
+        """Rebuild a policy saved by ``save``, in eval mode; never unpickles.
 
         Raises:
             FileNotFoundError: the directory or one of its two files is missing.
@@ -371,7 +366,26 @@ class Policy(nn.Module):
         checkpoint.check_tensors(policy.state_dict(), tensors,
                                  config_path.parent / checkpoint.WEIGHTS_FILE)
         policy.load_state_dict(tensors)
-        return policy.to(device)
+        return policy.to(device).eval()  # inference mode: no module walk per predicted chunk
+
+    # ------------------------------------------------------------------ LeRobot-shaped names
+
+    def forward(self, batch: Mapping, **loss_kwargs) -> tuple[torch.Tensor, dict[str, float]]:
+        """LeRobot's ``policy.forward(batch) -> (loss, metrics)``: ``compute_loss(batch)``
+        (``{"obs": {key: (B, To, ...)}, "action": (B, H, Da)}`` in raw units)."""
+        return self.compute_loss(batch, **loss_kwargs)
+
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """LeRobot's (and Hugging Face's) name of ``save``: a local folder, no hub."""
+        return self.save(directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike,
+                        device: str | torch.device = "cpu") -> Policy:
+        """LeRobot's name of ``load``; a training run folder works too (its ``policy/``)."""
+        from paper_repro.evaluate import find_policy_dir
+
+        return cls.load(find_policy_dir(directory), device)
 
 
 def _as_tensor(x) -> torch.Tensor:

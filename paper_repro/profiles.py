@@ -17,6 +17,7 @@ from types import MappingProxyType
 from paper_repro import config as cfgs
 from paper_repro import losses, samplers
 from paper_repro.io import parse_assignment
+from paper_repro.pretrain import PretrainConfig
 
 SIM_TASKS = ("lift", "can", "square", "transport")
 REAL_TASKS = ("pick_place_color", "fabric_fold")
@@ -60,6 +61,11 @@ class ReproProfile:
         real_demos: demonstrations per real-robot stand-in.
         real_obs: observation mode of the real-robot stand-ins (the simulated tasks are
             ``low_dim``: the training preset is sized for it).
+        real_encoder: ``pretrain.PretrainConfig`` of the frozen self-supervised camera
+            encoder of the real-robot stand-ins (``real_obs="image"`` only): pretrained once
+            per task, its features cached per demo file (``features``), both policies trained
+            on features + proprioception and rolled out through it; ``None``: the end-to-end
+            ``encoders.ImageEncoder``.
         train_preset: key of ``config.TRAIN``.
         train_overrides: ``config.override`` assignments applied on top of the preset.
         eval_episodes: episodes per evaluation point.
@@ -91,6 +97,7 @@ class ReproProfile:
     success_tasks: tuple[str, ...]
     knobs: Mapping[str, Mapping[str, object]] = dataclasses.field(default_factory=dict)
     calibration_range: tuple[float, float] = (0.4, 0.9)
+    real_encoder: PretrainConfig | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -110,6 +117,12 @@ class ReproProfile:
             raise ValueError("sim_demos and real_demos must be >= 2 (a held-out split)")
         if self.real_obs not in ("low_dim", "image"):
             raise ValueError(f"real_obs must be 'low_dim' or 'image', got {self.real_obs!r}")
+        if isinstance(self.real_encoder, Mapping):  # from to_dict (e.g. sent to a worker)
+            object.__setattr__(self, "real_encoder", PretrainConfig(**self.real_encoder))
+        if self.real_encoder is not None and (
+                not isinstance(self.real_encoder, PretrainConfig) or self.real_obs != "image"):
+            raise ValueError(f"real_encoder must be a pretrain.PretrainConfig with "
+                             f"real_obs='image', got {self.real_encoder!r}, {self.real_obs!r}")
         if self.train_preset not in cfgs.TRAIN:
             raise ValueError(f"unknown train_preset {self.train_preset!r}; "
                              f"known: {sorted(cfgs.TRAIN)}")
@@ -159,6 +172,10 @@ class ReproProfile:
             raise ValueError(f"unknown task {task!r} for profile {self.name!r}; "
                              f"known: {', '.join(self.tasks)}")
 
+    def uses_encoder(self, task: str) -> bool:
+        """Whether ``task``'s policies see the cameras through the frozen pretrained encoder."""
+        return self.real_encoder is not None and task in self.real_tasks
+
     def knobs_of(self, task: str) -> dict:
         return dict(self.knobs.get(task, {}))
 
@@ -166,6 +183,7 @@ class ReproProfile:
         """JSON-able dict (recorded with every result of the profile)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["knobs"] = {t: dict(k) for t, k in self.knobs.items()}
+        d["real_encoder"] = None if self.real_encoder is None else self.real_encoder.to_dict()
         return json.loads(json.dumps(d))
 
 
@@ -177,19 +195,32 @@ PROFILES: dict[str, ReproProfile] = {
         real_obs="image", train_preset="smoke",
         train_overrides=("train_steps=100", "log_every=25", "val_every=50", "ckpt_every=50"),
         eval_episodes=2, eval_batch=2, step_counts=(1, 2, 16), alphas=(0.05, 0.15, 0.3, 0.7),
-        success_alphas=(0.05, 0.15, 0.5), success_tasks=("lift", "square")),
+        success_alphas=(0.05, 0.15, 0.5), success_tasks=("lift", "square"),
+        real_encoder=PretrainConfig(scenes=48, val_scenes=16, steps=20, batch_size=16)),
     "full": ReproProfile(
         name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
         real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
         real_obs="image", train_preset="full", train_overrides=(),
         eval_episodes=100, eval_batch=50, step_counts=(1, 2, 4, 8, 16, 32), alphas=_ALPHAS,
         success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "can"),
-        # calibration (results/calibration.csv, Diffusion Policy DDIM-16 only, 100 episodes):
-        # lift 80% at the defaults; can 17% (defaults), 20% (20 s), 26% (20 s, 2 cm radius),
-        # 18% (also a narrower start): the best attempt is kept, still below 40%; square 0-1%
-        # and transport 0% whatever the knobs tried (defaults kept). The success-rate alpha
+        # calibration (issue 13; results/calibration.csv and calibration_failures.csv,
+        # Diffusion Policy DDIM-16 only, 100 episodes on the calibration seeds; each task's
+        # docstring has the attempts and their failure modes): lift 80% at the defaults (in
+        # range); can 28%, transport 27%, square 2% at the closest settings below (a dwell
+        # before closing, robosuite's rate-limited binary gripper, a 4 cm bar / 4 cm handle,
+        # 4 mm clearance, 30 s limits), all three still under 40%. The success-rate alpha
         # ablation runs where the baseline is above the floor: lift and can.
-        knobs={"can": {"can_radius": 0.02, "time_limit": 20.0}}),
+        knobs={"can": {"can_radius": 0.02, "time_limit": 30.0, "grasp_dwell": 0.4,
+                       "binary_grip": True, "grip_steps": 8},
+               "square": {"clearance": 0.004, "handle_half_height": 0.02, "grasp_dwell": 0.4,
+                          "binary_grip": True, "grip_steps": 8},
+               "transport": {"bar_half": (0.09, 0.02, 0.02), "time_limit": 30.0,
+                             "grasp_dwell": 0.4, "binary_grip": True, "grip_steps": 8}},
+        # real-robot stand-ins: a frozen keypoint encoder pretrained per task (issue 14).
+        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): pick_place_color
+        # 3% at the defaults, 5% with xy_range (0.07, 0.12), min_separation 0.12, place_tol
+        # 0.04, 20 s (not kept: the block's localisation, not the task's slack, limits it)
+        real_encoder=PretrainConfig()),
 }
 
 

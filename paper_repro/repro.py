@@ -6,13 +6,17 @@ profile and a (task, objective, seed, sampling) into the artefact, building it i
 backbone, data, training budget, evaluation episodes and episode seeds (``envs`` seeds them
 from ``EVAL_SEED_OFFSET``); the evaluation noise seed is the training seed.
 
-Cache (``<root>/<profile>/``, ``<root>`` = ``$PAPER_REPRO_CACHE`` or ``<out_root>/cache``)::
+Cache (``<root>/<profile>/``, ``<root>`` = ``io.cache_base()``)::
 
     demos/<task>.hdf5                                       ensure_demos
     runs/<task>/<objective>/seed<k>/                        ensure_run (train's out_dir)
     evals/<task>/<objective>/<sampler>-<steps>-a<alpha>-<refine>-seed<k>.csv   ensure_eval
     evals/<task>/meanflow/val-alpha-<refine>-seed<k>.csv    ensure_alpha_validation
     evals/<task>/<objective>/val-windows-seed<k>.csv        ensure_final_validation
+    encoders/<task>-<8 hex>/    the frozen camera encoder    ensure_encoder (real tasks)
+    features/<task>.hdf5        its features of the demos    ensure_features
+    runs/.../seed<k>/image_policy/   the run composed with it   policy_dir (evaluated)
+    evals/<task>/encoder-probe.csv   linear probe (diagnosis)  ensure_probe
 
 ``<task>`` is the task name, or ``<task>-<8 hex>`` (a hash of the knobs) when the profile sets
 non-default knobs for it, so a knob change never reuses demos, runs or evaluations. Each
@@ -22,26 +26,26 @@ returns a CSV whose config columns and episode count match, a demo file is reuse
 recorded task, knobs, seed and demo count match. A killed stage therefore resumes where it
 stopped (an evaluation or demo file interrupted half-way is redone whole).
 
-``RECOMPUTE=1`` in the environment: every artefact an ``ensure_*`` call is asked for is
-deleted and rebuilt the first time it is asked for in the process (demos re-collected, the
-run retrained from step 0, the evaluation rolled out again, the alpha sweep re-sampled); later
-calls in the same process reuse the rebuilt artefact. Without it, cached artefacts are read.
+``recompute=True`` (a keyword of every ``ensure_*``, passed on to the ``ensure_*`` calls it
+makes; the notebooks' ``RECOMPUTE`` parameter, ``paper-repro repro --recompute``): every
+artefact the call needs is deleted and rebuilt the first time it is asked for in the process
+(demos re-collected, the run retrained from step 0, the evaluation rolled out again, the alpha
+sweep re-sampled); later calls in the same process reuse the rebuilt artefact. By default
+cached artefacts are read.
 
 Cost of ``full`` on the dev machine (2 shared cores, one torch thread per process, three to
 five processes at once): 200 low-dim demos 20-30 s per task; a 5,000-step run of batch 256
 9-16 min (lift 542-667 s, square 625-667 s, transport 951 s for MeanFlow); the lift eval
 stage (32 points of 100 episodes) 679 s, one square or transport point 1-3 min. The 16
-simulated runs plus every eval point take ~2.5 h of the two cores. The image-based runs of
-the real-robot stand-ins take ~7.4 s per step at batch 256 (measured on
-``pick_place_color``), ~10 h per run under this preset: not feasible on this machine, so
-``--stage all`` on the full profile's ``real_tasks`` needs a GPU or a smaller image budget.
+simulated runs plus every eval point take ~2.5 h of the two cores. End-to-end image runs
+cost ~7.4 s a step (~10 h a run), so the real-robot stand-ins train on the frozen encoder's
+cached features instead (``profiles.ReproProfile.real_encoder``; costs in ``pretrain``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -50,19 +54,19 @@ import h5py
 import pandas as pd
 import torch
 
-from paper_repro import checkpoint, data, losses, provenance, samplers
+from paper_repro import checkpoint, data, losses, provenance, samplers, stats
 from paper_repro import config as cfgs
 from paper_repro.config import SamplingConfig
-from paper_repro.io import atomic_write, out_root
+from paper_repro.io import atomic_write, cache_base
 from paper_repro.profiles import ReproProfile, get_profile
 
 # --------------------------------------------------------------------------- cache
 
 
 def cache_root(profile: str | ReproProfile) -> Path:
-    """``$PAPER_REPRO_CACHE/<profile>`` or ``<out_root>/cache/<profile>``."""
-    root = os.environ.get("PAPER_REPRO_CACHE") or out_root() / "cache"
-    return Path(root) / get_profile(profile).name
+    """``<cache base>/<profile>``: ``io.cache_base()`` (the notebooks' ``CACHE_ROOT``,
+    ``$PAPER_REPRO_CACHE`` or ``<out_root>/cache``)."""
+    return cache_base() / get_profile(profile).name
 
 
 def task_dir(profile: ReproProfile, task: str) -> str:
@@ -76,9 +80,11 @@ def task_dir(profile: ReproProfile, task: str) -> str:
 _REBUILT: set[Path] = set()
 
 
-def _recompute(path: Path) -> None:
-    """Under ``RECOMPUTE=1``, delete ``path`` the first time this process asks for it."""
-    if os.environ.get("RECOMPUTE") != "1" or path in _REBUILT:
+def _recompute(path: Path, recompute: bool) -> None:
+    """With ``recompute``, delete ``path`` the first time this process asks for it."""
+    if not isinstance(recompute, bool):
+        raise TypeError(f"recompute must be True or False, got {recompute!r}")
+    if not recompute or path in _REBUILT:
         return
     _REBUILT.add(path)
     if path.is_dir():
@@ -101,14 +107,15 @@ def _demos_match(path: Path, task: str, episodes: int, obs: str, knobs: dict) ->
             and args["env_kwargs"] == json.loads(json.dumps(expected["env_kwargs"])))
 
 
-def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False) -> Path:
+def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                 recompute: bool = False) -> Path:
     """``demos/<task>.hdf5``: the profile's number of scripted demos of ``task`` (seed 0)."""
     from paper_repro import demos
 
     profile = get_profile(profile)
     profile.check_task(task)
     path = cache_root(profile) / "demos" / f"{task_dir(profile, task)}.hdf5"
-    _recompute(path)
+    _recompute(path, recompute)
     n, obs, kn = profile.demos_of(task), profile.obs_of(task), profile.knobs_of(task)
     if not _demos_match(path, task, n, obs, kn):
         demos.collect(task, n, path, seed=0, obs=obs, progress=progress, **kn)
@@ -127,6 +134,8 @@ def train_config(profile: str | ReproProfile, task: str, objective: str,
         raise ValueError(f"seed {seed!r} is not a seed of profile {profile.name!r}: "
                          f"{profile.seeds}")
     dataset = cache_root(profile) / "demos" / f"{task_dir(profile, task)}.hdf5"
+    if profile.uses_encoder(task):  # policies train on the frozen encoder's cached features
+        dataset = features_path(profile, task)
     fields = {"task": task, "dataset": str(dataset), "objective": objective, "seed": seed}
     return cfgs.override(cfgs.TRAIN[profile.train_preset],
                          [f"{k}={json.dumps(v)}" for k, v in fields.items()]
@@ -139,17 +148,99 @@ def run_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -
 
 
 def ensure_run(profile: str | ReproProfile, task: str, objective: str, seed: int,
-               quiet: bool = True) -> Path:
+               quiet: bool = True, *, recompute: bool = False) -> Path:
     """``runs/<task>/<objective>/seed<k>/``: a finished training run (demos made first)."""
     from paper_repro import train
 
     profile = get_profile(profile)
     cfg = train_config(profile, task, objective, seed)
-    ensure_demos(profile, task)
+    if profile.uses_encoder(task):
+        ensure_features(profile, task, recompute=recompute)
+    else:
+        ensure_demos(profile, task, recompute=recompute)
     out = run_dir(profile, task, objective, seed)
-    _recompute(out)
+    _recompute(out, recompute)
     train.train(cfg, out, quiet=quiet)
     return out
+
+
+def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
+    """The directory of the policy evaluation loads: the run's ``policy/``, or for a task on
+    the frozen encoder ``image_policy/`` (``features.ensure_image_policy``: cameras in)."""
+    profile = get_profile(profile)
+    run = run_dir(profile, task, objective, seed)
+    if not profile.uses_encoder(task):
+        return run / checkpoint.POLICY_DIR
+    from paper_repro import features
+
+    return features.ensure_image_policy(run, encoder_dir(profile, task))
+
+
+# --------------------------------------------------------------------------- frozen encoder
+
+
+def encoder_dir(profile: str | ReproProfile, task: str) -> Path:
+    """``encoders/<task>-<8 hex of the profile's PretrainConfig>/``."""
+    profile = get_profile(profile)
+    key = json.dumps(profile.real_encoder.to_dict(), sort_keys=True).encode()
+    return cache_root(profile) / "encoders" / f"{task}-{hashlib.sha256(key).hexdigest()[:8]}"
+
+
+def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                   recompute: bool = False) -> Path:
+    """The task's frozen encoder (``pretrain.pretrain``), pretrained if missing or damaged."""
+    from paper_repro import pretrain
+
+    profile = get_profile(profile)
+    if not profile.uses_encoder(task):
+        raise ValueError(f"profile {profile.name!r} has no frozen encoder for task {task!r}")
+    out = encoder_dir(profile, task)
+    _recompute(out, recompute)
+    if not pretrain.is_encoder(out) or (json.loads((out / pretrain.RECORD_FILE).read_text())
+                                        ["pretrain"] != profile.real_encoder.to_dict()):
+        pretrain.pretrain(task, profile.real_encoder, out, progress)
+    return out
+
+
+def features_path(profile: str | ReproProfile, task: str) -> Path:
+    """``features/<task>.hdf5``: the frozen encoder's features of the task's demos."""
+    profile = get_profile(profile)
+    return cache_root(profile) / "features" / f"{task_dir(profile, task)}.hdf5"
+
+
+def ensure_features(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                    recompute: bool = False) -> Path:
+    """The feature file of the task's demos and encoder (``features.ensure_features``: a
+    stale or corrupt file is rebuilt); demos and encoder are made first if needed."""
+    from paper_repro import features
+
+    demos = ensure_demos(profile, task, progress, recompute=recompute)
+    encoder = ensure_encoder(profile, task, progress, recompute=recompute)
+    path = features_path(profile, task)
+    _recompute(path, recompute)
+    return features.ensure_features(demos, encoder, path, progress)
+
+
+def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = False) -> Path:
+    """``evals/<task>/encoder-probe.csv``: ``features.linear_probe`` of the task's encoder
+    (block / cloth position from the frozen features; diagnosis only), redone when the
+    encoder changed."""
+    from paper_repro import features, pretrain
+
+    profile = get_profile(profile)
+    encoder = ensure_encoder(profile, task, recompute=recompute)
+    sha = pretrain.encoder_sha256(encoder)
+    path = cache_root(profile) / "evals" / task_dir(profile, task) / "encoder-probe.csv"
+    _recompute(path, recompute)
+    if path.is_file() and set(pd.read_csv(path)["encoder_sha256"]) == {sha}:
+        return path
+    t0 = time.perf_counter()
+    n_fit, n_test = (1500, 500) if profile.eval_episodes >= 100 else (40, 20)
+    rows = [r | {"encoder_sha256": sha}
+            for r in features.linear_probe(task, encoder, n_fit, n_test)]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
+    return path
 
 
 def _alpha_tag(alpha: float) -> str:
@@ -158,13 +249,17 @@ def _alpha_tag(alpha: float) -> str:
 
 def eval_path(profile: str | ReproProfile, task: str, objective: str, sampler: str,
               steps: int, alpha: float, refine: str, seed: int, condition: str | None = None,
-              episodes: int | None = None) -> Path:
+              episodes: int | None = None, seed_block: str = "test") -> Path:
     """The cache path of one evaluation point; a named ``condition`` (extra knobs, e.g.
     Table 1's colours) and a non-default episode count go to ``<objective>/<condition>/``,
-    apart from the profile's points (``pipeline.aggregate`` reads those only)."""
+    an episode-seed block other than ``"test"`` (``EvalConfig.seed_block``) to
+    ``<objective>/<seed_block>_seeds/``, apart from the profile's points
+    (``pipeline.aggregate`` reads those only)."""
     profile = get_profile(profile)
     name = f"{sampler}-{steps}-a{_alpha_tag(alpha)}-{refine}-seed{seed}"
     folder = cache_root(profile) / "evals" / task_dir(profile, task) / objective
+    if seed_block != "test":
+        folder = folder / f"{seed_block}_seeds"
     if condition is None:
         return folder / f"{name}.csv"
     return folder / condition / f"{name}-n{episodes or profile.eval_episodes}.csv"
@@ -174,26 +269,29 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
                 steps: int, alpha: float = samplers.DEFAULT_ALPHA,
                 refine: str = samplers.DEFAULT_REFINE, seed: int = 0, quiet: bool = True, *,
                 condition: str | None = None, knobs: dict | None = None,
-                episodes: int | None = None) -> Path:
+                episodes: int | None = None, seed_block: str = "test",
+                recompute: bool = False) -> Path:
     """The per-episode CSV of one evaluation point (the run is trained first if needed).
 
     ``condition``, ``knobs``, ``episodes``: a named test condition with extra task knobs on
     top of the profile's (e.g. ``condition="ood_pink", knobs={"color": "pink"}``) and its
-    episode count (default the profile's); cached apart (``eval_path``)."""
+    episode count (default the profile's); cached apart (``eval_path``). ``seed_block``:
+    ``"calibration"`` rolls out on the calibration episode seeds (``pipeline.calibrate``),
+    cached apart too."""
     from paper_repro import evaluate
 
     profile = get_profile(profile)
     if (knobs or episodes) and condition is None:
         raise ValueError("knobs and episodes of an evaluation need a condition name")
-    run = ensure_run(profile, task, objective, seed)
+    ensure_run(profile, task, objective, seed, recompute=recompute)
     cfg = cfgs.EvalConfig(task=task, episodes=episodes or profile.eval_episodes,
                           batch_size=profile.eval_batch,
                           sampling=SamplingConfig(sampler, steps, alpha, refine), seed=seed,
-                          knobs=profile.knobs_of(task) | (knobs or {}))
+                          knobs=profile.knobs_of(task) | (knobs or {}), seed_block=seed_block)
     path = eval_path(profile, task, objective, sampler, steps, alpha, refine, seed, condition,
-                     episodes)
-    _recompute(path)
-    evaluate.evaluate(run / "policy", cfg, path, quiet=quiet)
+                     episodes, seed_block)
+    _recompute(path, recompute)
+    evaluate.evaluate(policy_dir(profile, task, objective, seed), cfg, path, quiet=quiet)
     return path
 
 
@@ -212,25 +310,30 @@ def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
 
 
 def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
-                            seed: int) -> Path:
+                            seed: int, *, recompute: bool = False) -> Path:
     """``val-windows-seed<k>.csv``: the finished run's per-window validation MSE (one row per
-    held-out window and logged sampler column, e.g. ``val_ddim_16``), with train.py's windows
-    and noise, so each column's mean is the run's logged final value. The samples behind the
-    intervals of Fig. 1's claims (windows are the same for every objective of a task)."""
+    held-out window and logged sampler column, e.g. ``val_ddim_16``, with the held-out
+    ``episode`` of the window), with train.py's windows and noise, so each column's mean is the
+    run's logged final value. The samples behind the intervals of Fig. 1's claims (windows are
+    the same for every objective of a task; intervals resample episodes)."""
     from paper_repro import train
 
     profile = get_profile(profile)
-    run = ensure_run(profile, task, objective, seed)
+    run = ensure_run(profile, task, objective, seed, recompute=recompute)
     path = (cache_root(profile) / "evals" / task_dir(profile, task) / objective
             / f"val-windows-seed{seed}.csv")
-    _recompute(path)
-    if path.is_file() and set(pd.read_csv(path)["policy_sha256"]) == {_weights_sha(run)}:
-        return path
+    _recompute(path, recompute)
+    if path.is_file():
+        cached = pd.read_csv(path)
+        if "episode" in cached and set(cached["policy_sha256"]) == {_weights_sha(run)}:
+            return path
     t0 = time.perf_counter()
     policy, batch = _held_out(run)
     losses_ = train.validation_losses(policy, batch, seed, per_window=True)
+    episode = batch["episode"].tolist()
     rows = [{"task": task, "objective": objective, "seed": seed, "column": col,
-             "window": w, "val_loss": v, "policy_sha256": _weights_sha(run)}
+             "window": w, "episode": episode[w], "val_loss": v,
+             "policy_sha256": _weights_sha(run)}
             for col, per in losses_.items() for w, v in enumerate(per.tolist())]
     _write_csv(path, rows, provenance.collect(profile=profile.name,
                                               wall_time_s=time.perf_counter() - t0))
@@ -238,26 +341,29 @@ def ensure_final_validation(profile: str | ReproProfile, task: str, objective: s
 
 
 def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
-                            refine: str = samplers.DEFAULT_REFINE) -> Path:
+                            refine: str = samplers.DEFAULT_REFINE, *,
+                            recompute: bool = False) -> Path:
     """``val-alpha-<refine>-seed<k>.csv``: HybridFlow's validation loss of the trained
     MeanFlow run at every alpha of the profile (no retraining: alpha is an inference
     parameter). The held-out windows and the noise are train.py's, so the row
     ``alpha = 0.15, refine = reflow`` equals the run's logged final ``val_hybridflow_2``.
 
-    Columns per alpha: ``val_loss`` (mean over the W windows), ``val_loss_se`` (its standard
-    error), ``minus_best`` (the mean per-window difference to the alpha with the lowest loss:
-    the same windows and noise, so paired) and ``minus_best_se``."""
+    Columns per alpha: ``val_loss`` (mean over the W windows), ``val_loss_se`` (its
+    cluster-robust standard error over held-out episodes, ``stats.cluster_se``: windows of one
+    episode overlap), ``minus_best`` (the mean per-window difference to the alpha with the
+    lowest loss: the same windows and noise, so paired), ``minus_best_se`` (likewise over
+    episodes) and ``val_episodes``."""
     from paper_repro import train
 
     profile = get_profile(profile)
     samplers.check_refine(refine)
-    run = ensure_run(profile, task, "meanflow", seed)
+    run = ensure_run(profile, task, "meanflow", seed, recompute=recompute)
     path = (cache_root(profile) / "evals" / task_dir(profile, task) / "meanflow"
             / f"val-alpha-{refine}-seed{seed}.csv")
-    _recompute(path)
+    _recompute(path, recompute)
     if path.is_file():
         cached = pd.read_csv(path)
-        if (sorted(cached["alpha"]) == sorted(profile.alphas) and "minus_best_se" in cached
+        if (sorted(cached["alpha"]) == sorted(profile.alphas) and "val_episodes" in cached
                 and set(cached["policy_sha256"]) == {_weights_sha(run)}):
             return path
     t0 = time.perf_counter()
@@ -265,14 +371,15 @@ def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
     per_window = torch.stack([  # (A, W)
         train.validation_errors(policy, batch, seed, SamplingConfig("hybridflow", 2, a, refine))
         .double() for a in profile.alphas])
-    n = per_window.shape[1]
     diff = per_window - per_window[per_window.mean(dim=1).argmin()]
+    episode = batch["episode"].numpy()
     rows = [{"task": task, "objective": "meanflow", "sampler": "hybridflow", "alpha": alpha,
-             "refine": refine, "seed": seed, "val_windows": n,
+             "refine": refine, "seed": seed, "val_windows": per_window.shape[1],
+             "val_episodes": len(set(episode.tolist())),
              "val_loss": per_window[i].mean().item(),
-             "val_loss_se": (per_window[i].std() / n ** 0.5).item(),
+             "val_loss_se": stats.cluster_se(per_window[i].numpy(), episode),
              "minus_best": diff[i].mean().item(),
-             "minus_best_se": (diff[i].std() / n ** 0.5).item(),
+             "minus_best_se": stats.cluster_se(diff[i].numpy(), episode),
              "policy_sha256": _weights_sha(run)} for i, alpha in enumerate(profile.alphas)]
     _write_csv(path, rows, provenance.collect(profile=profile.name,
                                               wall_time_s=time.perf_counter() - t0))

@@ -38,6 +38,7 @@ To add a sampler: write the function here (imitate ``euler``), add its ``Sampler
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -60,6 +61,12 @@ def ddpm_alphas_cumprod(num_train_steps: int = DDPM_TRAIN_STEPS) -> torch.Tensor
     abar = torch.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2
     betas = torch.clamp(1 - abar[1:] / abar[:-1], max=0.999)
     return torch.cumprod(1 - betas, dim=0)
+
+
+@functools.lru_cache(maxsize=1)
+def _abar() -> tuple[float, ...]:
+    """``ddpm_alphas_cumprod()`` as Python floats, computed once (DDIM's per-chunk cost)."""
+    return tuple(ddpm_alphas_cumprod().tolist())
 
 
 # ---------------------------------------------------------------------------- validation
@@ -198,7 +205,7 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
     """
     _check_inputs(z1, cond)
     steps = SAMPLERS["ddim"].check_steps(steps)
-    abar = ddpm_alphas_cumprod().tolist()
+    abar = _abar()
     ratio = DDPM_TRAIN_STEPS // steps
     z, states = z1, {}
     for i in reversed(range(steps)):

@@ -168,6 +168,29 @@ def _run(weights: Callable, statistic: Statistic, arrays, n: int, resamples: int
     return float(estimate[0]), *_percentiles(boot, 50 * (1 - level))
 
 
+def cluster_se(x, clusters) -> float:
+    """Cluster-robust standard error of the mean of ``x`` (rows of a cluster are correlated,
+    clusters independent): with ``m = mean(x)``, ``S_c = sum_{i in c} (x_i - m)`` over the
+    ``C`` clusters, ``se^2 = C / (C - 1) * sum_c S_c^2 / n^2``. With one row per cluster it is
+    the usual ``std(x, ddof=1) / sqrt(n)``; with a single cluster it is undefined: NaN (a
+    "significantly different" test on it is then false).
+
+    Args:
+        x: ``(n,)`` values (e.g. per-window validation errors or their paired differences).
+        clusters: ``(n,)`` cluster label of each value (e.g. the held-out episode).
+    """
+    x = _array(x, "x")
+    labels = np.asarray(clusters)
+    if labels.shape != x.shape:
+        raise ValueError(f"clusters must have shape {x.shape}, got {labels.shape}")
+    _, inverse = np.unique(labels, return_inverse=True)
+    c = int(inverse.max()) + 1
+    if c < 2:
+        return float("nan")
+    sums = np.bincount(inverse, weights=x - x.mean(), minlength=c)
+    return float(np.sqrt(c / (c - 1) * (sums ** 2).sum()) / len(x))
+
+
 def clustered_bootstrap(samples: Sequence, clusters, statistic: Statistic, resamples: int = 2000,
                         seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
     """Cluster bootstrap: draw ``C`` clusters with replacement, every row of a drawn cluster

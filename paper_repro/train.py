@@ -54,11 +54,10 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from tqdm import tqdm
 
 from paper_repro import checkpoint as ckpts
 from paper_repro import config as cfgs
-from paper_repro import losses, provenance, rng
+from paper_repro import losses, progress, provenance, rng
 from paper_repro.config import SamplingConfig, TrainConfig
 from paper_repro.data import SequenceDataset, gather_windows, load_splits, validation_batch
 from paper_repro.io import atomic_write, sha256_file
@@ -250,8 +249,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
 
     shard = slice(rank * cfg.batch_size // world, (rank + 1) * cfg.batch_size // world)
     shape = (cfg.chunk_horizon, policy.action_dim)
-    bar = tqdm(total=cfg.train_steps, initial=start, desc=f"train {cfg.objective}", unit="step",
-               disable=quiet or rank > 0 or not sys.stderr.isatty())
+    bar = progress.bar(total=cfg.train_steps, initial=start, desc=f"train {cfg.objective}",
+                       unit="step", disable=quiet or rank > 0)
     window = [0.0, 0.0, 0.0, 0.0, 0]  # sums of loss, mse, grad norm, seconds; steps
     final = {}
     policy.train()
@@ -335,22 +334,43 @@ def _log_window(cfg: TrainConfig, done: int, window: list, lr: float, world: int
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro train``."""
-    p = subparsers.add_parser("train", help="train a policy (resumable; torchrun for DDP)",
-                              description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True, help="run directory (resumed / cached if it exists)")
+    from paper_repro import cli, data
+    from paper_repro.demos import TASK_NAMES
+
+    p = subparsers.add_parser(
+        "train", help=cli.COMMANDS["train"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            cli.summary(__doc__), "Writes a run directory (metrics.csv, run.json, "
+            "checkpoints/, policy/); rerunning the same command resumes a killed run or "
+            "returns the finished one. Flags override the preset; --set overrides any field "
+            "('paper-repro config --list train' lists them)."),
+        epilog=cli.examples(
+            "paper-repro train --dataset data/lift.hdf5 --objective meanflow \\\n"
+            "    --out runs/lift/meanflow/0",
+            "paper-repro train --dataset data/lift.hdf5 --objective ddpm --preset smoke \\\n"
+            "    --out runs/lift/ddpm/0 --set net.width=128 --set chunk_horizon=8",
+            "paper-repro train --dataset lift/ph/low_dim.hdf5 --out runs/rm  "
+            "# robomimic's Lift: lift",
+            "torchrun --nproc_per_node=2 -m paper_repro.train --dataset ... --out ...  # DDP"))
+    p.add_argument("--out", required=True,
+                   help="run directory (resumed if a checkpoint is there, returned if finished)")
     p.add_argument("--preset", default="full", choices=sorted(cfgs.TRAIN),
                    help="TrainConfig preset (default full)")
-    p.add_argument("--dataset", help="robomimic HDF5 from 'paper-repro demos'")
-    p.add_argument("--task", help="task the demos come from (recorded for evaluation)")
-    p.add_argument("--objective", choices=sorted(losses.OBJECTIVES), help="training objective")
+    p.add_argument("--dataset", help="robomimic-layout HDF5 ('paper-repro demos' or robomimic's)")
+    p.add_argument("--task", choices=(*TASK_NAMES, *data.ROBOMIMIC_ENV_NAMES), metavar="TASK",
+                   help="task the demos come from, recorded for evaluation (default: the "
+                        "dataset's env_name; robomimic's names map to ours): %(choices)s")
+    p.add_argument("--objective", choices=sorted(losses.OBJECTIVES),
+                   help="training objective (default: the preset's, meanflow)")
     p.add_argument("--seed", type=int, help="seeds the initialisation, data order and draws")
-    p.add_argument("--train-steps", type=int, help="optimiser steps")
-    p.add_argument("--batch-size", type=int, help="global batch size")
+    p.add_argument("--train-steps", type=int, help="optimiser steps (default: the preset's)")
+    p.add_argument("--batch-size", type=int, help="global batch size (split across DDP ranks)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override any TrainConfig field, e.g. --set net.width=128 (repeatable)")
+                   help="override any TrainConfig field, e.g. --set net.width=128 "
+                        "(repeatable; 'paper-repro config --list train' lists the fields)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=main)
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main, out_kind="dir")
     return p
 
 
@@ -360,7 +380,12 @@ def main(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
-    flags = {"dataset": args.dataset, "task": args.task, "objective": args.objective,
+    from paper_repro import data
+
+    task = data.task_name(args.task) if args.task else None
+    if task is None and args.dataset and Path(args.dataset).is_file():
+        task = data.dataset_task(args.dataset)  # robomimic's env names map to our tasks
+    flags = {"dataset": args.dataset, "task": task, "objective": args.objective,
              "seed": args.seed, "train_steps": args.train_steps,
              "batch_size": args.batch_size}
     assignments = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]

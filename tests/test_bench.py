@@ -73,11 +73,11 @@ def test_bench_rows_and_the_ddim16_over_hybridflow_ratio(policies):
     hybrid, ddim16 = by["meanflow", "hybridflow", 2], by["ddpm", "ddim", 16]
     assert hybrid["nfe"] == 2 and ddim16["nfe"] == 16 and hybrid["p50_over_hybridflow"] == 1
     assert all(r["min_ms"] <= r["p50_ms"] <= r["p95_ms"] for r in rows)
-    assert ddim16["min_ms"] > hybrid["min_ms"]  # 16 network calls vs 2
     assert B.ddim16_ratio(rows) == ddim16["p50_ms"] / hybrid["p50_ms"]
     for r in rows:  # a paired bootstrap interval (3 repeats: only its order is certain)
         assert 0 < r["p50_over_hybridflow_low"] <= r["p50_over_hybridflow_high"]
-    assert ddim16["p50_over_hybridflow_low"] > 1  # every resample: 16 calls slower than 2
+    # (no assertion on which case is faster: timings are results, and a loaded machine can
+    # reorder 3 repeats; benchmarks/ measures the ratios)
     assert hybrid["p50_over_hybridflow_low"] == hybrid["p50_over_hybridflow_high"] == 1
     assert "DDIM-16 / HybridFlow p50 latency" in B.format_table(rows)
 

@@ -308,3 +308,16 @@ def test_write_uses_io(tmp_path, monkeypatch):
     assert (tmp_path / "results" / "claims.csv").is_file()
     assert (tmp_path / "results" / "claims.md").read_text().startswith("# Claims")
     assert "Verdict rules" in readme.read_text() and len(table) == len(claims.CLAIMS)
+
+
+def test_committed_claims_table_is_the_rebuild_of_the_committed_results():
+    """results/claims.csv is what `paper-repro claims` makes of the committed results/ today:
+    no verdict or interval in it was edited by hand or left behind by older rules."""
+    import io as _io
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parents[1] / "results"
+    rebuilt = claims.build(results)
+    rebuilt = pd.read_csv(_io.StringIO(rebuilt.to_csv(index=False)))
+    committed = pd.read_csv(results / "claims.csv")[list(rebuilt.columns)]
+    pd.testing.assert_frame_equal(committed, rebuilt)

@@ -276,7 +276,6 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
         ([str(run_dir), "--sampler", "meanflow", "--steps", "0"], "sampling.steps must be >= 1"),
         ([str(run_dir), "--sampler", "shortcut"], "does not fit objective 'meanflow'"),
         ([str(run_dir), "--sampler", "meanflow", "--steps", "2.5"], "invalid int value"),
-        ([str(run_dir), "--task", "juggle"], "unknown task 'juggle'"),
         ([str(run_dir), "--alpha", "1.5"], "sampling.alpha must be in"),
         ([str(run_dir), "--knob", "gravity=2"], "unknown knob(s) ['gravity']"),
         ([str(run_dir), "--knob", "time_limit"], "expected --knob NAME=VALUE, got 'time_limit'"),
@@ -298,7 +297,7 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
         assert message in err and len(err.splitlines()) == 1, (args, err)
         assert not out.exists()
     # the sampler and refine flags name their choices
-    for flag, value in (("--sampler", "warp"), ("--refine", "bogus")):
+    for flag, value in (("--sampler", "warp"), ("--refine", "bogus"), ("--task", "juggle")):
         argv = ["eval", "--preset", "smoke", "--out", str(out), "--quiet", "--policy",
                 str(run_dir), flag, value]
         with pytest.raises(SystemExit) as exit_:
@@ -311,6 +310,6 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
     (tmp_path / "dir").mkdir()
     assert cli.main(["eval", "--preset", "smoke", "--episodes", "2", "--quiet", "--policy",
                      str(run_dir), "--out", str(tmp_path / "dir")]) == 2
-    assert "is a directory; give the CSV file" in capsys.readouterr().err
+    assert "is a directory; give the file to write" in capsys.readouterr().err
     assert list((tmp_path / "dir").iterdir()) == []
     assert json.loads((run_dir / "run.json").read_text())["task"] == "lift"

@@ -10,6 +10,7 @@ from paper_repro import (
     cli,
     data,
     demos,
+    envs,
     evaluate,
     losses,
     pipeline,
@@ -35,7 +36,6 @@ def tiny(**changes) -> profiles.ReproProfile:
 def _isolated(tmp_path, monkeypatch):
     monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
-    monkeypatch.delenv("RECOMPUTE", raising=False)
 
 
 def _forbid(monkeypatch, module, name):
@@ -149,10 +149,13 @@ def test_recompute_rebuilds_once(monkeypatch):
     calls = []
     real = demos.collect
     monkeypatch.setattr(demos, "collect", lambda *a, **k: calls.append(1) or real(*a, **k))
-    monkeypatch.setenv("RECOMPUTE", "1")
-    repro.ensure_demos(p, "lift")
-    repro.ensure_demos(p, "lift")
+    repro.ensure_demos(p, "lift")  # cached: recompute is off by default
+    assert calls == []
+    repro.ensure_demos(p, "lift", recompute=True)
+    repro.ensure_demos(p, "lift", recompute=True)  # once per process
     assert len(calls) == 1
+    with pytest.raises(TypeError, match="recompute"):
+        repro.ensure_demos(p, "lift", recompute="1")
 
 
 def test_eval_points_and_calibration():
@@ -166,18 +169,27 @@ def test_eval_points_and_calibration():
     assert table.loc[0, "episodes"] == 2 and "git_sha" in table
     again = pipeline.calibrate(p, progress=False)  # the same attempt is not recorded twice
     assert len(again) == 1
-    with pytest.raises(ValueError, match="simulated"):
-        pipeline.calibrate(tiny(real_tasks=("fabric_fold",)), ["fabric_fold"], progress=False)
+    with pytest.raises(ValueError, match="unknown task 'can'"):  # real tasks calibrate too
+        pipeline.calibrate(p, ["can"], progress=False)
 
 
 def test_cli_demos_stage(monkeypatch, tmp_path):
     monkeypatch.setitem(profiles.PROFILES, "smoke", tiny(name="smoke"))
     assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
     assert (tmp_path / "cache" / "smoke" / "demos" / "lift.hdf5").is_file()
+    calls = []
+    real = demos.collect
+    monkeypatch.setattr(demos, "collect", lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
+    assert calls == []  # cached
+    monkeypatch.setattr(repro, "_REBUILT", set())  # a fresh process
+    assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet",
+                     "--recompute", "--workers", "1"]) == 0
+    assert len(calls) == 1  # rebuilt once
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--tasks", "nope"], "unknown task 'nope'"), (["--threads", "0"], "--threads must be >= 1"),
+    (["--threads", "0"], "--threads must be >= 1"),
     (["--knob", "lift"], "expected TASK.KNOB=VALUE")])
 def test_cli_bad_input_exits_2(argv, message, capsys):
     assert cli.main(["repro", *argv]) == 2
@@ -186,7 +198,7 @@ def test_cli_bad_input_exits_2(argv, message, capsys):
     assert len(err.splitlines()) == 1
 
 
-@pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"]])
+@pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"], ["--tasks", "nope"]])
 def test_cli_bad_choice_exits_2(argv, capsys):
     with pytest.raises(SystemExit) as exit_:  # argparse's choices
         cli.main(["repro", *argv])
@@ -227,8 +239,12 @@ def test_final_validation_windows_average_to_the_logged_loss():
 def test_alpha_validation_paired_differences():
     df = pd.read_csv(repro.ensure_alpha_validation(tiny(), "lift", 0))
     best = df.loc[df["val_loss"].idxmin()]
-    assert best["minus_best"] == 0 and best["minus_best_se"] == 0
-    assert (df["minus_best"] >= 0).all() and (df["val_loss_se"] > 0).all()
+    assert best["minus_best"] == 0 and (df["minus_best"] >= 0).all()
+    # standard errors are cluster-robust over held-out episodes: undefined (NaN) with one
+    if (df["val_episodes"] >= 2).all():
+        assert best["minus_best_se"] == 0 and (df["val_loss_se"] > 0).all()
+    else:
+        assert df["val_episodes"].eq(1).all() and df["val_loss_se"].isna().all()
     assert df["minus_best"].to_numpy() == pytest.approx(
         (df["val_loss"] - best["val_loss"]).to_numpy(), rel=1e-6, abs=1e-9)
 
@@ -259,8 +275,50 @@ def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
 
 
 def test_run_stage_rejects_unknown_stages_and_tasks():
-    assert pipeline.STAGES == ("calibrate", "demos", "train", "eval", "all")
+    assert pipeline.STAGES == ("calibrate", "demos", "pretrain", "features", "train", "eval",
+                               "all")
     with pytest.raises(ValueError, match="unknown stage 'nope'"):
         pipeline.run_stage(tiny(), "nope")
     with pytest.raises(ValueError, match="unknown task 'can'"):
         pipeline.run_stage(tiny(), "demos", ["can"])
+
+
+def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
+    """``--workers 2``: the eval stage (demos, then runs, then points) on two spawned
+    processes gives the artefacts a single process gives, one progress line per job."""
+    p = tiny(objectives=("ddpm",), step_counts=(1, 4), alphas=(0.15,))
+    pipeline.run_stage(p, "eval", workers=2)
+    err = capsys.readouterr().err
+    points = repro.eval_points(p)
+    assert err.count("[eval ") == len(points) and "[run 1/1] lift/ddpm/0" in err
+    paths = [repro.eval_path(p, *pt) for pt in points]
+    parallel = [pd.read_csv(path)["success"].tolist() for path in paths]
+    for path in paths:  # the same points again, in this process
+        path.unlink()
+    pipeline.run_stage(p, "eval", workers=1, progress=False)
+    assert [pd.read_csv(path)["success"].tolist() for path in paths] == parallel
+    assert (repro.cache_root(p).parent.parent / "out" / "results"
+            / "success_rates_tiny.csv").is_file()
+
+
+def test_workers_must_be_positive():
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        pipeline.run_stage(tiny(), "demos", workers=0)
+    assert pipeline.default_workers() >= 1
+
+
+def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
+    p = tiny()
+    pipeline.calibrate(p, progress=False)
+    ev = repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
+                         seed_block="calibration")
+    df = pd.read_csv(ev)
+    assert set(df["seed_block"]) == {"calibration"}
+    assert df["episode_seed"].min() >= envs.CALIBRATION_SEED_OFFSET
+    assert not repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0).exists()
+    out = repro.cache_root(p).parent.parent / "out" / "results"
+    cal = pd.read_csv(out / "calibration_tiny.csv")
+    assert list(cal["seed_block"]) == ["calibration"]
+    fail = pd.read_csv(out / "calibration_failures_tiny.csv")
+    assert fail["count"].sum() == p.eval_episodes and "git_sha" in fail
+    assert fail.loc[fail["mode"] == "success", "count"].item() == cal["successes"].item()

@@ -202,3 +202,20 @@ def test_seed_rate_difference_picks_newcombe_or_the_hierarchical_bootstrap():
                                                              [100] * 3)
     n_d, n_lo, n_hi = stats.newcombe(160, 300, 120, 300)
     assert d == pytest.approx(n_d) and hi - lo > 2 * (n_hi - n_lo)
+
+
+def test_cluster_se_reduces_to_the_textbook_cases():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=40)
+    # one row per cluster: the usual standard error of the mean
+    assert np.isclose(stats.cluster_se(x, np.arange(40)), x.std(ddof=1) / np.sqrt(40))
+    # k identical rows per cluster: the standard error of the C cluster means
+    means = rng.normal(size=10)
+    rows, labels = np.repeat(means, 4), np.repeat(np.arange(10), 4)
+    assert np.isclose(stats.cluster_se(rows, labels), means.std(ddof=1) / np.sqrt(10))
+    # correlated rows make it wider than the naive i.i.d. formula
+    assert stats.cluster_se(rows, labels) > rows.std(ddof=1) / np.sqrt(len(rows))
+    with pytest.raises(ValueError, match="clusters"):
+        stats.cluster_se(x, np.arange(39))
+    assert math.isnan(stats.cluster_se(x, np.zeros(40)))  # one cluster: undefined
+

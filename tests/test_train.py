@@ -226,6 +226,14 @@ def test_validation_batch_is_evenly_spaced_held_out_windows(dataset):
     assert batch["action"].shape == (5, cfg.chunk_horizon, 5)
     assert torch.equal(batch["action"], ref["action"])
     assert all(torch.equal(batch["obs"][k], ref["obs"][k]) for k in keys)
+    # each window's held-out episode: the episode whose flat-buffer rows it was gathered from
+    begins = np.cumsum([0] + [len(ep["actions"]) for ep in valid_eps])
+    expected = np.searchsorted(begins, ds.windows[idx, 0], side="right") - 1
+    assert batch["episode"].tolist() == expected.tolist()
+    for w, e in enumerate(batch["episode"].tolist()):
+        first = ds.windows[idx[w], 2]
+        row = min(max(first, 0), len(valid_eps[e]["actions"]) - 1)
+        assert np.allclose(batch["action"][w, 0].numpy(), valid_eps[e]["actions"][row])
 
 
 def test_derived_seeds_are_fixed_functions_of_their_keys():

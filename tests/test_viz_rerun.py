@@ -176,14 +176,17 @@ def test_viz_rollout_takes_a_training_run_and_the_sampling_flags(policy_dir, tmp
     assert "(euler" in capsys.readouterr().out
     assert sorted(e for e in read_recording(out) if e.startswith("/world/chunk/")) == [
         "/world/chunk/state_1", "/world/chunk/state_2"]
-    for flags, message in ((["--refine", "bogus"], "unknown sampling.refine 'bogus'"),
-                           (["--sampler", "ddim"], "does not fit objective 'meanflow'"),
+    for flags, message in ((["--sampler", "ddim"], "does not fit objective 'meanflow'"),
                            (["--alpha", "1.5"], "sampling.alpha must be in")):
         bad = tmp_path / "bad.rrd"
         assert cli.main(["viz-rollout", "--policy", str(run), "--task", "lift",
                          "--out", str(bad), *flags]) == 2
         assert message in capsys.readouterr().err
         assert not bad.exists()
+    with pytest.raises(SystemExit) as exit_:  # a flag outside its choices: argparse's error
+        cli.main(["viz-rollout", "--policy", str(run), "--out", str(tmp_path / "bad.rrd"),
+                  "--refine", "bogus"])
+    assert exit_.value.code == 2 and "invalid choice: 'bogus'" in capsys.readouterr().err
 
 
 def test_viz_dataset(dataset, tmp_path, capsys):

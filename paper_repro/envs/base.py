@@ -47,6 +47,7 @@ CONTROL_HZ = 20  # policy / expert rate
 N_SUBSTEPS = round(1.0 / (CONTROL_HZ * PHYSICS_DT))  # 25 physics steps per control step
 IMAGE_SIZE = 84  # px, square camera observations
 STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step reads: exact replay
+ROBOMIMIC_GYM_TYPE = 2  # robomimic.envs.env_base.EnvType.GYM_TYPE (env_args["type"])
 
 
 REGISTRY: dict[str, type[ManipulationEnv]] = {}
@@ -252,8 +253,11 @@ class ManipulationEnv(dm_env.Environment):
         return {}
 
     def env_args(self) -> dict[str, Any]:
-        """JSON-able description (robomimic ``env_args``) that rebuilds this env."""
-        return {"env_name": self.name, "type": "paper_repro",
+        """JSON-able description (robomimic ``env_args``) that rebuilds this env: ``type`` is
+        robomimic's ``EnvType.GYM_TYPE`` (built from ``env_name`` and ``env_kwargs`` through a
+        gym API: ``paper_repro.envs.gym.make``), ``package`` says whose env it is (files
+        written before carry ``type = "paper_repro"`` instead)."""
+        return {"env_name": self.name, "type": ROBOMIMIC_GYM_TYPE, "package": "paper_repro",
                 "env_kwargs": {"obs": self.obs_mode, **dataclasses.asdict(self.knobs)},
                 "control_hz": CONTROL_HZ, "physics_dt": float(self.model.opt.timestep),
                 "seed": self.seed}

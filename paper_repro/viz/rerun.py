@@ -355,39 +355,60 @@ def record_dataset_episode(path: str | os.PathLike, episode: int,
 
 def add_parser(subparsers) -> None:
     """Register ``paper-repro viz-rollout`` and ``paper-repro viz-dataset``."""
-    p = subparsers.add_parser("viz-rollout", help="record one policy rollout to a .rrd file",
-                              description=record_rollout.__doc__.splitlines()[0])
+    from paper_repro import cli, samplers
+    from paper_repro.demos import TASK_NAMES
+
+    p = subparsers.add_parser(
+        "viz-rollout", help=cli.COMMANDS["viz-rollout"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(
+            record_rollout.__doc__.splitlines()[0], "The recording shows every camera, the "
+            "end-effector and object paths in 3D, actions, gripper, success and latency, and "
+            "each predicted chunk's sampler stages (HybridFlow: x_coarse, z_refine, x_final)."),
+        epilog=cli.examples(
+            "paper-repro viz-rollout --policy runs/lift/meanflow/0 --out lift.rrd",
+            "paper-repro viz-rollout --policy runs/lift/ddpm/0/policy --task lift "
+            "--sampler ddim --steps 16 \\\n    --seed 3 --out lift_dp.rrd",
+            "rerun lift.rrd                  # open it in the viewer"))
     p.add_argument("--policy", required=True,
-                   help="training run directory (uses its policy/) or a policy directory")
-    p.add_argument("--task", required=True, help="a task of paper_repro.envs.TASKS")
+                   help="training run directory (uses its policy/ and task) or a policy "
+                        "directory (then give --task)")
+    p.add_argument("--task", choices=TASK_NAMES, metavar="TASK",
+                   help="task (default: the training run's): %(choices)s")
     p.add_argument("--seed", type=int, default=0, help="evaluation episode index (default 0)")
     p.add_argument("--out", required=True, help="output .rrd file")
-    p.add_argument("--sampler", help="override the policy's sampler")
+    p.add_argument("--sampler", choices=sorted(samplers.SAMPLERS),
+                   help="override the policy's sampler")
     p.add_argument("--steps", type=int, help="override the sampler's steps")
-    p.add_argument("--alpha", type=float, help="override HybridFlow's t_refine")
-    p.add_argument("--refine", help="override HybridFlow's Local Refine mode")
+    p.add_argument("--alpha", type=float, help="override HybridFlow's ReNoise ratio t_refine")
+    p.add_argument("--refine", choices=samplers.REFINE_MODES,
+                   help="override HybridFlow's Local Refine mode")
     p.add_argument("--max-steps", type=int, help="stop after this many steps")
     p.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
-    p.set_defaults(func=_main_rollout)
-    p = subparsers.add_parser("viz-dataset", help="record one demonstration to a .rrd file",
-                              description=record_dataset_episode.__doc__.splitlines()[0])
+    p.set_defaults(func=_main_rollout, out_kind="file")
+    p = subparsers.add_parser(
+        "viz-dataset", help=cli.COMMANDS["viz-dataset"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(record_dataset_episode.__doc__.splitlines()[0]),
+        epilog=cli.examples(
+            "paper-repro viz-dataset --dataset data/lift.hdf5 --episode 0 --out demo0.rrd",
+            "rerun demo0.rrd"))
     p.add_argument("--dataset", required=True, help="robomimic-layout .hdf5 file")
-    p.add_argument("--episode", type=int, default=0, help="demo index: data/demo_<I>")
+    p.add_argument("--episode", type=int, default=0, help="demo index: data/demo_<I> (default 0)")
     p.add_argument("--out", required=True, help="output .rrd file")
-    p.set_defaults(func=_main_dataset)
+    p.set_defaults(func=_main_dataset, out_kind="file")
 
 
 def _main_rollout(args: argparse.Namespace) -> int:
     from paper_repro.config import SamplingConfig
-    from paper_repro.evaluate import find_policy_dir
+    from paper_repro.evaluate import resolve_policy
     from paper_repro.policy import Policy
 
-    policy = Policy.load(find_policy_dir(args.policy), device=args.device)
+    policy_dir, task = resolve_policy(args.policy, args.task)  # run or policy directory
+    policy = Policy.load(policy_dir, device=args.device)
     own = policy.sampling  # flags override the policy's saved sampling, field by field
     sampling = SamplingConfig(args.sampler, args.steps,
                               own.alpha if args.alpha is None else args.alpha,
                               args.refine or own.refine)
-    info = record_rollout(policy, args.task, args.seed, args.out, sampling=sampling,
+    info = record_rollout(policy, task, args.seed, args.out, sampling=sampling,
                           max_steps=args.max_steps)
     latency = info["latency_ms_mean"]
     print(f"{info['task']} seed {info['seed']}: {'success' if info['success'] else 'failure'} "
