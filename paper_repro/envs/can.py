@@ -140,12 +140,9 @@ class Can(base.ManipulationEnv):
         ``upright_tol``) or misaligned position (resting on a wall, or still moving);
         elsewhere: dropped in transit."""
         k = self.knobs
-        if success:
-            return "success"
-        if diagnostics.ever(trace, "out_of_reach"):
-            return "knocked_off_table"
-        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
-            return "no_grasp"
+        mode = diagnostics.shared_mode(trace, success)
+        if mode is not None:
+            return mode
         if diagnostics.last(trace, "held"):
             return "timed_out"
         if diagnostics.last(trace, "target_dist") < k.target_half + k.can_radius:

@@ -61,3 +61,17 @@ def check_mode(mode: str) -> str:
     if mode not in MODE_INDEX:
         raise ValueError(f"unknown failure mode {mode!r}; known: {', '.join(FAILURE_MODES)}")
     return mode
+
+
+def shared_mode(trace: dict[str, np.ndarray], success: bool, held: str = "held") -> str | None:
+    """The modes every task checks first, in this order: ``success``; ``knocked_off_table``
+    (out of every gripper's reach at some step); ``no_grasp`` (signal ``held`` never on while
+    the object was 1 cm above its start). ``None`` when none applies."""
+    if success:
+        return "success"
+    if ever(trace, "out_of_reach"):
+        return "knocked_off_table"
+    if not np.any((np.asarray(trace[held]) > 0) & (np.asarray(trace["height"]) > 0.01)):
+        return "no_grasp"
+    return None
+

@@ -79,12 +79,9 @@ class Lift(base.ManipulationEnv):
     def failure_mode(self, trace, success: bool) -> str:
         """Success; knocked off (out of reach); no grasp (never held 1 cm up); dropped (held
         1 cm up, not held at the end); timed out (held at the end, below the lift height)."""
-        if success:
-            return "success"
-        if diagnostics.ever(trace, "out_of_reach"):
-            return "knocked_off_table"
-        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
-            return "no_grasp"
+        mode = diagnostics.shared_mode(trace, success)
+        if mode is not None:
+            return mode
         return "timed_out" if diagnostics.last(trace, "held") else "dropped_in_transit"
 
     def make_expert(self, rng):

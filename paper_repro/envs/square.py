@@ -173,12 +173,9 @@ class Square(base.ManipulationEnv):
         (on the peg top, yaw error over ``yaw_fit``) or misaligned position (on the peg top,
         in yaw); elsewhere: timed out (held at the end) or dropped in transit."""
         k = self.knobs
-        if success:
-            return "success"
-        if diagnostics.ever(trace, "out_of_reach"):
-            return "knocked_off_table"
-        if not np.any((trace["held"] > 0) & (trace["height"] > 0.01)):
-            return "no_grasp"
+        mode = diagnostics.shared_mode(trace, success)
+        if mode is not None:
+            return mode
         if diagnostics.last(trace, "peg_dist") < k.peg_half + k.clearance + NUT_WALL:
             if diagnostics.last(trace, "height") + NUT_HALF_HEIGHT < k.peg_height - 0.002:
                 return "jammed"

@@ -158,12 +158,9 @@ class Transport(base.ManipulationEnv):
         it: no handover (robot0 still holds it) or dropped; held at the end: timed out; at the
         bin (centre within a bar half-length of the opening): misaligned yaw (over 0.3 rad)
         or position (on a wall); elsewhere: dropped in transit."""
-        if success:
-            return "success"
-        if diagnostics.ever(trace, "out_of_reach"):
-            return "knocked_off_table"
-        if not np.any((trace["held0"] > 0) & (trace["height"] > 0.01)):
-            return "no_grasp"
+        mode = diagnostics.shared_mode(trace, success, "held0")
+        if mode is not None:
+            return mode
         if not diagnostics.ever(trace, "held1"):
             return "no_handover" if diagnostics.last(trace, "held0") else "dropped_in_transit"
         if diagnostics.last(trace, "held0") or diagnostics.last(trace, "held1"):
