@@ -22,6 +22,7 @@ Shapes: ``B`` batch (or environments), ``To = n_obs_steps``, ``H = chunk_horizon
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -101,10 +102,7 @@ class Policy(nn.Module):
             return self.sampling
         if not isinstance(sampling, SamplingConfig):
             raise TypeError(f"sampling must be a config.SamplingConfig, got {sampling!r}")
-        if sampling.sampler is None:
-            steps = self.sampling.steps if sampling.steps is None else sampling.steps
-            sampling = dataclasses.replace(sampling, sampler=self.sampling.sampler, steps=steps)
-        return sampling.resolve(self.objective)
+        return _resolve(self.objective, self.sampling, sampling)
 
     # ------------------------------------------------------------------ construction
 
@@ -386,6 +384,16 @@ class Policy(nn.Module):
         from paper_repro.evaluate import find_policy_dir
 
         return cls.load(find_policy_dir(directory), device)
+
+
+@functools.lru_cache(maxsize=256)
+def _resolve(objective: str, own: SamplingConfig, sampling: SamplingConfig) -> SamplingConfig:
+    """``Policy.resolve`` (configs are frozen and hashable, so a chunk's resolution is a
+    dictionary lookup after the first: ~18 us of a 1.2 ms low-dim chunk otherwise)."""
+    if sampling.sampler is None:
+        steps = own.steps if sampling.steps is None else sampling.steps
+        sampling = dataclasses.replace(sampling, sampler=own.sampler, steps=steps)
+    return sampling.resolve(objective)
 
 
 def _as_tensor(x) -> torch.Tensor:
