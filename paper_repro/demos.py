@@ -33,7 +33,6 @@ pure function of its arguments: same arguments, same bytes. Files are written to
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 from pathlib import Path
@@ -41,6 +40,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from paper_repro.io import atomic_h5
 from paper_repro.progress import bar as progress_bar
 
 # the tasks (envs.TASKS without importing MuJoCo: the CLI's choices; tests check they agree)
@@ -87,7 +87,7 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
         raise ValueError(f"out must be a file path, got the directory {out}")
     names, attempts, total = [], 0, 0
     bar = progress_bar(total=episodes, desc=f"demos {task}", unit="demo", disable=not progress)
-    with _atomic_h5(out) as f:
+    with atomic_h5(out) as f:
         data = f.create_group("data")
         while len(names) < episodes:
             if attempts >= max_attempts:
@@ -179,19 +179,6 @@ def _virtual_next_obs(g: h5py.Group, key: str, final: np.ndarray) -> None:
         layout[: n - 1] = h5py.VirtualSource(obs)[1:n]
     layout[n - 1: n] = h5py.VirtualSource(last)
     g.create_virtual_dataset(f"next_obs/{key}", layout)
-
-
-@contextlib.contextmanager
-def _atomic_h5(out: Path):
-    """An HDF5 file opened at ``<out>.tmp``, renamed to ``out`` only if the block succeeds."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            yield f
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- CLI

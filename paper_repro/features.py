@@ -45,7 +45,7 @@ import torch
 from paper_repro import pretrain
 from paper_repro.data import IMAGE_SUFFIX, Normalizer, is_image_key
 from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointNet, LowDimEncoder
-from paper_repro.io import atomic_write, sha256_file
+from paper_repro.io import atomic_h5, atomic_write, sha256_file
 
 FEATURE_FORMAT = "paper_repro.features/1"
 FEATURE_SUFFIX = "_keypoints"
@@ -96,25 +96,19 @@ def write_features(demos: str | os.PathLike, encoder_dir: str | os.PathLike,
 
     net, _ = pretrain.load_encoder(encoder_dir)
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with h5py.File(demos, "r") as src, h5py.File(tmp, "w") as dst:
-            data = dst.create_group("data")
-            for key in ("env_args", "total", "successes"):
-                data.attrs[key] = src["data"].attrs[key]
-            names = [n for n in src["data"] if n.startswith("demo_")]
-            for name in tqdm(names, desc="features", disable=not progress):
-                _copy_demo(src["data"][name], data.create_group(name), net)
-            for split in src["mask"]:
-                dst.create_dataset(f"mask/{split}", data=src["mask"][split][()])
-            data.attrs["feature_format"] = FEATURE_FORMAT
-            data.attrs["source_sha256"] = sha256_file(demos)
-            data.attrs["encoder_sha256"] = pretrain.encoder_sha256(encoder_dir)
-            data.attrs["content_sha256"] = _content_sha256(dst)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with h5py.File(demos, "r") as src, atomic_h5(out) as dst:
+        data = dst.create_group("data")
+        for key in ("env_args", "total", "successes"):
+            data.attrs[key] = src["data"].attrs[key]
+        names = [n for n in src["data"] if n.startswith("demo_")]
+        for name in tqdm(names, desc="features", disable=not progress):
+            _copy_demo(src["data"][name], data.create_group(name), net)
+        for split in src["mask"]:
+            dst.create_dataset(f"mask/{split}", data=src["mask"][split][()])
+        data.attrs["feature_format"] = FEATURE_FORMAT
+        data.attrs["source_sha256"] = sha256_file(demos)
+        data.attrs["encoder_sha256"] = pretrain.encoder_sha256(encoder_dir)
+        data.attrs["content_sha256"] = _content_sha256(dst)
     return out
 
 
