@@ -37,7 +37,14 @@ import torch
 
 from paper_repro import calibration, checkpoint, evaluate, io, provenance, repro
 from paper_repro.io import out_root, save_table
-from paper_repro.profiles import CALIBRATION, PROFILES, ReproProfile, get_profile, with_knobs
+from paper_repro.profiles import (
+    CALIBRATION,
+    PROFILES,
+    ReproProfile,
+    get_profile,
+    with_knobs,
+    with_train_overrides,
+)
 
 STAGES = ("calibrate", "demos", "pretrain", "features", "train", "eval", "all")
 
@@ -86,7 +93,7 @@ def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = Fal
                "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
                "point_in_range": bool(low <= s["success_rate"] <= high),
                "demos": profile.demos_of(task), "train_preset": profile.train_preset,
-               "train_overrides": json.dumps(profile.train_overrides),
+               "train_overrides": json.dumps(profile.train_overrides + profile.budget_overrides),
                "train_steps": run["config"]["train_steps"],
                "batch_size": run["config"]["batch_size"],
                "train_time_s": run["train_time_s"],
@@ -220,7 +227,7 @@ def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...]) -> list[t
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
     """The cache paths a job builds (deleted once up front with ``recompute``)."""
     if kind == "demos":
-        return [repro.cache_root(profile) / "demos" / f"{repro.task_dir(profile, args[0])}.hdf5"]
+        return [repro.demos_path(profile, args[0])]
     if kind == "pretrain":
         return [repro.encoder_dir(profile, args[0])]
     if kind == "features":
@@ -345,7 +352,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "paper-repro repro --profile full --stage calibrate --tasks lift square",
             "paper-repro repro --profile full --stage train --workers 2",
             "paper-repro repro --profile full --stage eval --recompute  # roll out again",
-            "paper-repro repro --profile full --stage calibrate --knob square.time_limit=20"))
+            "paper-repro repro --profile full --stage calibrate --knob square.time_limit=20",
+            "paper-repro repro --profile full --stage calibrate --train train_steps=10000"))
     p.add_argument("--profile", default="full", choices=list(PROFILES),
                    help="reproduction profile (default full)")
     p.add_argument("--stage", default="all", choices=STAGES, help="stage to run (default all)")
@@ -354,6 +362,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--knob", action="append", default=[], metavar="TASK.KNOB=VALUE",
                    help="override a task's difficulty knob (a calibration attempt; its cache "
                         "and results are kept apart by the knobs' hash), repeatable")
+    p.add_argument("--train", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a training config field for every objective (a calibration "
+                        "attempt at another budget, e.g. train_steps=10000; kept apart by "
+                        "its hash), repeatable")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads of this process (default 1; workers use 1)")
     p.add_argument("--workers", type=int, default=default_workers(),
@@ -374,7 +386,7 @@ def main(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     torch.set_num_threads(args.threads)
-    profile = with_knobs(get_profile(args.profile), args.knob)
+    profile = with_train_overrides(with_knobs(get_profile(args.profile), args.knob), args.train)
     with io.roots(profile.name) as (out, _):  # only full writes results/ of the repository
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
                           workers=args.workers, recompute=args.recompute)

@@ -76,6 +76,9 @@ class ReproProfile:
         success_tasks: tasks of the success-rate ablation.
         knobs: ``{task: {knob: value}}`` difficulty knobs (others keep the module defaults).
         calibration_range: target Diffusion Policy DDIM-16 success range of calibration.
+        budget_overrides: training overrides of a calibration attempt at another budget
+            (``with_train_overrides``), applied after ``train_overrides`` and hashed into the
+            cache names (``repro.task_dir``), so its runs never mix with the profile's.
     """
 
     name: str
@@ -98,6 +101,7 @@ class ReproProfile:
     knobs: Mapping[str, Mapping[str, object]] = dataclasses.field(default_factory=dict)
     calibration_range: tuple[float, float] = (0.4, 0.9)
     real_encoder: PretrainConfig | None = None
+    budget_overrides: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -127,7 +131,9 @@ class ReproProfile:
             raise ValueError(f"unknown train_preset {self.train_preset!r}; "
                              f"known: {sorted(cfgs.TRAIN)}")
         _check_tuple(self, "train_overrides")
-        cfgs.override(cfgs.TRAIN[self.train_preset], self.train_overrides)  # validates them
+        _check_tuple(self, "budget_overrides")
+        cfgs.override(cfgs.TRAIN[self.train_preset],  # validates them
+                      self.train_overrides + self.budget_overrides)
         _check_tuple(self, "step_counts", item_type=int)
         if not self.step_counts or min(self.step_counts) < 1:
             raise ValueError(f"step_counts must be integers >= 1, got {self.step_counts}")
@@ -231,6 +237,16 @@ def get_profile(profile: str | ReproProfile) -> ReproProfile:
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; known: {', '.join(PROFILES)}")
     return PROFILES[profile]
+
+
+def with_train_overrides(profile: ReproProfile, assignments) -> ReproProfile:
+    """A copy of ``profile`` with ``config.override`` assignments (``"train_steps=10000"``)
+    added to its ``budget_overrides``: a calibration attempt at another budget (issue 13: the
+    budget moves for every method at once, chosen from Diffusion Policy's runs only)."""
+    assignments = tuple(assignments)
+    if not assignments:
+        return profile
+    return dataclasses.replace(profile, budget_overrides=profile.budget_overrides + assignments)
 
 
 def with_knobs(profile: ReproProfile, assignments) -> ReproProfile:

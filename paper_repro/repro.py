@@ -19,7 +19,9 @@ Cache (``<root>/<profile>/``, ``<root>`` = ``io.cache_base()``)::
     evals/<task>/encoder-probe.csv   linear probe (diagnosis)  ensure_probe
 
 ``<task>`` is the task name, or ``<task>-<8 hex>`` (a hash of the knobs) when the profile sets
-non-default knobs for it, so a knob change never reuses demos, runs or evaluations. Each
+non-default knobs for it, so a knob change never reuses demos, runs or evaluations; runs and
+evaluations of a profile with extra training overrides (a calibration attempt at another
+budget) also hash those, so they never mix with the profile's own. Each
 ``ensure_*`` returns its path and does nothing when the artefact is there: ``train`` caches by
 config and dataset hash and resumes from its last checkpoint after a kill, ``evaluate``
 returns a CSV whose config columns and episode count match, a demo file is reused when its
@@ -69,12 +71,15 @@ def cache_root(profile: str | ReproProfile) -> Path:
     return cache_base() / get_profile(profile).name
 
 
-def task_dir(profile: ReproProfile, task: str) -> str:
-    """The task's cache name: ``task``, or ``task-<hash of its knobs>`` for non-default knobs."""
-    kn = profile.knobs_of(task)
-    if not kn:
+def task_dir(profile: ReproProfile, task: str, budget: bool = True) -> str:
+    """The task's cache name: ``task``, or ``task-<8 hex>`` (a hash of its non-default knobs
+    and, with ``budget``, of the profile's ``budget_overrides``); demos, features and the
+    encoder depend on the knobs only (``budget=False``)."""
+    kn, extra = profile.knobs_of(task), profile.budget_overrides if budget else ()
+    if not kn and not extra:
         return task
-    return f"{task}-{hashlib.sha256(json.dumps(kn, sort_keys=True).encode()).hexdigest()[:8]}"
+    key = {"knobs": kn, "train_overrides": list(extra)} if extra else kn
+    return f"{task}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 _REBUILT: set[Path] = set()
@@ -107,6 +112,12 @@ def _demos_match(path: Path, task: str, episodes: int, obs: str, knobs: dict) ->
             and args["env_kwargs"] == json.loads(json.dumps(expected["env_kwargs"])))
 
 
+def demos_path(profile: str | ReproProfile, task: str) -> Path:
+    """``demos/<task>.hdf5`` of the profile (keyed by the task's knobs only)."""
+    profile = get_profile(profile)
+    return cache_root(profile) / "demos" / f"{task_dir(profile, task, budget=False)}.hdf5"
+
+
 def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False, *,
                  recompute: bool = False) -> Path:
     """``demos/<task>.hdf5``: the profile's number of scripted demos of ``task`` (seed 0)."""
@@ -114,7 +125,7 @@ def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False,
 
     profile = get_profile(profile)
     profile.check_task(task)
-    path = cache_root(profile) / "demos" / f"{task_dir(profile, task)}.hdf5"
+    path = demos_path(profile, task)
     _recompute(path, recompute)
     n, obs, kn = profile.demos_of(task), profile.obs_of(task), profile.knobs_of(task)
     if not _demos_match(path, task, n, obs, kn):
@@ -133,13 +144,13 @@ def train_config(profile: str | ReproProfile, task: str, objective: str,
     if seed not in profile.seeds:
         raise ValueError(f"seed {seed!r} is not a seed of profile {profile.name!r}: "
                          f"{profile.seeds}")
-    dataset = cache_root(profile) / "demos" / f"{task_dir(profile, task)}.hdf5"
+    dataset = demos_path(profile, task)
     if profile.uses_encoder(task):  # policies train on the frozen encoder's cached features
         dataset = features_path(profile, task)
     fields = {"task": task, "dataset": str(dataset), "objective": objective, "seed": seed}
     return cfgs.override(cfgs.TRAIN[profile.train_preset],
                          [f"{k}={json.dumps(v)}" for k, v in fields.items()]
-                         + list(profile.train_overrides))
+                         + list(profile.train_overrides) + list(profile.budget_overrides))
 
 
 def run_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
@@ -205,7 +216,7 @@ def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = Fals
 def features_path(profile: str | ReproProfile, task: str) -> Path:
     """``features/<task>.hdf5``: the frozen encoder's features of the task's demos."""
     profile = get_profile(profile)
-    return cache_root(profile) / "features" / f"{task_dir(profile, task)}.hdf5"
+    return cache_root(profile) / "features" / f"{task_dir(profile, task, budget=False)}.hdf5"
 
 
 def ensure_features(profile: str | ReproProfile, task: str, progress: bool = False, *,
@@ -230,7 +241,8 @@ def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = Fa
     profile = get_profile(profile)
     encoder = ensure_encoder(profile, task, recompute=recompute)
     sha = pretrain.encoder_sha256(encoder)
-    path = cache_root(profile) / "evals" / task_dir(profile, task) / "encoder-probe.csv"
+    path = (cache_root(profile) / "evals" / task_dir(profile, task, budget=False)
+            / "encoder-probe.csv")
     _recompute(path, recompute)
     if path.is_file() and set(pd.read_csv(path)["encoder_sha256"]) == {sha}:
         return path

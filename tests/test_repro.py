@@ -322,3 +322,16 @@ def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
     fail = pd.read_csv(out / "calibration_failures_tiny.csv")
     assert fail["count"].sum() == p.eval_episodes and "git_sha" in fail
     assert fail.loc[fail["mode"] == "success", "count"].item() == cal["successes"].item()
+
+
+def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos():
+    p = profiles.with_train_overrides(tiny(), ["train_steps=7"])
+    assert p.budget_overrides == ("train_steps=7",)
+    assert repro.train_config(p, "lift", "meanflow", 0).train_steps == 7
+    assert repro.run_dir(p, "lift", "meanflow", 0) != repro.run_dir(tiny(), "lift", "meanflow", 0)
+    assert repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) != \
+        repro.eval_path(tiny(), "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0)
+    assert repro.demos_path(p, "lift") == repro.demos_path(tiny(), "lift")
+    assert profiles.with_train_overrides(tiny(), []) == tiny()
+    with pytest.raises(ValueError):
+        profiles.with_train_overrides(tiny(), ["no_such_field=1"])
