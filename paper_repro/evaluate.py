@@ -161,16 +161,37 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
             for j in range(n)]
 
 
-def _read_cached(path: Path, expected: dict, episodes: int) -> list[dict] | None:
+def expected_columns(cfg: EvalConfig, objective: str, sampling: cfgs.SamplingConfig,
+                     weights: str) -> dict:
+    """The config columns of every row of ``cfg``'s CSV: ``sampling`` resolved for the
+    policy, ``weights`` its ``weights_sha256`` (``seed_block`` only off the test block)."""
+    expected = {"task": cfg.task, "knobs": json.dumps(cfg.knobs, sort_keys=True),
+                "objective": objective, "sampler": sampling.sampler, "steps": sampling.steps,
+                "nfe": sampling.nfe, "alpha": sampling.alpha, "refine": sampling.refine,
+                "seed": cfg.seed, "batch_size": cfg.batch_size, "policy_sha256": weights}
+    if cfg.seed_block != "test":  # only off the test block, so cached test CSVs still match
+        expected["seed_block"] = cfg.seed_block
+    return expected
+
+
+def rows_match(rows: list[dict], expected: dict, cfg: EvalConfig) -> bool:
+    """Whether per-episode rows as read from a CSV (strings) are ``cfg``'s evaluation: every
+    config column equal to ``expected``, ``cfg.episodes`` rows, on ``cfg``'s seed block (a CSV
+    without the ``seed_block`` column may hold another block's episodes). The cache check."""
+    from paper_repro.envs import SEED_BLOCKS  # imports MuJoCo
+
+    first_seed = SEED_BLOCKS[cfg.seed_block]
+    return (len(rows) == cfg.episodes
+            and all(r.get(k) == str(v) for r in rows for k, v in expected.items())
+            and all(int(r["episode_seed"]) == first_seed + int(r["episode"]) for r in rows))
+
+
+def _read_cached(path: Path, expected: dict, cfg: EvalConfig) -> list[dict] | None:
     if not path.is_file():
         return None
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
-    if len(rows) != episodes:
-        return None
-    if any(r.get(k) != str(v) for r in rows for k, v in expected.items()):
-        return None
-    return rows
+    return rows if rows_match(rows, expected, cfg) else None
 
 
 def video_dir(out_csv: str | os.PathLike) -> Path:
@@ -245,20 +266,8 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
     policy = Policy.load(policy_path)
     sampling = policy.resolve(cfg.sampling)
     weights = json.loads((Path(policy_path) / "config.json").read_text())["weights_sha256"]
-    expected = {"task": cfg.task, "knobs": json.dumps(cfg.knobs, sort_keys=True),
-                "objective": policy.objective, "sampler": sampling.sampler,
-                "steps": sampling.steps, "nfe": sampling.nfe, "alpha": sampling.alpha,
-                "refine": sampling.refine, "seed": cfg.seed, "batch_size": cfg.batch_size,
-                "policy_sha256": weights}
-    if cfg.seed_block != "test":  # only off the test block, so cached test CSVs still match
-        expected["seed_block"] = cfg.seed_block
-    cached = _read_cached(out_csv, expected, cfg.episodes)
-    from paper_repro.envs import SEED_BLOCKS  # imports MuJoCo
-
-    first_seed = SEED_BLOCKS[cfg.seed_block]
-    if cached is not None and any(int(r["episode_seed"]) != first_seed + int(r["episode"])
-                                  for r in cached):
-        cached = None  # another seed block's episodes (a CSV without the seed_block column)
+    expected = expected_columns(cfg, policy.objective, sampling, weights)
+    cached = _read_cached(out_csv, expected, cfg)
     if cached is not None:
         if videos:  # the same batches, seeds and noise again: the same episodes, filmed
             from paper_repro.viz import video

@@ -13,6 +13,13 @@ camera encoders, ``repro.ensure_encoder``, and their linear probes: appends to
 profile other than ``full`` get the suffix ``_<profile>``. Each stage asks ``repro`` for its
 artefacts, so a killed stage resumes where it stopped.
 
+Committed evidence (``raw``): the ``train`` and ``eval`` stages first put the profile's raw
+files back into the cache (``raw.restore``); a run whose raw evaluations are committed is not
+trained (``raw.is_done``), nor one whose eval points the raw files answer
+(``repro.eval_from_raw``), unless ``--recompute``; once all of a run's eval points of the
+stage are done, this process writes the run's raw files (``raw.export_run``) under
+``<out_root>/results/raw/`` (``full``: the repository's, to commit).
+
 Scheduling (``--workers N``, default the machine's cores): a stage is a sequence of phases of
 independent jobs (demos, then trainings, then evaluations; calibration: demos, then one
 train-and-evaluate job per task), each phase run on N spawned processes of one torch thread
@@ -22,6 +29,7 @@ each (never more threads than cores), one progress line per finished job on stde
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import fcntl
 import json
@@ -35,7 +43,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from paper_repro import calibration, checkpoint, evaluate, io, provenance, repro
+from paper_repro import calibration, checkpoint, evaluate, io, provenance, raw, repro
 from paper_repro.io import out_root, save_table
 from paper_repro.profiles import (
     CALIBRATION,
@@ -165,7 +173,8 @@ def _append_rows(name: str, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
 def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
     """Write ``results/success_rates.csv`` (every cached evaluation of the profile's tasks at
     the profile's knobs, one row each, Wilson 95% intervals) and ``results/train_runs.csv``
-    (every finished run of them: final validation losses, training time), both with
+    (every finished run of them: final validation losses, training time; a run of the
+    profile not in the cache from its raw ``run.json``, ``raw.run_record``), both with
     provenance columns. Calibration attempts at other knobs live in other task directories
     and are left out (``results/calibration.csv`` has them)."""
     profile = get_profile(profile)
@@ -179,8 +188,15 @@ def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
     if evals:
         out["success_rates"] = save_table(pd.DataFrame(evals),
                                           _table_name(profile, "success_rates"), meta)
+    records = {p.parent.relative_to(root / "runs").as_posix(): p for d in dirs
+               for p in (root / "runs" / d).glob("*/seed*/run.json")}
+    for run in raw.profile_runs(profile):  # not cached: the committed record
+        name = repro.run_dir(profile, *run).relative_to(root / "runs").as_posix()
+        record = None if name in records else raw.run_record(profile, *run)
+        if record is not None:
+            records[name] = record
     runs = []
-    for path in (p for d in dirs for p in sorted((root / "runs" / d).glob("*/seed*/run.json"))):
+    for path in (records[k] for k in sorted(records, key=lambda k: k.split("/"))):
         run = checkpoint.migrate_key(json.loads(path.read_text()))
         runs.append({"task": run["task"], "objective": run["objective"],
                      "seed": run["config"]["seed"], "steps": run["config"]["train_steps"],
@@ -202,26 +218,33 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
-def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...]) -> list[tuple]:
+def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...],
+            recompute: bool = False) -> list[tuple]:
     """The stage's jobs as ordered phases ``(kind, [args, ...])``: the jobs of one phase are
     independent; a phase needs the artefacts of the phases before it (demos before the
-    trainings that read them, trainings before their evaluations)."""
-    demos = ("demos", [(t,) for t in tasks])
-    if stage == "demos":
-        return [demos]
-    encoded = [(t,) for t in tasks if profile.uses_encoder(t)]  # frozen-encoder tasks
-    if stage == "pretrain":
-        return [("pretrain", encoded)]
-    features = [demos, ("pretrain", encoded), ("features", encoded)]  # before any training
+    trainings that read them, trainings before their evaluations). Without ``recompute``,
+    runs the committed raw files stand in for are not trained, and the demos, encoders and
+    features of the ``train``/``eval`` stages are those of the tasks with runs to train."""
+
+    def inputs(of: tuple[str, ...]) -> list[tuple]:  # before any training
+        encoded = [(t,) for t in of if profile.uses_encoder(t)]  # frozen-encoder tasks
+        return [("demos", [(t,) for t in of]), ("pretrain", encoded), ("features", encoded)]
+
+    if stage in ("demos", "pretrain"):
+        return [inputs(tasks)[stage == "pretrain"]]
     if stage in ("features", "calibrate"):
-        return features + ([("calibrate", [(t,) for t in tasks])] if stage == "calibrate"
-                           else [])
+        return inputs(tasks) + ([("calibrate", [(t,) for t in tasks])] if stage == "calibrate"
+                                else [])
     runs = [(t, o, s) for t in tasks for o in profile.objectives_of(t) for s in profile.seeds]
+    points = repro.eval_points(profile, tasks) if stage == "eval" else []
     if stage == "train":
-        return [*features, ("run", runs)]
-    points = repro.eval_points(profile, tasks)
-    needed = {(p[0], p[1], p[6]) for p in points}
-    return [*features, ("run", [r for r in runs if r in needed]), ("eval", points)]
+        runs = [r for r in runs if recompute or not raw.is_done(profile, *r)]
+    else:
+        needed = {(p[0], p[1], p[6]) for p in points
+                  if recompute or not repro.eval_from_raw(profile, *p)}
+        runs = [r for r in runs if r in needed]
+    phases = [*inputs(tuple(t for t in tasks if any(r[0] == t for r in runs))), ("run", runs)]
+    return phases + ([("eval", points)] if stage == "eval" else [])
 
 
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
@@ -272,10 +295,11 @@ def _init_worker() -> None:
 
 
 def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int = 1,
-             progress: bool = True, recompute: bool = False) -> None:
+             progress: bool = True, recompute: bool = False, on_done=None) -> None:
     """Run independent ``repro`` jobs of one ``kind`` on ``workers`` processes (spawned, one
     torch thread each; ``workers = 1``: in this process). Prints one line per finished job
-    to stderr (headless-safe); the first failure cancels the jobs not started and raises."""
+    to stderr (headless-safe), then calls ``on_done(job)`` in this process; the first
+    failure cancels the jobs not started and raises."""
     if not jobs:
         return
     t0 = time.perf_counter()
@@ -284,6 +308,8 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
         if progress:
             print(f"[{kind} {i}/{len(jobs)}] {'/'.join(map(str, job))}: {seconds:.0f} s "
                   f"(elapsed {time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        if on_done is not None:
+            on_done(job)
 
     if workers == 1 or len(jobs) == 1:
         for i, job in enumerate(jobs, 1):
@@ -303,6 +329,19 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
+
+
+def _exporter(profile: ReproProfile, points: list[tuple]):
+    """``on_done`` of the eval points: ``raw.export_run`` of a run once its last point is
+    done (in this process)."""
+    left = collections.Counter((p[0], p[1], p[6]) for p in points)
+
+    def finished(point: tuple) -> None:
+        run = (point[0], point[1], point[6])
+        left[run] -= 1
+        if not left[run]:
+            raw.export_run(profile, *run)
+    return finished
 
 
 def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: bool = True,
@@ -326,8 +365,11 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
     if stage == "calibrate":
         tasks = _calibration_tasks(profile, tasks)
     t0 = time.perf_counter()
-    for kind, jobs in _phases(profile, stage, tasks):
-        run_jobs(profile, kind, jobs, workers, progress, recompute)
+    if stage in ("train", "eval"):
+        raw.restore(profile)
+    for kind, jobs in _phases(profile, stage, tasks, recompute):
+        run_jobs(profile, kind, jobs, workers, progress, recompute,
+                 _exporter(profile, jobs) if kind == "eval" else None)
     if stage == "eval":
         aggregate(profile)
     return {stage: round(time.perf_counter() - t0, 1)}

@@ -28,6 +28,13 @@ returns a CSV whose config columns and episode count match, a demo file is reuse
 recorded task, knobs, seed and demo count match. A killed stage therefore resumes where it
 stopped (an evaluation or demo file interrupted half-way is redone whole).
 
+Committed evidence (``raw``): while a run's weights are not in the cache (a new machine),
+``ensure_eval``, ``ensure_final_validation`` and ``ensure_alpha_validation`` take the CSV
+from the run's raw files under ``results/raw/`` when its rows fit the request (the same
+config columns, episode count and seed block as ``evaluate``'s cache check, with the raw
+file's one ``policy_sha256`` for the weights; the same alphas), without training; a request
+they do not cover trains the run as before, and from then on the cached weights decide.
+
 ``recompute=True`` (a keyword of every ``ensure_*``, passed on to the ``ensure_*`` calls it
 makes; the notebooks' ``RECOMPUTE`` parameter, ``paper-repro repro --recompute``): every
 artefact the call needs is deleted and rebuilt the first time it is asked for in the process
@@ -277,13 +284,51 @@ def eval_path(profile: str | ReproProfile, task: str, objective: str, sampler: s
     return folder / condition / f"{name}-n{episodes or profile.eval_episodes}.csv"
 
 
+def _eval_request(profile: ReproProfile, task: str, objective: str, sampler: str, steps: int,
+                  alpha: float, refine: str, seed: int, condition: str | None,
+                  knobs: dict | None, episodes: int | None,
+                  seed_block: str) -> tuple[cfgs.EvalConfig, Path]:
+    """The ``EvalConfig`` and cache path of one ``ensure_eval`` request."""
+    profile.check_task(task)
+    if (knobs or episodes) and condition is None:
+        raise ValueError("knobs and episodes of an evaluation need a condition name")
+    cfg = cfgs.EvalConfig(task=task, episodes=episodes or profile.eval_episodes,
+                          batch_size=profile.eval_batch,
+                          sampling=SamplingConfig(sampler, steps, alpha, refine), seed=seed,
+                          knobs=profile.knobs_of(task) | (knobs or {}), seed_block=seed_block)
+    return cfg, eval_path(profile, task, objective, sampler, steps, alpha, refine, seed,
+                          condition, episodes, seed_block)
+
+
+def eval_from_raw(profile: str | ReproProfile, task: str, objective: str, sampler: str,
+                  steps: int, alpha: float = samplers.DEFAULT_ALPHA,
+                  refine: str = samplers.DEFAULT_REFINE, seed: int = 0, *,
+                  condition: str | None = None, knobs: dict | None = None,
+                  episodes: int | None = None, seed_block: str = "test") -> Path | None:
+    """``ensure_eval``'s CSV when the run's committed raw evidence answers the request (it
+    is then put in the cache), else ``None``; never trains or rolls out. ``ensure_eval``
+    asks it first; ``pipeline`` trains only the runs of points it does not answer."""
+    from paper_repro import evaluate
+
+    profile = get_profile(profile)
+    cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
+                              condition, knobs, episodes, seed_block)
+    if _from_raw(profile, task, objective, seed, path, lambda rows: evaluate.rows_match(
+            rows, evaluate.expected_columns(cfg, objective, cfg.sampling.resolve(objective),
+                                            rows[0]["policy_sha256"]), cfg)):
+        return path
+    return None
+
+
 def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler: str,
                 steps: int, alpha: float = samplers.DEFAULT_ALPHA,
                 refine: str = samplers.DEFAULT_REFINE, seed: int = 0, quiet: bool = True, *,
                 condition: str | None = None, knobs: dict | None = None,
                 episodes: int | None = None, seed_block: str = "test",
                 recompute: bool = False) -> Path:
-    """The per-episode CSV of one evaluation point (the run is trained first if needed).
+    """The per-episode CSV of one evaluation point (the run is trained first if needed);
+    taken from the run's committed raw evidence (``eval_from_raw``) while the run's weights
+    are not cached, unless ``recompute``.
 
     ``condition``, ``knobs``, ``episodes``: a named test condition with extra task knobs on
     top of the profile's (e.g. ``condition="ood_pink", knobs={"color": "pink"}``) and its
@@ -293,15 +338,13 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
     from paper_repro import evaluate
 
     profile = get_profile(profile)
-    if (knobs or episodes) and condition is None:
-        raise ValueError("knobs and episodes of an evaluation need a condition name")
+    request = dict(condition=condition, knobs=knobs, episodes=episodes, seed_block=seed_block)
+    cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
+                              *request.values())
+    if not recompute and eval_from_raw(profile, task, objective, sampler, steps, alpha, refine,
+                                       seed, **request):
+        return path
     ensure_run(profile, task, objective, seed, recompute=recompute)
-    cfg = cfgs.EvalConfig(task=task, episodes=episodes or profile.eval_episodes,
-                          batch_size=profile.eval_batch,
-                          sampling=SamplingConfig(sampler, steps, alpha, refine), seed=seed,
-                          knobs=profile.knobs_of(task) | (knobs or {}), seed_block=seed_block)
-    path = eval_path(profile, task, objective, sampler, steps, alpha, refine, seed, condition,
-                     episodes, seed_block)
     _recompute(path, recompute)
     evaluate.evaluate(policy_dir(profile, task, objective, seed), cfg, path, quiet=quiet)
     return path
@@ -315,6 +358,20 @@ def _held_out(run: Path):
     cfg = cfgs.from_dict(cfgs.TrainConfig, record["config"])
     _, valid_eps, keys = data.load_splits(cfg)
     return Policy.load(run / checkpoint.POLICY_DIR), data.validation_batch(valid_eps, keys, cfg)
+
+
+def _from_raw(profile: ReproProfile, task: str, objective: str, seed: int, path: Path,
+              valid) -> bool:
+    """Whether the CSV ``path`` comes from the run's committed raw evidence (``raw.lookup``:
+    only while the run's weights are not cached) with rows ``valid(rows)`` for the request
+    (their one ``policy_sha256`` stands in for the weights); if so it is put in the cache."""
+    from paper_repro import raw
+
+    rows = raw.lookup(profile, task, objective, seed, path)
+    if rows is None or not valid(rows):
+        return False
+    raw.put(path, rows)
+    return True
 
 
 def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
@@ -331,9 +388,13 @@ def ensure_final_validation(profile: str | ReproProfile, task: str, objective: s
     from paper_repro import train
 
     profile = get_profile(profile)
-    run = ensure_run(profile, task, objective, seed, recompute=recompute)
     path = (cache_root(profile) / "evals" / task_dir(profile, task) / objective
             / f"val-windows-seed{seed}.csv")
+    if not recompute and _from_raw(profile, task, objective, seed, path, lambda rows: (
+            "episode" in rows[0] and {(r["task"], r["objective"], r["seed"]) for r in rows}
+            == {(task, objective, str(seed))})):
+        return path
+    run = ensure_run(profile, task, objective, seed, recompute=recompute)
     _recompute(path, recompute)
     if path.is_file():
         cached = pd.read_csv(path)
@@ -369,9 +430,13 @@ def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
 
     profile = get_profile(profile)
     samplers.check_refine(refine)
-    run = ensure_run(profile, task, "meanflow", seed, recompute=recompute)
     path = (cache_root(profile) / "evals" / task_dir(profile, task) / "meanflow"
             / f"val-alpha-{refine}-seed{seed}.csv")
+    if not recompute and _from_raw(profile, task, "meanflow", seed, path, lambda rows: (
+            "val_episodes" in rows[0] and {r["refine"] for r in rows} == {refine}
+            and sorted(float(r["alpha"]) for r in rows) == sorted(profile.alphas))):
+        return path
+    run = ensure_run(profile, task, "meanflow", seed, recompute=recompute)
     _recompute(path, recompute)
     if path.is_file():
         cached = pd.read_csv(path)
