@@ -43,7 +43,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from paper_repro import calibration, checkpoint, evaluate, io, provenance, raw, repro
+from paper_repro import calibration, checkpoint, evaluate, io, provenance, raw, repro, samplers
 from paper_repro.io import out_root, save_table
 from paper_repro.profiles import (
     CALIBRATION,
@@ -244,7 +244,10 @@ def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...],
                   if recompute or not repro.eval_from_raw(profile, *p)}
         runs = [r for r in runs if r in needed]
     phases = [*inputs(tuple(t for t in tasks if any(r[0] == t for r in runs))), ("run", runs)]
-    return phases + ([("eval", points)] if stage == "eval" else [])
+    if stage != "eval":
+        return phases
+    evaluated = list(dict.fromkeys((p[0], p[1], p[6]) for p in points))  # every run, once
+    return [*phases, ("eval", points), ("validation", evaluated)]
 
 
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
@@ -259,6 +262,12 @@ def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
         return [repro.run_dir(profile, *args)]
     if kind == "eval":
         return [repro.eval_path(profile, *args)]
+    if kind == "validation":
+        task, objective, seed = args
+        alphas = objective == "meanflow" and task in profile.sim_tasks
+        return [repro.validation_path(profile, *args)] + [
+            repro.validation_path(profile, task, objective, seed, r)
+            for r in (samplers.REFINE_MODES if alphas else ())]
     objective, sampler, steps = CALIBRATION
     seed = profile.seeds[0]
     return [repro.run_dir(profile, args[0], objective, seed),
@@ -284,9 +293,23 @@ def _do_job(profile: ReproProfile | dict, kind: str, args: tuple,
         repro.ensure_run(profile, *args, recompute=recompute)
     elif kind == "eval":
         repro.ensure_eval(profile, *args, recompute=recompute)
+    elif kind == "validation":
+        validate_run(profile, *args, recompute=recompute)
     else:
         calibrate_task(profile, *args, recompute=recompute)
     return time.perf_counter() - t0
+
+
+def validate_run(profile: ReproProfile, task: str, objective: str, seed: int,
+                 recompute: bool = False) -> None:
+    """The run's per-window validation losses (``repro.ensure_final_validation``; Fig. 1)
+    and, for a simulated MeanFlow run, HybridFlow's at every alpha and refine mode
+    (``repro.ensure_alpha_validation``; Fig. 4): the eval stage makes them, so the run's raw
+    files hold everything notebooks 02 and 03 read."""
+    repro.ensure_final_validation(profile, task, objective, seed, recompute=recompute)
+    if objective == "meanflow" and task in profile.sim_tasks:
+        for refine in samplers.REFINE_MODES:
+            repro.ensure_alpha_validation(profile, task, seed, refine, recompute=recompute)
 
 
 def _init_worker() -> None:
@@ -331,13 +354,13 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
             raise
 
 
-def _exporter(profile: ReproProfile, points: list[tuple]):
-    """``on_done`` of the eval points: ``raw.export_run`` of a run once its last point is
-    done (in this process)."""
-    left = collections.Counter((p[0], p[1], p[6]) for p in points)
+def _exporter(profile: ReproProfile, jobs: list[tuple]):
+    """``on_done`` of the eval and validation jobs (``(task, objective, ..., seed)``):
+    ``raw.export_run`` of a run once its last job is done (in this process)."""
+    left = collections.Counter((j[0], j[1], j[-1]) for j in jobs)
 
-    def finished(point: tuple) -> None:
-        run = (point[0], point[1], point[6])
+    def finished(job: tuple) -> None:
+        run = (job[0], job[1], job[-1])
         left[run] -= 1
         if not left[run]:
             raw.export_run(profile, *run)
@@ -367,9 +390,12 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
     t0 = time.perf_counter()
     if stage in ("train", "eval"):
         raw.restore(profile)
-    for kind, jobs in _phases(profile, stage, tasks, recompute):
+    phases = _phases(profile, stage, tasks, recompute)
+    exported = ("eval", "validation")
+    export = _exporter(profile, [j for kind, jobs in phases if kind in exported for j in jobs])
+    for kind, jobs in phases:
         run_jobs(profile, kind, jobs, workers, progress, recompute,
-                 _exporter(profile, jobs) if kind == "eval" else None)
+                 export if kind in exported else None)
     if stage == "eval":
         aggregate(profile)
     return {stage: round(time.perf_counter() - t0, 1)}

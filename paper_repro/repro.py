@@ -378,6 +378,16 @@ def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
     atomic_write(path, pd.DataFrame([r | meta for r in rows]).to_csv(index=False).encode())
 
 
+def validation_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
+                    refine: str | None = None) -> Path:
+    """The cache path of the run's per-window validation losses
+    (``ensure_final_validation``), or with ``refine`` of HybridFlow's alpha sweep
+    (``ensure_alpha_validation``)."""
+    profile = get_profile(profile)
+    name = f"val-windows-seed{seed}" if refine is None else f"val-alpha-{refine}-seed{seed}"
+    return cache_root(profile) / "evals" / task_dir(profile, task) / objective / f"{name}.csv"
+
+
 def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
                             seed: int, *, recompute: bool = False) -> Path:
     """``val-windows-seed<k>.csv``: the finished run's per-window validation MSE (one row per
@@ -388,8 +398,7 @@ def ensure_final_validation(profile: str | ReproProfile, task: str, objective: s
     from paper_repro import train
 
     profile = get_profile(profile)
-    path = (cache_root(profile) / "evals" / task_dir(profile, task) / objective
-            / f"val-windows-seed{seed}.csv")
+    path = validation_path(profile, task, objective, seed)
     if not recompute and _from_raw(profile, task, objective, seed, path, lambda rows: (
             "episode" in rows[0] and {(r["task"], r["objective"], r["seed"]) for r in rows}
             == {(task, objective, str(seed))})):
@@ -430,8 +439,7 @@ def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
 
     profile = get_profile(profile)
     samplers.check_refine(refine)
-    path = (cache_root(profile) / "evals" / task_dir(profile, task) / "meanflow"
-            / f"val-alpha-{refine}-seed{seed}.csv")
+    path = validation_path(profile, task, "meanflow", seed, refine)
     if not recompute and _from_raw(profile, task, "meanflow", seed, path, lambda rows: (
             "val_episodes" in rows[0] and {r["refine"] for r in rows} == {refine}
             and sorted(float(r["alpha"]) for r in rows) == sorted(profile.alphas))):

@@ -218,7 +218,42 @@ def test_binary_grip_never_half_closes_the_fingers():
                                    (True, 0.5, scene.FINGER_CLOSED),
                                    (False, 0.5, (scene.FINGER_OPEN + scene.FINGER_CLOSED) / 2)):
         env = envs.make("transport", binary_grip=binary)
-        assert env.grippers[0].ctrl(np.array([0, 0, 0.2, 0, grip]))[4] == pytest.approx(expected)
+        ctrl = env.grippers[0].ctrl(np.array([0, 0, 0.2, 0, grip]), 0.05)
+        assert ctrl[4] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("task", ["lift", "can", "square", "transport"])
+def test_velocity_limits_clamp_the_servo_targets(task):
+    """``max_speed`` / ``max_yaw_rate``: from the last targets (the reset pose) the position
+    target moves ``max_speed * dt`` along the line to the command, the yaw target
+    ``max_yaw_rate * dt``; a command within reach, or no limit, is taken as it is."""
+    limited = envs.make(task, max_speed=1.0, max_yaw_rate=2.0)
+    free = envs.make(task)
+    for env in (limited, free):
+        env.reset(seed=3)
+    g, dt = limited.grippers[0], 0.05
+    last = limited.data.ctrl[g.act].copy()  # joint targets: eef - home, yaw, fingers
+    far = np.array([*(g.home + last[:3] + [0.3, -0.4, 0.0]), last[3] - 1.0, 0.0])
+    ctrl = g.ctrl(far, dt)
+    assert ctrl[:3] - last[:3] == pytest.approx(np.array([0.3, -0.4, 0.0]) / 0.5 * 1.0 * dt)
+    assert ctrl[3] - last[3] == pytest.approx(-2.0 * dt)
+    near = np.array([*(g.home + last[:3] + [0.01, 0.0, -0.02]), last[3] + 0.05, 0.0])
+    assert g.ctrl(near, dt)[:4] == pytest.approx(near[:4] - [*g.home, 0.0])
+    assert free.grippers[0].ctrl(far, dt)[:4] == pytest.approx(far[:4] - [*g.home, 0.0])
+    with pytest.raises(ValueError, match="max_speed"):
+        envs.make(task, max_speed=0.0)
+
+
+def test_grip_force_scales_the_finger_servo():
+    from paper_repro.envs import scene
+
+    base, strong = envs.make("square"), envs.make("square", grip_force=3 * scene.FINGER_FORCE)
+    a = base.model.actuator("robot0_left_finger").id
+    weak, firm = base.model, strong.model
+    assert firm.actuator_gainprm[a, 0] == pytest.approx(3 * weak.actuator_gainprm[a, 0])
+    assert firm.actuator_forcerange[a] == pytest.approx(3 * weak.actuator_forcerange[a])
+    with pytest.raises(ValueError, match="grip_force"):
+        envs.make("square", grip_force=-1.0)
 
 
 def test_square_chamfer_is_a_frustum_on_the_peg():

@@ -190,14 +190,21 @@ def test_export_needs_evaluations():
 
 
 def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch):
-    p = tiny(objectives=("ddpm",))
+    p = tiny(objectives=("ddpm", "meanflow"))
     pipeline.run_stage(p, "eval", progress=False)
     assert raw.is_done(p, "lift", "ddpm", 0)
     results = raw.raw_root().parent
     table = pd.read_csv(results / "success_rates_tiny.csv")
     runs = pd.read_csv(results / "train_runs_tiny.csv")
+    # the eval stage also made what notebooks 02 and 03 read: the validation files are raw
+    val = {(o, r): pd.read_csv(repro.validation_path(p, "lift", o, 0, r))
+           for o, r in (("ddpm", None), ("meanflow", None), ("meanflow", "printed"))}
     _wipe(p)
     _forbid_training(monkeypatch)
+    for (o, r), frame in val.items():
+        path = (repro.ensure_final_validation(p, "lift", o, 0) if r is None
+                else repro.ensure_alpha_validation(p, "lift", 0, r))
+        pd.testing.assert_frame_equal(pd.read_csv(path), frame)
     pipeline.run_stage(p, "train", progress=False)  # done: nothing trained
     pipeline.run_stage(p, "eval", progress=False)
     again = pd.read_csv(results / "success_rates_tiny.csv")

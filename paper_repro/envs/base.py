@@ -116,6 +116,8 @@ class ManipulationEnv(dm_env.Environment):
         self._geom_ids: dict[str, tuple[int, ...]] = {}
         self._t = 0
         self._needs_reset = True
+        for g in self.grippers:  # rate limits read the last servo targets from the state
+            g.bind(self.data)
         self._bind()
         mujoco.mj_forward(self.model, self.data)
         self._obs_spec = {k: specs.Array(v.shape, v.dtype, name=k)
@@ -166,7 +168,7 @@ class ManipulationEnv(dm_env.Environment):
             return self.reset()
         a = self.validate_action(action)
         for i, g in enumerate(self.grippers):
-            self.data.ctrl[g.act] = g.ctrl(a[5 * i: 5 * i + 5])
+            self.data.ctrl[g.act] = g.ctrl(a[5 * i: 5 * i + 5], 1.0 / CONTROL_HZ)
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         self._t += 1
         success = self.is_success()

@@ -50,12 +50,10 @@ UPRIGHT_TOL = math.radians(20)  # rad, max tilt of a successfully placed can
 REST_SPEED = 0.05  # m/s, max can speed that counts as resting
 TIME_LIMIT = 12.0  # s (240 control steps)
 GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
-BINARY_GRIP = False  # grip >= 0.5 closes the fingers fully (no half-closed pads)
-GRIP_STEPS = 0  # binary grip: control steps of a full open <-> closed travel
 
 
 @dataclasses.dataclass(frozen=True)
-class CanKnobs:
+class CanKnobs(scene.GripperKnobs):
     can_radius: float = CAN_RADIUS
     can_half_height: float = CAN_HALF_HEIGHT
     source_half: float = SOURCE_HALF
@@ -64,8 +62,6 @@ class CanKnobs:
     start_margin: float = START_MARGIN
     upright_tol: float = UPRIGHT_TOL
     grasp_dwell: float = GRASP_DWELL
-    binary_grip: bool = BINARY_GRIP
-    grip_steps: int = GRIP_STEPS
     time_limit: float = TIME_LIMIT
 
 
@@ -86,13 +82,8 @@ class Can(base.ManipulationEnv):
             type="cylinder", size=(k.can_radius, k.can_half_height), density=500,
             rgba=(0.75, 0.75, 0.2, 1), condim=4, friction=(1.0, 0.01, 0.0005))])
         spec = scene.GripperSpec("robot0", home=(-0.1, 0.0, 0.22), low=(-0.25, -0.3, 0.015),
-                                 high=(0.25, 0.3, 0.35), binary_grip=k.binary_grip,
-                                 grip_steps=k.grip_steps)
+                                 high=(0.25, 0.3, 0.35), **k.gripper_args())
         return [scene.add_gripper(root, spec)]
-
-    def _bind(self):
-        for g in self.grippers:  # a rate-limited grip reads its last target from the state
-            g.bind(self.data)
 
     def _init_episode(self, rng):
         k = self.knobs

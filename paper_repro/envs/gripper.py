@@ -37,22 +37,37 @@ class Gripper:
         self.high = np.array([*spec.high, YAW_LIMIT, 1.0])
         self._data = None
 
-    def ctrl(self, action: np.ndarray) -> np.ndarray:
-        """Servo targets (6,) for an action ``(x, y, z, yaw, grip)`` (5,): the finger target
-        moves linearly from open (grip 0) to closed (grip 1), or, with the spec's
-        ``binary_grip``, jumps to closed at grip >= 0.5 (a command in between never half-closes
-        the fingers, as robosuite's grippers act on the command's sign)."""
-        grip = float(action[4] >= 0.5) if self.spec.binary_grip else action[4]
+    def ctrl(self, action: np.ndarray, dt: float) -> np.ndarray:
+        """Servo targets (6,) for an action ``(x, y, z, yaw, grip)`` (5,) held for ``dt`` s.
+
+        The finger target moves linearly from open (grip 0) to closed (grip 1), or, with the
+        spec's ``binary_grip``, jumps to closed at grip >= 0.5 (a command in between never
+        half-closes the fingers, as robosuite's grippers act on the command's sign), travelling
+        open <-> closed in ``grip_steps`` steps. With the spec's ``max_speed`` /
+        ``max_yaw_rate`` the position / yaw targets move from the last ones by at most
+        ``max_speed * dt`` (along the line to the commanded one) / ``max_yaw_rate * dt``, as a
+        robot's Cartesian velocity limits do. The last targets are read from the physics state
+        (``data.ctrl``), so replays through ``set_state`` stay exact."""
+        spec, prev = self.spec, self._data.ctrl[self.act]
+        grip = float(action[4] >= 0.5) if spec.binary_grip else action[4]
         q_finger = FINGER_OPEN - grip * (FINGER_OPEN - FINGER_CLOSED)
-        if self.spec.binary_grip and self.spec.grip_steps > 1 and self._data is not None:
-            prev = self._data.ctrl[self.act[4]]  # last target: in the physics state (replay)
-            rate = (FINGER_OPEN - FINGER_CLOSED) / self.spec.grip_steps
-            q_finger = prev + np.clip(q_finger - prev, -rate, rate)
-        return np.array([*(action[:3] - self.home), action[3], q_finger, q_finger])
+        if spec.binary_grip and spec.grip_steps > 1:
+            rate = (FINGER_OPEN - FINGER_CLOSED) / spec.grip_steps
+            q_finger = prev[4] + np.clip(q_finger - prev[4], -rate, rate)
+        pos, yaw = action[:3] - self.home, action[3]
+        if spec.max_speed is not None:
+            step = pos - prev[:3]
+            norm = np.linalg.norm(step)
+            if norm > spec.max_speed * dt:
+                pos = prev[:3] + step * (spec.max_speed * dt / norm)
+        if spec.max_yaw_rate is not None:
+            yaw = prev[3] + np.clip(yaw - prev[3], -spec.max_yaw_rate * dt,
+                                    spec.max_yaw_rate * dt)
+        return np.array([*pos, yaw, q_finger, q_finger])
 
     def bind(self, data) -> None:
-        """Give the gripper the episode's ``MjData`` (a rate-limited binary grip reads its
-        last finger target from ``data.ctrl``); tasks that use ``grip_steps`` call it."""
+        """Give the gripper the environment's ``MjData`` (the rate limits of ``ctrl`` read the
+        last servo targets from ``data.ctrl``); ``ManipulationEnv`` calls it once."""
         self._data = data
 
     def eef_pos(self, data) -> np.ndarray:

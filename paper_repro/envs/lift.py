@@ -29,7 +29,7 @@ TIME_LIMIT = 8.0  # s (160 control steps)
 
 
 @dataclasses.dataclass(frozen=True)
-class LiftKnobs:
+class LiftKnobs(scene.GripperKnobs):
     cube_half: float = CUBE_HALF
     cube_range: float = CUBE_RANGE
     lift_height: float = LIFT_HEIGHT
@@ -49,7 +49,7 @@ class Lift(base.ManipulationEnv):
         scene.add_free_body(root, "cube", [dict(type="box", size=(h, h, h),
                                                 rgba=(0.8, 0.15, 0.1, 1), density=800)])
         spec = scene.GripperSpec("robot0", home=(-0.1, 0.0, 0.2), low=(-0.25, -0.25, 0.015),
-                                 high=(0.25, 0.25, 0.35))
+                                 high=(0.25, 0.25, 0.35), **self.knobs.gripper_args())
         return [scene.add_gripper(root, spec)]
 
     def _init_episode(self, rng):

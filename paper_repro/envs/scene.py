@@ -108,6 +108,23 @@ def add_bin(root, name: str, center, inner_half, wall_height: float, wall=0.008,
 
 
 @dataclasses.dataclass(frozen=True)
+class GripperKnobs:
+    """The gripper knobs of every task (its ``Knobs`` subclass this; the defaults are the
+    gripper as first built): robosuite's binary grip and finger travel time, the grip force,
+    and the arm's Cartesian velocity limits (``GripperSpec``'s fields of the same names)."""
+
+    binary_grip: bool = False
+    grip_steps: int = 0
+    grip_force: float = FINGER_FORCE
+    max_speed: float | None = None
+    max_yaw_rate: float | None = None
+
+    def gripper_args(self) -> dict:
+        """These knobs as ``GripperSpec`` keyword arguments."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(GripperKnobs)}
+
+
+@dataclasses.dataclass(frozen=True)
 class GripperSpec:
     """Where a gripper lives and how far it may move (world frame, m / rad)."""
 
@@ -118,6 +135,18 @@ class GripperSpec:
     home_yaw: float = 0.0  # initial wrist yaw, rad
     binary_grip: bool = False  # grip >= 0.5 closes, < 0.5 opens (robosuite's sign semantics)
     grip_steps: int = 0  # binary grip: control steps of a full open <-> closed travel (0: one)
+    grip_force: float = FINGER_FORCE  # N per finger at most; the finger servo's kp and kv
+    # scale with it, so a closed grip squeezes grip_force / FINGER_FORCE times as hard
+    max_speed: float | None = None  # m/s, the eef target moves at most this fast (None: free)
+    max_yaw_rate: float | None = None  # rad/s, likewise the wrist yaw target
+
+    def __post_init__(self):
+        if not self.grip_force > 0:
+            raise ValueError(f"grip_force must be > 0 N, got {self.grip_force}")
+        for name in ("max_speed", "max_yaw_rate"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be > 0 or None, got {value}")
 
 
 def add_gripper(root, spec: GripperSpec, rgba=(0.2, 0.25, 0.3, 1)) -> GripperSpec:
@@ -154,9 +183,10 @@ def add_gripper(root, spec: GripperSpec, rgba=(0.2, 0.25, 0.3, 1)) -> GripperSpe
         fb.add("geom", name=f"{n}_{side}_pad", type="box", size=FINGER_HALF,
                pos=(0, sign * FINGER_HALF[1], 0), mass=0.03, rgba=(0.7, 0.7, 0.75, 1),
                friction=FINGER_FRICTION, condim=FINGER_CONDIM, priority=1)
-        root.actuator.add("position", name=f"{n}_{side}_finger", joint=j, kp=FINGER_KP,
-                          kv=FINGER_KV, ctrlrange=(FINGER_CLOSED, FINGER_OPEN),
-                          forcerange=(-FINGER_FORCE, FINGER_FORCE))
+        gain = spec.grip_force / FINGER_FORCE
+        root.actuator.add("position", name=f"{n}_{side}_finger", joint=j, kp=FINGER_KP * gain,
+                          kv=FINGER_KV * gain, ctrlrange=(FINGER_CLOSED, FINGER_OPEN),
+                          forcerange=(-spec.grip_force, spec.grip_force))
         fingers.append(fb)
     root.contact.add("exclude", body1=fingers[0], body2=fingers[1])
     return spec

@@ -57,12 +57,10 @@ NUT_Y_RANGE = (-0.12, 0.12)  # m, nut start y
 DOWN_HEIGHT = 0.03  # m, nut centre below this (and centred) = down around the peg
 TIME_LIMIT = 15.0  # s (300 control steps)
 GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
-BINARY_GRIP = False  # grip >= 0.5 closes the fingers fully (no half-closed pads)
-GRIP_STEPS = 0  # binary grip: control steps of a full open <-> closed travel
 
 
 @dataclasses.dataclass(frozen=True)
-class SquareKnobs:
+class SquareKnobs(scene.GripperKnobs):
     clearance: float = CLEARANCE
     chamfer: float = CHAMFER
     handle_half_height: float = HANDLE_HALF_HEIGHT
@@ -72,8 +70,6 @@ class SquareKnobs:
     nut_y_range: tuple[float, float] = NUT_Y_RANGE
     down_height: float = DOWN_HEIGHT
     grasp_dwell: float = GRASP_DWELL
-    binary_grip: bool = BINARY_GRIP
-    grip_steps: int = GRIP_STEPS
     time_limit: float = TIME_LIMIT
 
 
@@ -101,8 +97,7 @@ class Square(base.ManipulationEnv):
             g.update(rgba=(0.75, 0.45, 0.1, 1), density=500)
         scene.add_free_body(root, "nut", geoms)
         spec = scene.GripperSpec("robot0", home=(-0.05, 0.0, 0.22), low=(-0.3, -0.3, 0.015),
-                                 high=(0.3, 0.3, 0.35), binary_grip=k.binary_grip,
-                                 grip_steps=k.grip_steps)
+                                 high=(0.3, 0.3, 0.35), **k.gripper_args())
         return [scene.add_gripper(root, spec)]
 
     def _build_peg(self, root) -> None:
@@ -123,10 +118,6 @@ class Square(base.ManipulationEnv):
             root.asset.add("mesh", name="peg_tip", vertex=np.ravel(vertex).tolist())
             root.worldbody.add("geom", name="peg_tip", type="mesh", mesh="peg_tip",
                                pos=(*PEG_POS, body), rgba=grey)
-
-    def _bind(self):
-        for g in self.grippers:  # a rate-limited grip reads its last target from the state
-            g.bind(self.data)
 
     def _init_episode(self, rng):
         k = self.knobs

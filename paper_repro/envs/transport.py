@@ -59,12 +59,10 @@ REST_SPEED = 0.05  # m/s
 TIME_LIMIT = 20.0  # s (400 control steps)
 GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
 HANDOVER_OVERLAP = 0.0  # s, both grippers hold the bar before robot0 opens
-BINARY_GRIP = False  # grip >= 0.5 closes the fingers fully (no half-closed pads)
-GRIP_STEPS = 0  # binary grip: control steps of a full open <-> closed travel
 
 
 @dataclasses.dataclass(frozen=True)
-class TransportKnobs:
+class TransportKnobs(scene.GripperKnobs):
     bar_half: tuple[float, float, float] = BAR_HALF
     bar_x_range: tuple[float, float] = BAR_X_RANGE
     bar_y_range: tuple[float, float] = BAR_Y_RANGE
@@ -73,8 +71,6 @@ class TransportKnobs:
     bin_half: tuple[float, float] = BIN_HALF
     wall_height: float = WALL_HEIGHT
     grasp_dwell: float = GRASP_DWELL
-    binary_grip: bool = BINARY_GRIP
-    grip_steps: int = GRIP_STEPS
     handover_overlap: float = HANDOVER_OVERLAP
     time_limit: float = TIME_LIMIT
 
@@ -97,18 +93,14 @@ class Transport(base.ManipulationEnv):
         specs = [
             scene.GripperSpec("robot0", home=(-0.1, -0.3, 0.22), low=(-0.25, -0.45, 0.015),
                               high=(0.25, r, 0.35), home_yaw=math.pi / 2,
-                              binary_grip=k.binary_grip, grip_steps=k.grip_steps),
+                              **k.gripper_args()),
             scene.GripperSpec("robot1", home=(-0.1, 0.3, 0.22), low=(-0.25, -r, 0.015),
                               high=(0.25, 0.45, 0.35), home_yaw=-math.pi / 2,
-                              binary_grip=k.binary_grip, grip_steps=k.grip_steps),
+                              **k.gripper_args()),
         ]
         scene.add_gripper(root, specs[0], rgba=(0.2, 0.25, 0.3, 1))
         scene.add_gripper(root, specs[1], rgba=(0.3, 0.22, 0.2, 1))
         return specs
-
-    def _bind(self):
-        for g in self.grippers:  # a rate-limited grip reads its last target from the state
-            g.bind(self.data)
 
     def _init_episode(self, rng):
         k = self.knobs
