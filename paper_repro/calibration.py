@@ -25,6 +25,7 @@ import pandas as pd
 from paper_repro import provenance, repro, rng
 from paper_repro.config import SamplingConfig
 from paper_repro.envs.diagnostics import FAILURE_MODES, check_mode
+from paper_repro.evaluate import obs_mode
 from paper_repro.io import write_csv
 from paper_repro.profiles import CALIBRATION, ReproProfile, get_profile
 
@@ -90,8 +91,9 @@ def ensure_failures(profile: str | ReproProfile, task: str, seed: int = 0) -> Pa
 
     profile = get_profile(profile)
     objective, sampler, steps = CALIBRATION
-    run = repro.ensure_run(profile, task, objective, seed)
-    weights = json.loads((run / "policy" / "config.json").read_text())["weights_sha256"]
+    repro.ensure_run(profile, task, objective, seed)
+    policy_dir = repro.policy_dir(profile, task, objective, seed)  # cameras in, if encoded
+    weights = json.loads((policy_dir / "config.json").read_text())["weights_sha256"]
     knobs = json.dumps(profile.knobs_of(task), sort_keys=True)
     path = failures_path(profile, task, seed)
     if path.is_file():
@@ -99,10 +101,11 @@ def ensure_failures(profile: str | ReproProfile, task: str, seed: int = 0) -> Pa
         if (len(cached) == profile.eval_episodes and set(cached["policy_sha256"]) == {weights}
                 and set(cached["knobs"]) == {knobs}):
             return path
-    policy = Policy.load(run / "policy")
+    policy = Policy.load(policy_dir)
     sampling = policy.resolve(SamplingConfig(sampler, steps))
     n, batch = profile.eval_episodes, profile.eval_batch
-    environments = [envs.make(task, **profile.knobs_of(task)) for _ in range(min(batch, n))]
+    environments = [envs.make(task, obs=obs_mode(policy), **profile.knobs_of(task))
+                    for _ in range(min(batch, n))]
     t0, rows = time.perf_counter(), []
     for first in range(0, n, batch):  # the batches and noise of evaluate.evaluate
         ids = list(range(first, min(first + batch, n)))

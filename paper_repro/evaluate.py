@@ -213,14 +213,18 @@ def _batch_videos(environments: list, ids: list[int], seeds: list[int], videos: 
     return video.BatchVideos(environments, seeds, paths)
 
 
+def obs_mode(policy: Policy) -> str:
+    """The environments' ``obs`` mode a policy needs: ``"image"`` if it sees a camera."""
+    return "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
+
+
 def _roll_out(policy: Policy, cfg: EvalConfig, sampling, expected: dict, quiet: bool,
               film) -> tuple[list[dict], list[dict]]:
     """Every episode of ``cfg``, batch by batch: ``(rows, films)``; ``film(environments, ids,
     seeds)`` gives a batch's ``BatchVideos`` hook or None."""
     from paper_repro import envs
 
-    obs_mode = "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
-    environments = [envs.make(cfg.task, obs=obs_mode, **cfg.knobs)
+    environments = [envs.make(cfg.task, obs=obs_mode(policy), **cfg.knobs)
                     for _ in range(min(cfg.batch_size, cfg.episodes))]
     rows, films = [], []
     bar = progress.bar(total=cfg.episodes, desc=f"eval {sampling.sampler}", unit="ep",

@@ -14,6 +14,7 @@ from paper_repro.envs.diagnostics import FAILURE_MODES, check_mode, out_of_reach
 from paper_repro.policy import Policy
 
 SIM = ("lift", "can", "square", "transport")
+ALL = (*SIM, "pick_place_color", "fabric_fold")
 
 
 @pytest.fixture(scope="module")
@@ -70,16 +71,16 @@ def test_calibration_block_seeds_and_column(policy_dir, tmp_path):
 # --------------------------------------------------------------------------- phase signals
 
 
-@pytest.mark.parametrize("task", SIM)
+@pytest.mark.parametrize("task", ALL)
 def test_phase_signals_are_finite_floats(task):
     env = envs.make(task)
     env.reset(seed=0)
     sig = env.phase_signals()
     assert sig and all(isinstance(v, float) and np.isfinite(v) for v in sig.values())
-    assert sig["out_of_reach"] == 0.0
+    assert sig.get("out_of_reach", 0.0) == 0.0
 
 
-@pytest.mark.parametrize("task", SIM)
+@pytest.mark.parametrize("task", ALL)
 def test_the_expert_succeeds_and_an_idle_gripper_never_grasps(task):
     """Expert rollouts classify as success, holding still as no grasp, on unseen seeds."""
     env = envs.make(task)
@@ -178,6 +179,34 @@ def test_rollout_modes_match_the_evaluation(policy_dir, tmp_path):
     assert all(o["mode"] in FAILURE_MODES and "held" in o["final"] for o in out)
 
 
+def test_pick_place_color_failure_modes():
+    env = envs.make("pick_place_color")
+    lifted = dict(held=[1, 0], height=[0.05, 0.0], out_of_reach=[0, 0])
+    assert env.failure_mode(_trace(plate_dist=[0.2, 0.03], **lifted), False) \
+        == "misaligned_position"
+    assert env.failure_mode(_trace(plate_dist=[0.2, 0.15], **lifted), False) \
+        == "dropped_in_transit"
+    assert env.failure_mode(_trace(held=[1, 1], height=[0.05, 0.1], out_of_reach=[0, 0],
+                                   plate_dist=[0.2, 0.1]), False) == "timed_out"
+
+
+def test_fabric_fold_failure_modes():
+    env = envs.make("fabric_fold")
+    tol = env.knobs.fold_tol
+
+    def mode(held0, held1, fold_error):
+        return env.failure_mode(_trace(held0=held0, held1=held1, fold_error=fold_error,
+                                       top=[0.0] * len(held0)), False)
+    assert mode([0, 0], [0, 1], [0.1, 0.1]) == "no_grasp"
+    assert mode([1, 1], [0, 0], [0.1, 0.1]) == "no_handover"
+    assert mode([1, 1], [1, 1], [0.1, 0.05]) == "timed_out"
+    assert mode([1, 0], [1, 0], [0.1, 1.5 * tol]) == "misaligned_position"
+    assert mode([1, 0], [1, 0], [0.1, 3 * tol]) == "dropped_in_transit"
+
+
 def test_a_task_without_phase_signals_is_refused():
+    class Blind:
+        name = "blind"
+
     with pytest.raises(ValueError, match="no phase signals"):
-        calibration.TraceRecorder([envs.make("fabric_fold")])
+        calibration.TraceRecorder([Blind()])

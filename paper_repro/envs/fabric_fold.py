@@ -50,7 +50,7 @@ import math
 import mujoco
 import numpy as np
 
-from paper_repro.envs import base, primitives, scene
+from paper_repro.envs import base, diagnostics, primitives, scene
 
 CLOTH_COUNT = 5  # vertices per side (25 vertices, 75 dofs)
 CLOTH_SIZE = 0.18  # m, side length of the square cloth
@@ -268,6 +268,32 @@ class FabricFold(base.ManipulationEnv):
         if held[0] and held[1]:
             return "right_grasp"
         return "left_grasp" if held[0] else "initial"
+
+    def phase_signals(self) -> dict[str, float]:
+        """``held0`` / ``held1`` (each gripper holds a vertex), ``fold_error`` (m, the success
+        test's), ``top`` (highest vertex, m)."""
+        return {"held0": float(self.held_vertex(0) is not None),
+                "held1": float(self.held_vertex(1) is not None),
+                "fold_error": float(self.fold_error()),
+                "top": float(self.data.flexvert_xpos[:, 2].max())}
+
+    def failure_mode(self, trace, success: bool) -> str:
+        """Success; no grasp (robot0 never held its corner); no handover (the two grippers
+        never held both corners at once: the fold needs both); timed out (a gripper still
+        holds the cloth at the end); released folded to within twice ``fold_tol`` but not
+        within it, or not flat: misaligned position; released earlier: dropped in transit."""
+        if success:
+            return "success"
+        if not diagnostics.ever(trace, "held0"):
+            return "no_grasp"
+        both = (np.asarray(trace["held0"]) > 0) & (np.asarray(trace["held1"]) > 0)
+        if not both.any():
+            return "no_handover"
+        if diagnostics.last(trace, "held0") or diagnostics.last(trace, "held1"):
+            return "timed_out"
+        if diagnostics.last(trace, "fold_error") < 2 * self.knobs.fold_tol:
+            return "misaligned_position"
+        return "dropped_in_transit"
 
     def _object_obs(self):
         p = self.vertices()

@@ -40,7 +40,7 @@ import math
 import mujoco
 import numpy as np
 
-from paper_repro.envs import base, geometry, primitives, scene
+from paper_repro.envs import base, diagnostics, geometry, primitives, scene
 
 COLORS = {  # RGB in [0, 1]; pink differs from orange by ~0.8 in blue, from black by > 1
     "black": (0.06, 0.06, 0.06),
@@ -272,6 +272,28 @@ class PickPlaceColor(base.ManipulationEnv):
             return "initial"
         lifted = self.block_pose()[2] > BLOCK_HALF[2] + LIFT_CLEARANCE
         return "transport" if lifted else "grasp"
+
+    def phase_signals(self) -> dict[str, float]:
+        """``held`` (both pads on the block), ``height`` (block centre above its resting
+        height, m), ``plate_dist`` (block centre to plate centre, xy, m), ``out_of_reach``:
+        ``envs.diagnostics``."""
+        p = self.block_pose()
+        return {"held": float(self._held()), "height": p[2] - BLOCK_HALF[2],
+                "plate_dist": float(np.linalg.norm(p[:2] - self.plate_xy())),
+                "out_of_reach": float(diagnostics.out_of_reach(self, p[:2]))}
+
+    def failure_mode(self, trace, success: bool) -> str:
+        """Success; knocked off; no grasp (never held 1 cm up); timed out (held at the end);
+        on the plate (the block's centre over the white disc) but not placed:
+        misaligned position; elsewhere: dropped in transit."""
+        mode = diagnostics.shared_mode(trace, success)
+        if mode is not None:
+            return mode
+        if diagnostics.last(trace, "held"):
+            return "timed_out"
+        if diagnostics.last(trace, "plate_dist") < PLATE_RADIUS - PLATE_RIM:
+            return "misaligned_position"
+        return "dropped_in_transit"
 
     # -- expert ---------------------------------------------------------------------------
     def make_expert(self, rng):
