@@ -32,6 +32,7 @@ test: lint
 # git-ignored out/<profile>/ (notebooks/run.py, paper-repro claims --profile).
 repro: install
 	$(BIN)/python notebooks/run.py --profile $(PROFILE)
+	$(BIN)/paper-repro repro --profile $(PROFILE) --stage export
 	$(BIN)/paper-repro claims --profile $(PROFILE) $(if $(filter full,$(PROFILE)),--readme)
 
 lock:

@@ -9,7 +9,9 @@ Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the calibration seeds: 
 camera encoders, ``repro.ensure_encoder``, and their linear probes: appends to
 ``results/encoder_probe.csv``), ``features`` (each demo file's cached features,
 ``repro.ensure_features``), ``train``, ``eval`` (then aggregates
-``results/success_rates.csv`` and ``results/train_runs.csv``), ``all``. Results tables of a
+``results/success_rates.csv`` and ``results/train_runs.csv``), ``export`` (every run's raw
+files from the cache, ``raw.export_profile``: ``make repro`` runs it after the notebooks,
+which add Table 1's conditions), ``all``. Results tables of a
 profile other than ``full`` get the suffix ``_<profile>``. Each stage asks ``repro`` for its
 artefacts, so a killed stage resumes where it stopped.
 
@@ -54,7 +56,7 @@ from paper_repro.profiles import (
     with_train_overrides,
 )
 
-STAGES = ("calibrate", "demos", "pretrain", "features", "train", "eval", "all")
+STAGES = ("calibrate", "demos", "pretrain", "features", "train", "eval", "export", "all")
 
 
 def _table_name(profile: ReproProfile, base: str) -> str:
@@ -388,6 +390,11 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
     if stage == "calibrate":
         tasks = _calibration_tasks(profile, tasks)
     t0 = time.perf_counter()
+    if stage == "export":
+        files = raw.export_profile(profile)
+        if progress:
+            print(f"[export] {len(files)} raw files under {raw.raw_root()}", file=sys.stderr)
+        return {stage: round(time.perf_counter() - t0, 1)}
     if stage in ("train", "eval"):
         raw.restore(profile)
     phases = _phases(profile, stage, tasks, recompute)

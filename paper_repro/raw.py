@@ -299,6 +299,15 @@ def profile_runs(profile: str | ReproProfile) -> list[tuple[str, str, int]]:
             for s in profile.seeds]
 
 
+def export_profile(profile: str | ReproProfile) -> list[Path]:
+    """``export_run`` of every run of the profile with evaluation CSVs in the cache (after
+    the notebooks, which add e.g. Table 1's conditions: ``paper-repro repro --stage export``,
+    ``make repro``); returns the files written or already current."""
+    profile = get_profile(profile)
+    return [f for run in profile_runs(profile)
+            if _cached_csvs(profile, *run, EVALS) for f in export_run(profile, *run)]
+
+
 def restore(profile: str | ReproProfile) -> int:
     """Write every cached CSV the profile's raw files hold into the cache where the cache
     lacks it or holds other content; returns how many files were written. Raw files of

@@ -182,6 +182,18 @@ def test_export_is_byte_deterministic_and_survives_a_round_trip():
     assert [f.read_bytes() for f in files] == first
 
 
+def test_the_export_stage_writes_every_evaluated_run():
+    p = tiny(objectives=("ddpm", "meanflow"))
+    repro.ensure_eval(p, *POINT, **CONDITION)  # a notebook's condition: meanflow only
+    assert pipeline.run_stage(p, "export", progress=False).keys() == {"export"}
+    assert raw.is_done(p, "lift", "meanflow", 0) and not raw.is_done(p, "lift", "ddpm", 0)
+    assert "short/" in raw_text(raw.raw_path(p, "lift", "meanflow", 0, raw.EVALS))
+
+
+def raw_text(path) -> str:
+    return gzip.decompress(path.read_bytes()).decode()
+
+
 def test_export_needs_evaluations():
     p = tiny()
     repro.ensure_final_validation(p, "lift", "meanflow", 0)

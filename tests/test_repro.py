@@ -276,7 +276,7 @@ def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
 
 def test_run_stage_rejects_unknown_stages_and_tasks():
     assert pipeline.STAGES == ("calibrate", "demos", "pretrain", "features", "train", "eval",
-                               "all")
+                               "export", "all")
     with pytest.raises(ValueError, match="unknown stage 'nope'"):
         pipeline.run_stage(tiny(), "nope")
     with pytest.raises(ValueError, match="unknown task 'can'"):
