@@ -258,6 +258,7 @@ class Normalizer(nn.Module):
             for n in self._NAMES:
                 module.register_buffer(n, torch.as_tensor(p[n], dtype=torch.float32).clone())
             self.fields[key] = module
+        self._affine_cache: dict[tuple[str, ...], tuple] = {}  # see ``affine``
 
     @classmethod
     def fit(cls, episodes: Sequence[dict], obs_keys: Sequence[str]) -> Normalizer:
@@ -310,6 +311,33 @@ class Normalizer(nn.Module):
     def normalize_obs(self, obs: Mapping[str, torch.Tensor | np.ndarray]) -> dict:
         """Normalise every key of an observation dict."""
         return {k: self.normalize(k, v) for k, v in obs.items()}
+
+    def affine(self, keys: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scale, offset)`` of the fields ``keys`` concatenated over their last dimension:
+        ``x * scale + offset`` normalises the concatenation of those fields in one op, with the
+        values ``normalize`` gives each part (elementwise, so bit for bit). One key: its own
+        buffers. Several: the concatenation is cached and rebuilt whenever one of its buffers
+        was replaced (``.to``, assignment) or changed in place (``load_state_dict``,
+        ``copy_``): every call compares their identities and version counters (~1 us, where
+        fetching and concatenating them costs ~10 us)."""
+        mods = self._modules["fields"]._modules  # without nn.Module.__getattr__ (~1 us each)
+        try:
+            bufs = [(mods[k]._buffers["scale"], mods[k]._buffers["offset"]) for k in keys]
+        except KeyError:
+            bufs = [(self._field(k).scale, self._field(k).offset) for k in keys]
+        if len(bufs) == 1:
+            return bufs[0]
+        hit = self._affine_cache.get(keys)
+        if hit is not None:
+            sources, versions, value = hit
+            if all(a is s and b is o for (a, b), (s, o) in zip(bufs, sources, strict=True)) and (
+                    versions == [(s._version, o._version) for s, o in bufs]):
+                return value
+        with torch.inference_mode(False):  # normal tensors, even when first asked in inference
+            value = (torch.cat([s for s, _ in bufs]), torch.cat([o for _, o in bufs]))
+        if not any(s.is_inference() or o.is_inference() for s, o in bufs):  # else: no versions
+            self._affine_cache[keys] = (bufs, [(s._version, o._version) for s, o in bufs], value)
+        return value
 
 
 def _limits(x: np.ndarray) -> dict[str, torch.Tensor]:

@@ -92,8 +92,13 @@ class LowDimEncoder(nn.Module):
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Args: obs: ``{key: (B, To, D_k)}`` normalised. Returns: ``(B, cond_dim)``."""
-        x = torch.cat([obs[k] for k in self.obs_shapes], dim=-1)
-        return self.mlp(x.flatten(1))
+        return self.encode_concat(torch.cat([obs[k] for k in self.obs_shapes], dim=-1))
+
+    def encode_concat(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward`` from the keys already concatenated: ``(B, To, sum D_k) -> (B,
+        cond_dim)`` (``Policy`` normalises the concatenation in one op and starts here)."""
+        x, mlp = x.flatten(1), self._modules["mlp"]
+        return mlp(x) if len(mlp) else x  # an empty Sequential returns x itself
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,6 +9,12 @@ Shapes: ``B`` batch (or environments), ``To = n_obs_steps``, ``H = chunk_horizon
 - ``predict_action_chunk(obs, sampling=None)``: ``z1 ~ N(0, I)`` (from ``generator`` if
   given), then ``samplers.sample`` under the policy's ``SamplingConfig`` or the one given (the
   network is called exactly ``sampling.nfe`` times, twice for ``hybridflow``) and unnormalise.
+  Its fixed cost per chunk is kept small (issue 17): the observations are checked once (the
+  low-dim keys normalised by one affine map over their concatenation, whose finiteness is
+  one reduction; an error still names the key), and the sampler's core
+  (``samplers._sample``) does not re-check the noise the policy drew nor the cond its encoder
+  computed; the results are bit for bit those of the public functions
+  (``tests/test_perf_equivalence.py``).
 - ``select_action(obs)``: receding horizon as Diffusion Policy. The policy keeps the last
   ``To`` observations (the first one repeated after ``reset()``), predicts a chunk when its
   action queue is empty and executes actions ``[To - 1, To - 1 + n_action_steps)`` of it:
@@ -34,7 +40,7 @@ from torch import nn
 from paper_repro import __version__, checkpoint, losses, nets, samplers
 from paper_repro.config import SamplingConfig
 from paper_repro.data import Normalizer
-from paper_repro.encoders import default_encoder, make_encoder
+from paper_repro.encoders import LowDimEncoder, default_encoder, make_encoder
 
 CHECKPOINT_FORMAT = checkpoint.POLICY_FORMAT
 
@@ -92,6 +98,7 @@ class Policy(nn.Module):
         if sampling is not None and not isinstance(sampling, SamplingConfig):
             raise TypeError(f"sampling must be a config.SamplingConfig, got {sampling!r}")
         self.sampling = (sampling or SamplingConfig()).resolve(objective)
+        self._plan: tuple | None = None  # see ``_obs_plan``
         self.reset()
 
     def resolve(self, sampling: SamplingConfig | None) -> SamplingConfig:
@@ -143,7 +150,7 @@ class Policy(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return self.normalizer.fields["action"].scale.device
+        return self._modules["normalizer"].affine(("action",))[0].device
 
     @property
     def config(self) -> dict:
@@ -164,8 +171,12 @@ class Policy(nn.Module):
 
     # ------------------------------------------------------------------ validation
 
-    def _check_obs(self, obs: Mapping, steps: int | None) -> tuple[dict[str, torch.Tensor], int]:
-        """Check and move ``{key: (B, [steps,] *shape)}`` to the device; returns (obs, B)."""
+    def _check_obs(self, obs: Mapping, steps: int | None,
+                   finite: bool = True) -> tuple[dict[str, torch.Tensor], int]:
+        """Check and move ``{key: (B, [steps,] *shape)}`` to the device; returns (obs, B).
+
+        ``finite=False`` leaves the NaN / inf check to the caller: ``predict_action_chunk``
+        does it in ``_encode``, once on the normalised low-dim keys together."""
         if not isinstance(obs, Mapping):
             raise TypeError(f"obs must be a dict of arrays, got {type(obs).__name__}")
         missing = [k for k in self.obs_shapes if k not in obs]
@@ -183,7 +194,7 @@ class Policy(nn.Module):
                     f"obs[{key!r}] has batch {value.shape[0]}, other keys have {batch}"
                 )
             batch = value.shape[0]
-            if value.is_floating_point() and not torch.isfinite(value).all():
+            if finite and value.is_floating_point() and not samplers.all_finite(value):
                 raise ValueError(f"obs[{key!r}] contains NaN or inf")
             out[key] = value.to(device)
         if not batch:
@@ -248,32 +259,99 @@ class Policy(nn.Module):
             ``torch.inference_mode`` and restores the previous mode.
         """
         sampling = self.sampling if sampling is None else self.resolve(sampling)
-        obs, b = self._check_obs(obs, self.n_obs_steps)
+        obs, b = self._check_obs(obs, self.n_obs_steps, finite=False)  # finite: in _encode
         shape = (b, self.chunk_horizon, self.action_dim)
-        noise_device = self.device if generator is None else generator.device
+        mods = self._modules  # the submodules without nn.Module.__getattr__ (~1 us a lookup)
+        scale, offset = mods["normalizer"].affine(("action",))
+        device = scale.device
+        noise_device = device if generator is None else generator.device
         was_training = self.training
         if was_training:  # a mode switch walks every submodule: skip it when already eval
             self.eval()
         try:
             with torch.inference_mode():
-                cond = self.encoder(self.normalizer.normalize_obs(obs))
-                z1 = torch.randn(shape, generator=generator, device=noise_device).to(self.device)
-                out = samplers.sample(sampling.sampler, self.net, z1, cond, steps=sampling.steps,
-                                      alpha=sampling.alpha, refine=sampling.refine,
-                                      return_intermediates=return_intermediates)
+                cond = self._encode(obs)
+                z1 = torch.randn(shape, generator=generator, device=noise_device).to(device)
+                # z1 is our own draw and cond comes from checked observations: the sampler's
+                # core runs without re-checking them (samplers.sample checks for the others)
+                out = samplers._sample(sampling.sampler, mods["net"], z1, cond, sampling.steps,
+                                       sampling.alpha, sampling.refine, return_intermediates)
+
+                def unnormalize(y):  # Normalizer.unnormalize("action", y), buffers at hand
+                    return (y.to(device=device, dtype=torch.float32) - offset) / scale
+
                 if not return_intermediates:
-                    return self.normalizer.unnormalize("action", out)
+                    return unnormalize(out)
                 x, states = out
-                return self.normalizer.unnormalize("action", x), {
-                    k: self.normalizer.unnormalize("action", z) for k, z in states.items()}
+                return unnormalize(x), {k: unnormalize(z) for k, z in states.items()}
         finally:
             if was_training:
                 self.train()
 
+    def _obs_plan(self) -> tuple:
+        """``(normalizer, encoder, low-dim keys, their widths, other keys, fused)`` for
+        ``_encode``, made once per normalizer and encoder: the low-dim keys are the ``(D,)``
+        keys whose normalizer field is ``(D,)`` too (so their fields concatenate); ``fused``:
+        the encoder is the plain ``LowDimEncoder`` of exactly those keys, so the normalised
+        concatenation is its input."""
+        mods, plan = self._modules, self._plan
+        norm, enc = mods["normalizer"], mods["encoder"]
+        if plan is not None and plan[0] is norm and plan[1] is enc:
+            return plan
+        lowdim = tuple(k for k, shape in self.obs_shapes.items() if len(shape) == 1
+                       and tuple(norm.fields[k].scale.shape) == shape)
+        other = tuple(k for k in self.obs_shapes if k not in lowdim)
+        fused = (type(enc) is LowDimEncoder and not other and tuple(enc.obs_shapes) == lowdim)
+        widths = tuple(self.obs_shapes[k][0] for k in lowdim)
+        self._plan = (norm, enc, lowdim, widths, other, fused)  # a tuple: no submodules
+        return self._plan
+
+    def _encode(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``encoder(normalizer.normalize_obs(obs))`` of ``_check_obs(..., finite=False)``
+        output, bit for bit, and the NaN / inf check of the observations: the low-dim keys
+        are normalised with one affine map over their concatenation and checked in one
+        reduction (``samplers.all_finite``); only when that fails are the keys checked one by
+        one, for the error that names the key. Float images are checked key by key."""
+        normalizer, encoder, lowdim, widths, other, fused = self._obs_plan()
+        nobs = {}
+        if lowdim:
+            xs = [obs[k] if obs[k].dtype is torch.float32 else obs[k].float() for k in lowdim]
+            scale, offset = normalizer.affine(lowdim)
+            y = (xs[0] if len(xs) == 1 else torch.cat(xs, dim=-1)) * scale + offset
+            if not samplers.all_finite(y):
+                self._raise_non_finite(obs, lowdim, widths, y)
+            if fused and not (encoder._forward_hooks or encoder._forward_pre_hooks
+                              or nn.modules.module._global_forward_hooks
+                              or nn.modules.module._global_forward_pre_hooks):
+                return encoder.encode_concat(y)  # what forward computes from the parts
+            start = 0
+            for k, width in zip(lowdim, widths, strict=True):
+                nobs[k] = y[..., start : start + width]
+                start += width
+        for k in other:
+            value = obs[k]
+            if value.is_floating_point() and not samplers.all_finite(value):
+                raise ValueError(f"obs[{k!r}] contains NaN or inf")
+            nobs[k] = normalizer.normalize(k, value)
+        return encoder(nobs)
+
+    @staticmethod
+    def _raise_non_finite(obs, keys, widths, y) -> None:
+        """The error for a non-finite normalised concatenation ``y`` of ``keys`` (or nothing:
+        only the finiteness check's sum overflowed)."""
+        for k in keys:
+            if obs[k].is_floating_point() and not torch.isfinite(obs[k]).all():
+                raise ValueError(f"obs[{k!r}] contains NaN or inf")
+        start = 0
+        for k, width in zip(keys, widths, strict=True):
+            if not torch.isfinite(y[..., start : start + width]).all():
+                raise ValueError(f"obs[{k!r}] is finite but overflows float32 once normalised")
+            start += width
+
     def reset(self) -> None:
         """Forget the observation history and the action queue (call at episode start)."""
-        self._history: dict[str, torch.Tensor] | None = None
-        self._queue: torch.Tensor | None = None
+        self._history: dict[str, list[torch.Tensor]] | None = None  # see select_action
+        self._queue: np.ndarray | None = None  # (N, actions left, Da) of the current chunk
 
     def select_action(self, obs: Mapping, generator: torch.Generator | None = None,
                       sampling: SamplingConfig | None = None,
@@ -298,33 +376,31 @@ class Policy(nn.Module):
         first = next(iter(self.obs_shapes))
         batched = first in obs and np.ndim(obs[first]) == len(self.obs_shapes[first]) + 1
         if not batched:
-            obs = {k: _as_tensor(v)[None] for k, v in obs.items() if k in self.obs_shapes}
+            obs = {k: obs[k][None] if torch.is_tensor(obs[k]) else _as_tensor(
+                np.asarray(obs[k])[None]) for k in self.obs_shapes if k in obs}
         current, n = self._check_obs(obs, None)
-        n_history = None if self._history is None else self._history[first].shape[0]
-        if n_history is None:
-            self._history = {
-                k: v[:, None].expand(-1, self.n_obs_steps, *v.shape[1:]).clone()
-                for k, v in current.items()
-            }
-        elif n_history != n:
+        # per key the last n_obs_steps observations, oldest first, as copies (callers may reuse
+        # their buffers); stacked into (N, To, ...) only when a chunk is predicted. Plain
+        # attributes, written past nn.Module.__setattr__ (~6 us a call).
+        history, state = self._history, self.__dict__
+        if history is None:  # the first observation, repeated
+            state["_history"] = {k: [v.clone()] * self.n_obs_steps for k, v in current.items()}
+        elif (n_history := history[first][-1].shape[0]) != n:
             raise ValueError(
                 f"obs has {n} environments but the history has {n_history}; call reset() first"
             )
         else:
-            self._history = {
-                k: torch.cat([h[:, 1:], current[k][:, None]], dim=1)
-                for k, h in self._history.items()
-            }
+            state["_history"] = {k: [*h[1:], current[k].clone()] for k, h in history.items()}
         states = None
         if self._queue is None or self._queue.shape[1] == 0:
-            chunk = self.predict_action_chunk(self._history, sampling, generator,
-                                              return_intermediates)
+            window = {k: torch.stack(h, dim=1) for k, h in self._history.items()}
+            chunk = self.predict_action_chunk(window, sampling, generator, return_intermediates)
             if return_intermediates:
                 chunk, states = chunk
-            start = self.n_obs_steps - 1
-            self._queue = chunk[:, start : start + self.n_action_steps]
-        action, self._queue = self._queue[:, 0], self._queue[:, 1:]
-        action = action.cpu().numpy().astype(np.float32)
+            start = self.n_obs_steps - 1  # the executed actions, to the host once per chunk
+            state["_queue"] = chunk[:, start : start + self.n_action_steps].cpu().numpy()
+        queue = self._queue
+        action, state["_queue"] = queue[:, 0].astype(np.float32), queue[:, 1:]  # a copy
         action = action if batched else action[0]
         return (action, states) if return_intermediates else action
 

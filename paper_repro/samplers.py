@@ -29,11 +29,18 @@ ordered dict ``label -> z`` of the intermediate states (HybridFlow's ``x_coarse`
 ``ODESolver.sample(return_intermediates=...)``.
 
 ``SAMPLERS`` maps names to ``SamplerSpec``s (function, NFE, default steps, the step rule);
-``sample(name, ...)`` is the validated entry point. Which samplers fit which training
-objective is the objective's business: ``losses.OBJECTIVES[name].samplers``.
+``sample(name, ...)`` is the validated entry point. Each public sampler checks ``z1`` and
+``cond`` (types, shapes, finiteness), then runs its private core (``_hybridflow``, ...);
+``_sample`` runs the cores directly for ``Policy``, which draws ``z1`` itself and computes
+``cond`` from observations it has validated (the step rule, ``alpha`` and ``refine`` are
+still checked there, and a non-finite output still raises ``FloatingPointError``). Which
+samplers fit which training objective is the objective's business:
+``losses.OBJECTIVES[name].samplers``.
 
-To add a sampler: write the function here (imitate ``euler``), add its ``SamplerSpec`` to
-``SAMPLERS``, and list it in the ``samplers`` of the objectives whose networks it fits.
+To add a sampler: write the function here (imitate ``euler``: the public function checks
+its inputs, its private core, listed in ``_CORES``, does the work; without a core ``_sample``
+falls back to the public function), add its ``SamplerSpec`` to ``SAMPLERS``, and list it in
+the ``samplers`` of the objectives whose networks it fits.
 """
 
 from __future__ import annotations
@@ -76,7 +83,7 @@ def _check_inputs(z1, cond):
                         + (f" of dtype {z1.dtype}" if isinstance(z1, torch.Tensor) else ""))
     if z1.ndim < 2 or z1.shape[0] == 0:
         raise ValueError(f"z1 must be (B, H, Da) (or (B, D)) with B > 0, got {tuple(z1.shape)}")
-    if not torch.isfinite(z1).all():
+    if not all_finite(z1):
         raise ValueError("z1 contains NaN or inf")
     if cond is not None:
         if not isinstance(cond, torch.Tensor):
@@ -84,8 +91,17 @@ def _check_inputs(z1, cond):
         if cond.ndim < 2 or cond.shape[0] != z1.shape[0]:
             raise ValueError(f"cond must be (B, Dc) with B = {z1.shape[0]} (z1's batch), "
                              f"got {tuple(cond.shape)}")
-        if not torch.isfinite(cond).all():
+        if not all_finite(cond):
             raise ValueError("cond contains NaN or inf")
+
+
+def all_finite(x: torch.Tensor) -> bool:
+    """Whether every element of ``x`` is finite; exact, and one reduction when it is: a NaN
+    or inf makes the sum non-finite, and only then (or when the sum of finite values
+    overflows) the elementwise ``torch.isfinite`` decides."""
+    if x.is_floating_point() and math.isfinite(x.sum().item()):
+        return True
+    return bool(torch.isfinite(x).all())
 
 
 def check_alpha(alpha) -> float:
@@ -101,17 +117,33 @@ def check_refine(refine) -> str:
     return refine
 
 
+_TIMES: dict[tuple, torch.Tensor] = {}  # (B, value, sign, dtype, device) -> (B,) of value
+_TIMES_MAX = 4096
+
+
+def _time(z: torch.Tensor, value: float) -> torch.Tensor:
+    """``z.new_full((B,), value)``, made once per batch size, value, dtype and device: the
+    samplers call the network at the same few times chunk after chunk (the networks read
+    ``r`` and ``t``, never write them)."""
+    key = (z.shape[0], value, math.copysign(1.0, value), z.dtype, z.device)  # 0.0 != -0.0
+    t = _TIMES.get(key)
+    if t is None:
+        if len(_TIMES) >= _TIMES_MAX:
+            _TIMES.clear()
+        t = _TIMES[key] = z.new_full((z.shape[0],), value)
+    return t
+
+
 def _call(net, z, r: float, t: float, cond):
     """One network evaluation at scalar times ``r, t`` broadcast to the batch."""
-    b = z.shape[0]
-    out = net(z, z.new_full((b,), r), z.new_full((b,), t), cond)
+    out = net(z, _time(z, r), _time(z, t), cond)
     if out.shape != z.shape:
         raise ValueError(f"net returned shape {tuple(out.shape)}, expected {tuple(z.shape)}")
     return out
 
 
 def _finite(x: torch.Tensor, name: str) -> torch.Tensor:
-    if not torch.isfinite(x).all():
+    if not all_finite(x):
         raise FloatingPointError(f"{name}: the network produced NaN or inf")
     return x
 
@@ -142,6 +174,10 @@ def _uniform_steps(net, z1, cond, steps: int, instantaneous: bool, printed: bool
 def meanflow(net, z1, cond=None, steps: int = 1, return_intermediates: bool = False):
     """Multi-step MeanFlow: ``K`` average-velocity jumps on a uniform grid. ``(B, ...)``."""
     _check_inputs(z1, cond)
+    return _meanflow(net, z1, cond, steps, return_intermediates)
+
+
+def _meanflow(net, z1, cond, steps, return_intermediates):
     z, states = _uniform_steps(net, z1, cond, SAMPLERS["meanflow"].check_steps(steps), False)
     return _out(_finite(z, "meanflow"), states, return_intermediates)
 
@@ -151,6 +187,10 @@ def meanflow_printed(net, z1, cond=None, steps: int = 1, return_intermediates: b
     """Multi-step MeanFlow as the paper prints it, ``z <- z - u(z, t_{k+1}, t_k)`` (the step
     length ``t_k - t_{k+1}`` omitted): an ablation, never the default."""
     _check_inputs(z1, cond)
+    return _meanflow_printed(net, z1, cond, steps, return_intermediates)
+
+
+def _meanflow_printed(net, z1, cond, steps, return_intermediates):
     steps = SAMPLERS["meanflow_printed"].check_steps(steps)
     z, states = _uniform_steps(net, z1, cond, steps, False, printed=True)
     return _out(_finite(z, "meanflow_printed"), states, return_intermediates)
@@ -160,6 +200,10 @@ def meanflow_printed(net, z1, cond=None, steps: int = 1, return_intermediates: b
 def euler(net, z1, cond=None, steps: int = 16, return_intermediates: bool = False):
     """Euler integration of ``dz/dt = v(z, t)`` from 1 to 0 with ``v = u(z, t, t)``."""
     _check_inputs(z1, cond)
+    return _euler(net, z1, cond, steps, return_intermediates)
+
+
+def _euler(net, z1, cond, steps, return_intermediates):
     z, states = _uniform_steps(net, z1, cond, SAMPLERS["euler"].check_steps(steps), True)
     return _out(_finite(z, "euler"), states, return_intermediates)
 
@@ -168,6 +212,10 @@ def euler(net, z1, cond=None, steps: int = 16, return_intermediates: bool = Fals
 def shortcut(net, z1, cond=None, steps: int = 4, return_intermediates: bool = False):
     """Shortcut model sampling with step size ``d = 1 / steps`` (a power of two)."""
     _check_inputs(z1, cond)
+    return _shortcut(net, z1, cond, steps, return_intermediates)
+
+
+def _shortcut(net, z1, cond, steps, return_intermediates):
     z, states = _uniform_steps(net, z1, cond, SAMPLERS["shortcut"].check_steps(steps), False)
     return _out(_finite(z, "shortcut"), states, return_intermediates)
 
@@ -179,6 +227,10 @@ def hybridflow(net, z1, cond=None, alpha: float = DEFAULT_ALPHA, refine: str = D
 
     Intermediates: ``x_coarse``, ``z_refine``, ``x_final``, each shaped like ``z1``."""
     _check_inputs(z1, cond)
+    return _hybridflow(net, z1, cond, alpha, refine, return_intermediates)
+
+
+def _hybridflow(net, z1, cond, alpha, refine, return_intermediates):
     a, refine = check_alpha(alpha), check_refine(refine)
     x_coarse = z1 - _call(net, z1, 0.0, 1.0, cond)  # Global Jump (MeanFlow mode)
     z_refine = a * z1 + (1 - a) * x_coarse  # ReNoise, the same z1
@@ -204,6 +256,10 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
     ``z <- sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps``.
     """
     _check_inputs(z1, cond)
+    return _ddim(net, z1, cond, steps, clip_sample, return_intermediates)
+
+
+def _ddim(net, z1, cond, steps, clip_sample, return_intermediates):
     steps = SAMPLERS["ddim"].check_steps(steps)
     abar = _abar()
     ratio = DDPM_TRAIN_STEPS // steps
@@ -304,3 +360,24 @@ def sample(name: str, net, z1, cond=None, steps: int | None = None,
                     return_intermediates=return_intermediates)
     return s.fn(net, z1, cond, steps=s.default_steps if steps is None else steps,
                 return_intermediates=return_intermediates)
+
+
+def _sample(name: str, net, z1, cond, steps: int | None, alpha: float, refine: str,
+            return_intermediates: bool):
+    """``sample`` for ``Policy``, under its ``torch.inference_mode``: ``z1`` is its own
+    ``torch.randn`` draw and ``cond`` its encoder's output on observations it validated, so
+    they are not re-checked; the step rule, ``alpha`` and ``refine`` still are, and the
+    output's finiteness too."""
+    steps = spec(name).default_steps if steps is None else steps
+    if name == "hybridflow":
+        return _hybridflow(net, z1, cond, alpha, refine, return_intermediates)
+    if name == "ddim":
+        return _ddim(net, z1, cond, steps, True, return_intermediates)
+    core = _CORES.get(name)
+    if core is None:  # a sampler without a private core: its validated entry point
+        return sample(name, net, z1, cond, steps, alpha, refine, return_intermediates)
+    return core(net, z1, cond, steps, return_intermediates)
+
+
+_CORES = {"meanflow": _meanflow, "meanflow_printed": _meanflow_printed, "euler": _euler,
+          "shortcut": _shortcut}

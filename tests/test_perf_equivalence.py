@@ -3,13 +3,22 @@
 ``net.jvp`` (the networks' tangent-carrying forward, used by ``losses.meanflow_dudt``) against
 ``torch.func.jvp`` in float64 for both networks, with and without cond; the MeanFlow target
 and the loss gradients with either JVP; the Mish tangent rule at extreme inputs.
+
+Issue 17: ``Policy.predict_action_chunk``'s inference path (the fused normalisation of the
+low-dim keys, ``LowDimEncoder.encode_concat``, ``samplers._sample`` without re-checking its
+own noise and cond, the cached time tensors and normalizer concatenations) against the
+reference route through the public, validating functions, bit for bit.
 """
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from paper_repro import losses, nets
+from paper_repro import features, losses, nets, samplers
+from paper_repro.config import SamplingConfig
+from paper_repro.encoders import KeypointNet, KeypointNetConfig
+from paper_repro.policy import Policy
 
 H, DA, COND = 8, 3, 5
 
@@ -112,3 +121,167 @@ def test_mish_tangent_rule_at_extreme_inputs(dtype):
 def test_unsupported_layer_has_no_silent_tangent():
     with pytest.raises(TypeError, match="no tangent rule"):
         nets._jvp(torch.nn.ReLU(), torch.ones(2), torch.ones(2))
+
+
+# ---------------------------------------------------------------------------- policy (issue 17)
+OBS_DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "object": 5}
+
+
+def policy_episodes(n=3, length=20, keys=OBS_DIMS):
+    rng = np.random.default_rng(0)
+    return [{"name": f"demo_{i}", "obs": {k: rng.normal(size=(length, d)).astype(np.float32)
+                                          for k, d in keys.items()},
+             "actions": rng.normal(size=(length, DA)).astype(np.float32)} for i in range(n)]
+
+
+def small_policy(objective, **kwargs):
+    torch.manual_seed(0)
+    make_net = lambda a, h, c: nets.ResidualMLP([h, a], c, width=32, depth=2, time_dim=8)  # noqa: E731
+    return Policy.from_dataset(policy_episodes(), list(OBS_DIMS), objective, chunk_horizon=H,
+                               n_action_steps=4, make_net=make_net, **kwargs).eval()
+
+
+def reference_chunk(policy, obs, sampling, seed, return_intermediates=False):
+    """The chunk through the public functions: normalize_obs, the encoder, samplers.sample
+    (which checks z1 and cond), unnormalize."""
+    checked, b = policy._check_obs(obs, policy.n_obs_steps)
+    s = policy.resolve(sampling)
+    with torch.inference_mode():
+        cond = policy.encoder(policy.normalizer.normalize_obs(checked))
+        z1 = torch.randn((b, H, DA), generator=torch.Generator().manual_seed(seed))
+        out = samplers.sample(s.sampler, policy.net, z1, cond, s.steps, s.alpha, s.refine,
+                              return_intermediates)
+        un = lambda y: policy.normalizer.unnormalize("action", y)  # noqa: E731
+        if not return_intermediates:
+            return un(out)
+        return un(out[0]), {k: un(v) for k, v in out[1].items()}
+
+
+def raw_obs(b, seed=1, dtype=torch.float32, keys=OBS_DIMS):
+    g = torch.Generator().manual_seed(seed)
+    return {k: (3 * torch.randn(b, 2, d, generator=g)).to(dtype) for k, d in keys.items()}
+
+
+CASES = [("meanflow", None), ("meanflow", SamplingConfig(alpha=0.3, refine="printed")),
+         ("meanflow", SamplingConfig(refine="meanflow")),
+         ("meanflow", SamplingConfig("meanflow", 3)),
+         ("meanflow", SamplingConfig("meanflow_printed", 2)),
+         ("meanflow", SamplingConfig("euler", 3)),
+         ("ddpm", SamplingConfig("ddim", 16)), ("ddpm", SamplingConfig("ddim", 3)),
+         ("flow_matching", None), ("shortcut", SamplingConfig("shortcut", 2))]
+
+
+@pytest.mark.parametrize("objective, sampling", CASES)
+@pytest.mark.parametrize("batch", [1, 3])
+def test_policy_chunk_equals_the_public_route_bit_for_bit(objective, sampling, batch):
+    policy = small_policy(objective)
+    obs = raw_obs(batch)
+    for _ in range(2):  # the second call runs on the cached time tensors and concatenations
+        got = policy.predict_action_chunk(obs, sampling, torch.Generator().manual_seed(5))
+        assert torch.equal(got, reference_chunk(policy, obs, sampling, 5))
+    got, states = policy.predict_action_chunk(obs, sampling, torch.Generator().manual_seed(5),
+                                              return_intermediates=True)
+    ref, ref_states = reference_chunk(policy, obs, sampling, 5, return_intermediates=True)
+    assert torch.equal(got, ref) and list(states) == list(ref_states)
+    assert all(torch.equal(states[k], ref_states[k]) for k in ref_states)
+
+
+@pytest.mark.parametrize("obs_dtype", [torch.float64, torch.float16, torch.int64])
+def test_policy_fused_normalisation_casts_each_key_like_normalize(obs_dtype):
+    policy = small_policy("meanflow")
+    obs = raw_obs(2, dtype=obs_dtype)
+    obs["object"] = obs["object"].float()  # mixed dtypes: each key is cast on its own
+    got = policy.predict_action_chunk(obs, None, torch.Generator().manual_seed(0))
+    assert torch.equal(got, reference_chunk(policy, obs, None, 0))
+
+
+def test_policy_lowdim_mlp_encoder_and_hooks_take_the_reference_path():
+    policy = small_policy("meanflow", encoder_kwargs={"hidden_dims": (16,)})
+    obs = raw_obs(2)
+    ref = reference_chunk(policy, obs, None, 0)
+    assert torch.equal(policy.predict_action_chunk(obs, None, torch.Generator().manual_seed(0)),
+                       ref)
+    calls = []
+    handle = policy.encoder.register_forward_hook(lambda m, i, o: calls.append(o.shape))
+    try:  # a hook on the encoder: it is called (the encoder runs through forward)
+        assert torch.equal(policy.predict_action_chunk(obs, None,
+                                                       torch.Generator().manual_seed(0)), ref)
+    finally:
+        handle.remove()
+    assert calls == [(2, policy.encoder.cond_dim)]
+
+
+def test_policy_follows_changes_of_its_normalizer():
+    """The concatenated scale / offset are cached: in-place changes, load_state_dict, new
+    buffers (assigned, or by ``.to``) and a new normalizer are all seen."""
+    policy, other = small_policy("meanflow"), small_policy("ddpm")
+    obs = raw_obs(2)
+
+    def same():
+        got = policy.predict_action_chunk(obs, None, torch.Generator().manual_seed(0))
+        return torch.equal(got, reference_chunk(policy, obs, None, 0))
+
+    assert same()
+    with torch.no_grad():
+        policy.normalizer.fields["robot0_eef_quat"].scale.mul_(0.5)  # in place
+        policy.normalizer.fields["action"].offset.add_(0.25)
+    assert same()
+    state = {k: v + 0.1 for k, v in other.normalizer.state_dict().items()}
+    policy.normalizer.load_state_dict(state)
+    assert same()
+    policy.normalizer.fields["object"].offset = torch.full((5,), 0.3)  # a new buffer
+    assert same()
+    policy.normalizer = other.normalizer  # another normalizer altogether
+    assert same()
+    before = policy.normalizer.affine(("robot0_eef_pos", "object"))[0]
+    policy.normalizer.to(torch.float64).to(torch.float32)  # .to: new buffers, same values
+    assert policy.normalizer.affine(("robot0_eef_pos", "object"))[0] is not before
+    assert same()
+
+
+def test_image_policies_equal_the_public_route():
+    rng = np.random.default_rng(0)
+    keys = {"agentview_keypoints": 8, "robot0_eef_pos": 3}
+    eps = [{"name": f"demo_{i}", "obs": {k: rng.uniform(-1, 1, (20, d)).astype(np.float32)
+                                         for k, d in keys.items()},
+            "actions": rng.normal(size=(20, DA)).astype(np.float32)} for i in range(3)]
+    torch.manual_seed(0)
+    feat = Policy.from_dataset(eps, list(keys), "meanflow", chunk_horizon=H, n_action_steps=4,
+                               make_net=lambda a, h, c: nets.ResidualMLP([h, a], c, width=32,
+                                                                         depth=1, time_dim=8))
+    net = KeypointNet(KeypointNetConfig(channels=(4, 4), kernels=(3, 3), strides=(2, 1),
+                                        num_keypoints=4))
+    frozen = features.compose_policy(feat, net, image_shape=(12, 12, 3)).eval()
+    g = torch.Generator().manual_seed(0)
+    obs = {"agentview_image": torch.randint(0, 256, (2, 2, 12, 12, 3), dtype=torch.uint8,
+                                            generator=g),
+           "robot0_eef_pos": torch.randn(2, 2, 3, generator=g)}
+    for sampling in (None, SamplingConfig("euler", 2)):
+        got = frozen.predict_action_chunk(obs, sampling, torch.Generator().manual_seed(1))
+        assert torch.equal(got, reference_chunk(frozen, obs, sampling, 1))
+    float_images = dict(obs, agentview_image=obs["agentview_image"].float())
+    got = frozen.predict_action_chunk(float_images, None, torch.Generator().manual_seed(1))
+    assert torch.equal(got, reference_chunk(frozen, float_images, None, 1))
+
+
+def test_select_action_sequence_is_the_chunks_of_the_history():
+    """select_action keeps copies of the last To observations and predicts from their stack:
+    the same actions as predict_action_chunk on the window, whatever the caller does with its
+    buffers afterwards."""
+    policy = small_policy("meanflow")
+    buffers = {k: np.zeros((2, d), np.float32) for k, d in OBS_DIMS.items()}
+    g, g_ref = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    seen, queue = [], []
+    for step in range(2 * policy.n_action_steps + 1):
+        for v in buffers.values():  # the environment writes into the same arrays
+            v[...] = np.sin(step + np.arange(v.size)).reshape(v.shape)
+        seen.append({k: torch.tensor(v) for k, v in buffers.items()})
+        action = policy.select_action(buffers, g)
+        if not queue:
+            window = {k: torch.stack([seen[max(step - 1, 0)][k], seen[step][k]], dim=1)
+                      for k in OBS_DIMS}
+            chunk = policy.predict_action_chunk(window, None, g_ref)
+            queue = list(chunk[:, 1 : 1 + policy.n_action_steps].unbind(1))
+        expected = queue.pop(0).numpy()
+        assert action.dtype == np.float32 and np.array_equal(action, expected)
+        action[...] = 1e6  # the returned action is the caller's: the queue is not changed

@@ -237,6 +237,108 @@ def test_bad_observations():
         policy.predict_action_chunk({"robot0_eef_pos": bad})
 
 
+def multikey_policy(objective="meanflow", **kwargs):
+    """Three low-dim keys (the fused normalisation and its one finiteness check)."""
+    rng = np.random.default_rng(0)
+    dims = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "object": 5}
+    eps = [{"name": f"demo_{i}", "obs": {k: rng.normal(size=(24, d)).astype(np.float32)
+                                         for k, d in dims.items()},
+            "actions": rng.normal(size=(24, DA)).astype(np.float32)} for i in range(3)]
+    torch.manual_seed(0)
+    policy = Policy.from_dataset(eps, list(dims), objective, chunk_horizon=H, n_obs_steps=TO,
+                                 n_action_steps=TA, make_net=small_net, **kwargs)
+    obs = {k: torch.zeros(2, TO, d) for k, d in dims.items()}
+    return policy, obs
+
+
+@pytest.mark.parametrize("key", ["robot0_eef_pos", "robot0_eef_quat", "object"])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_observation_names_its_key(key, bad):
+    # predict_action_chunk checks finiteness once on the normalised concatenation of the
+    # low-dim keys (issue 17); the error still names the key
+    policy, obs = multikey_policy()
+    obs[key][1, 0, -1] = bad
+    with pytest.raises(ValueError, match=rf"^obs\['{key}'\] contains NaN or inf$"):
+        policy.predict_action_chunk(obs)
+    with pytest.raises(ValueError, match=rf"^obs\['{key}'\] contains NaN or inf$"):
+        policy.compute_loss({"obs": obs, "action": torch.zeros(2, H, DA)})
+    # the first bad key is named when several are bad
+    obs["object"][0, 1, 0] = bad
+    first = min(key, "object", key=list(policy.obs_shapes).index)
+    with pytest.raises(ValueError, match=rf"obs\['{first}'\]"):
+        policy.predict_action_chunk(obs)
+
+
+def test_observation_that_overflows_float32_once_normalised():
+    policy, obs = multikey_policy()
+    obs = {k: v.double() for k, v in obs.items()}
+    obs["robot0_eef_quat"][0, 1, 2] = 1e300  # finite in float64, inf in float32
+    with pytest.raises(ValueError, match=r"obs\['robot0_eef_quat'\] is finite but overflows"):
+        policy.predict_action_chunk(obs)
+
+
+def test_finite_observations_whose_sum_overflows_are_accepted():
+    # the one-reduction check is a sum: when only the sum overflows, the keys are finite
+    policy, obs = multikey_policy()
+    obs = {k: torch.full_like(v, 3e38) for k, v in obs.items()}
+    checked, _ = policy._check_obs(obs, TO, finite=False)
+    with torch.inference_mode():
+        cond = policy._encode(checked)
+        ref = policy.encoder(policy.normalizer.normalize_obs(checked))
+    assert torch.isinf(cond.sum()) and torch.isfinite(cond).all() and torch.equal(cond, ref)
+
+
+def test_non_finite_float_image_names_its_key():
+    policy = make_policy("meanflow", image=True)
+    obs = obs_batch(2, image=True)
+    obs["agentview_image"] = obs["agentview_image"].float()
+    policy.predict_action_chunk(obs)  # float images are fine
+    obs["agentview_image"][1, 1, 3, 4, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"^obs\['agentview_image'\] contains NaN or inf$"):
+        policy.predict_action_chunk(obs)
+    obs["agentview_image"][1, 1, 3, 4, 0] = 0.0
+    obs["robot0_eef_pos"][0, 0, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"^obs\['robot0_eef_pos'\] contains NaN or inf$"):
+        policy.predict_action_chunk(obs)
+
+
+def test_select_action_checks_every_observation():
+    # every call checks its observation, also the calls that predict no chunk
+    policy, _ = multikey_policy()
+    good = {k: np.zeros(shape, np.float32) for k, shape in policy.obs_shapes.items()}
+    for _ in range(TA + 1):
+        for key in policy.obs_shapes:
+            bad = {k: v.copy() for k, v in good.items()}
+            bad[key][-1] = float("nan")
+            with pytest.raises(ValueError, match=rf"^obs\['{key}'\] contains NaN or inf$"):
+                policy.select_action(bad)
+        with pytest.raises(ValueError, match=r"obs\['object'\] must be \(B, 5\)"):
+            policy.select_action({**good, "object": np.zeros(4, np.float32)})
+        with pytest.raises(ValueError, match="lacks keys"):
+            policy.select_action({k: v for k, v in good.items() if k != "object"})
+        assert policy.select_action(good).shape == (DA,)  # the bad calls changed nothing
+
+
+class NaNNet(nn.Module):
+    def __init__(self, config):
+        super().__init__()
+        self.config = config
+
+    def forward(self, z, r, t, cond):
+        return z * float("nan")
+
+
+@pytest.mark.parametrize("objective, sampling", [
+    ("meanflow", None), ("meanflow", SamplingConfig("meanflow", 2)), ("ddpm", None),
+    ("flow_matching", None), ("shortcut", None),
+    ("meanflow", SamplingConfig("meanflow_printed", 2))])
+def test_network_nan_still_raises_through_the_policy(objective, sampling):
+    policy, obs = multikey_policy(objective)
+    policy.net = NaNNet(policy.net.config)
+    with pytest.raises(FloatingPointError, match="the network produced NaN or inf"):
+        policy.predict_action_chunk(obs, sampling)
+
+
 # ---------------------------------------------------------------------------- receding horizon
 
 

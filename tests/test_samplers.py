@@ -271,3 +271,83 @@ def test_meanflow_printed_is_the_printed_recursion_by_hand(steps):
     # and it differs from the correct update (which scales each u by 1 / K)
     assert not torch.allclose(out, samplers.meanflow(LinearNet(), z1, None, steps=steps))
     assert torch.equal(samplers.sample("meanflow_printed", LinearNet(), z1, steps=steps), out)
+
+
+# ------------------------------------------------ issue 17: the policy's unchecked fast path
+@pytest.mark.parametrize("name", ["hybridflow", "ddim", "meanflow", "euler", "shortcut",
+                                  "meanflow_printed"])
+def test_public_sample_still_checks_z1_and_cond(name):
+    z, c = torch.randn(4, 16, 2), torch.randn(4, 5)
+    for bad_z, bad_c, match in ((z * math.nan, c, "z1 contains NaN"),
+                                (z, c * math.inf, "cond contains NaN"),
+                                (z, c[:3], "cond must be"), (z[0, 0], c, "z1 must be"),
+                                (z.long(), c, "z1 must be a floating-point")):
+        with pytest.raises((ValueError, TypeError), match=match):
+            samplers.sample(name, _net, bad_z, bad_c, steps=2)
+
+
+@pytest.mark.parametrize("name, steps", [("hybridflow", None), ("ddim", 3), ("meanflow", 2),
+                                         ("euler", 3), ("shortcut", 2),
+                                         ("meanflow_printed", 2)])
+def test_private_sample_is_sample_without_the_input_checks(name, steps):
+    z1, cond = torch.randn(3, 16, 2), torch.randn(3, 5)
+    net = EpsNet()
+    with torch.inference_mode():
+        for ri in (False, True):
+            got = samplers._sample(name, net, z1, cond, steps, 0.2, "reflow", ri)
+            ref = samplers.sample(name, net, z1, cond, steps, 0.2, "reflow", ri)
+            if ri:
+                assert list(got[1]) == list(ref[1])
+                assert all(torch.equal(got[1][k], ref[1][k]) for k in ref[1])
+                got, ref = got[0], ref[0]
+            assert torch.equal(got, ref)
+        with pytest.raises(FloatingPointError, match="the network produced NaN or inf"):
+            samplers._sample(name, lambda z, r, t, c: z * math.nan, z1, cond, steps, 0.2,
+                             "reflow", False)
+        with pytest.raises(ValueError, match="net returned shape"):
+            samplers._sample(name, lambda z, r, t, c: z[:, :1], z1, cond, steps, 0.2,
+                             "reflow", False)
+
+
+def test_private_sample_still_checks_steps_alpha_and_refine():
+    z1 = torch.randn(2, 4, 2)
+    with torch.inference_mode():
+        with pytest.raises(ValueError, match="alpha"):
+            samplers._sample("hybridflow", _net, z1, None, None, 1.0, "reflow", False)
+        with pytest.raises(ValueError, match="refine"):
+            samplers._sample("hybridflow", _net, z1, None, None, 0.2, "nope", False)
+        with pytest.raises(ValueError, match="ddim steps must be an integer in"):
+            samplers._sample("ddim", _net, z1, None, 101, 0.2, "reflow", False)
+        with pytest.raises(ValueError, match="power of two"):
+            samplers._sample("shortcut", _net, z1, None, 3, 0.2, "reflow", False)
+        with pytest.raises(ValueError, match="unknown sampler"):
+            samplers._sample("dpm", _net, z1, None, 3, 0.2, "reflow", False)
+
+
+def test_all_finite_is_exact():
+    assert samplers.all_finite(torch.randn(5, 3)) and samplers.all_finite(torch.zeros(0))
+    big = torch.full((4,), 3e38)  # finite values whose sum overflows
+    assert torch.isinf(big.sum()) and samplers.all_finite(big)
+    assert samplers.all_finite(torch.tensor([3e38, -3e38, 3e38, 3e38]))
+    for bad in (math.nan, math.inf, -math.inf):
+        for dtype in (torch.float16, torch.float32, torch.float64):
+            x = torch.zeros(3, 4, dtype=dtype)
+            x[2, 1] = bad
+            assert not samplers.all_finite(x)
+    x = torch.tensor([math.inf, -math.inf])  # sums to NaN
+    assert not samplers.all_finite(x)
+    assert samplers.all_finite(torch.arange(5)) and samplers.all_finite(torch.ones(2, dtype=bool))
+
+
+def test_time_tensors_follow_batch_dtype_and_value():
+    # the (B,) time tensors are cached per batch size, value, dtype and device
+    net = LinearNet()
+    for b, dtype in ((3, torch.float32), (5, torch.float32), (3, torch.float64),
+                     (3, torch.float32)):
+        samplers.hybridflow(net, torch.randn(b, 4, 2, dtype=dtype), None, alpha=0.25)
+        (r0, t0), (r1, t1) = net.calls[-2:]
+        assert r0.shape == t0.shape == (b,) and r0.dtype == t1.dtype == dtype
+        assert r0.tolist() == [0.0] * b and t0.tolist() == [1.0] * b
+        assert r1.tolist() == t1.tolist() == [0.25] * b
+    assert math.copysign(1.0, samplers._time(torch.zeros(2, 1), -0.0)[0].item()) == -1.0
+    assert math.copysign(1.0, samplers._time(torch.zeros(2, 1), 0.0)[0].item()) == 1.0
