@@ -206,16 +206,24 @@ PROFILES: dict[str, ReproProfile] = {
     "full": ReproProfile(
         name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
         real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
-        real_obs="image", train_preset="full", train_overrides=(),
+        real_obs="image", train_preset="full",
+        # the budget moved for every method and task (issue 13 item 5, chosen on Diffusion
+        # Policy's calibration runs only): at 5,000 steps its DDIM-16 validation loss was still
+        # falling on transport (0.0309 -> 0.0222 at 10,000), square and lift, and its failures
+        # spread over phases; success on the calibration seeds went 27 -> 72% (transport),
+        # 28 -> 38% (can), 2 -> 6% (square), 80 -> 82% (lift). 10,000 steps fit the release
+        # run's ~6 h on this 2-core machine (48 simulated runs of ~7 min with 2 workers).
+        train_overrides=("train_steps=10000",),
         eval_episodes=100, eval_batch=50, step_counts=(1, 2, 4, 8, 16, 32), alphas=_ALPHAS,
         success_alphas=(0.05, 0.1, 0.15, 0.2, 0.3, 0.5), success_tasks=("lift", "can"),
         # calibration (issue 13; results/calibration.csv and calibration_failures.csv,
         # Diffusion Policy DDIM-16 only, 100 episodes on the calibration seeds; each task's
-        # docstring has the attempts and their failure modes): lift 80% at the defaults (in
-        # range); can 28%, transport 27%, square 2% at the closest settings below (a dwell
-        # before closing, robosuite's rate-limited binary gripper, a 4 cm bar / 4 cm handle,
-        # 4 mm clearance, 30 s limits), all three still under 40%. The success-rate alpha
-        # ablation runs where the baseline is above the floor: lift and can.
+        # docstring has the attempts and their failure modes), at 10,000 steps: lift 82% at
+        # the defaults and transport 72% with the knobs below, in range; can 38% and square 6%
+        # at their closest settings (a dwell before closing, robosuite's rate-limited binary
+        # gripper, a 4 cm bar / 4 cm handle, 4 mm clearance, 30 s limits), under 40%: the
+        # claims table treats them as uncalibrated. The success-rate alpha ablation runs
+        # where the baseline is above the floor: lift and can.
         knobs={"can": {"can_radius": 0.02, "time_limit": 30.0, "grasp_dwell": 0.4,
                        "binary_grip": True, "grip_steps": 8},
                "square": {"clearance": 0.004, "handle_half_height": 0.02, "grasp_dwell": 0.4,

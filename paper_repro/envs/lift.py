@@ -10,7 +10,10 @@ eef position minus cube position (3).
 Calibration (issue 13; Diffusion Policy DDIM-16 only, the ``full`` budget, 100 episodes on
 the calibration seeds): 80/100 [71, 87] at the defaults, inside the 40-90% target, so nothing
 changed. Its failures (``phase_signals`` / ``failure_mode``): 14 timed out holding the cube
-below the lift height, 5 never grasped it, 1 dropped it.
+below the lift height, 5 never grasped it, 1 dropped it. At the ``full`` budget of 10,000
+steps (raised for every method and task, issue 13 item 5: transport's and square's val
+losses were still falling at 5,000) 82/100 [73, 88], still in range (16 timed out, 1 no
+grasp, 1 dropped).
 """
 
 from __future__ import annotations

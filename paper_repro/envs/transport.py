@@ -32,9 +32,13 @@ bar and a 0.4 s dwell 0/100 (73 no grasp, 27 dropped); plus a binary grip 7/100 
 binary grip rate-limited over 8 steps instead 19/100 (7 no grasp, 21 dropped, 42 timed out
 still holding); the same policy (identical weights: the experts finish within 12 s, so the
 demos do not change) with a 30 s limit 27/100 [19, 36] (6 no grasp, 30 dropped, 26 timed
-out). The ``full`` profile keeps that last setting, the closest to the 40-90% target, which
-transport does not reach: the handover is where DP now fails. Experts stay at 100% on unseen
-seeds (``tests/test_envs.py``).
+out). The val loss was still falling at 5,000 steps (DDIM-16 0.0309), and failures spread
+over phases, so the budget moved for every method (issue 13 item 5): at 10,000 steps 72/100
+[62, 80], in range (val 0.0222; 17 dropped, 8 timed out, 1 no grasp). The ``full`` profile
+keeps these knobs at that budget. Arm velocity limits (``max_speed`` 1.7 m/s,
+``max_yaw_rate`` 2.5 rad/s, a Franka arm's Cartesian limits) were tried on can and square
+only (no gain there) and are off here. Experts stay at 100% on unseen seeds
+(``tests/test_envs.py``).
 """
 
 from __future__ import annotations
