@@ -219,13 +219,15 @@ PROFILES: dict[str, ReproProfile] = {
         # calibration (issue 13; results/calibration.csv and calibration_failures.csv,
         # Diffusion Policy DDIM-16 only, 100 episodes on the calibration seeds; each task's
         # docstring has the attempts and their failure modes), at 10,000 steps: lift 82% at
-        # the defaults and transport 72% with the knobs below, in range; can 38% and square 6%
-        # at their closest settings (a dwell before closing, robosuite's rate-limited binary
-        # gripper, a 4 cm bar / 4 cm handle, 4 mm clearance, 30 s limits), under 40%: the
-        # claims table treats them as uncalibrated. The success-rate alpha ablation runs
-        # where the baseline is above the floor: lift and can.
+        # the defaults and transport 72% with the knobs below, in range; can 44% [35, 54]
+        # (its interval not inside the range) and square 6% at their closest settings (a
+        # dwell before closing, robosuite's rate-limited binary gripper, a 4 cm bar / 4 cm
+        # handle, 4 mm clearance, 30 s limits, robosuite's can-in-bin success test): the
+        # claims table treats those two as uncalibrated. The success-rate alpha ablation
+        # runs where the baseline is above the floor: lift and can.
         knobs={"can": {"can_radius": 0.02, "time_limit": 30.0, "grasp_dwell": 0.4,
-                       "binary_grip": True, "grip_steps": 8},
+                       "binary_grip": True, "grip_steps": 8,
+                       "upright_tol": 3.1416},  # any tilt: robosuite's in-the-bin test
                "square": {"clearance": 0.004, "handle_half_height": 0.02, "grasp_dwell": 0.4,
                           "binary_grip": True, "grip_steps": 8},
                "transport": {"bar_half": (0.09, 0.02, 0.02), "time_limit": 30.0,

@@ -24,9 +24,16 @@ dropped can rolls), 12 timed out holding it, 1 tipped over in the bin. A 0.4 s d
 (40 no grasp); a 10 cm tall can: 13/100 (tipping 9-10); the rate-limited binary grip (8
 steps) with the dwell: 22/100 (20 no grasp, 21 timed out); the same policy (identical
 weights) with a 30 s limit: 28/100 [20, 37] (19 no grasp, 20 dropped, 16 knocked off, 11
-tipped over, 6 timed out). The ``full`` profile keeps that last setting, the closest to the
-40-90% target, which can does not reach: grasping and carrying stay the failures. Experts
-stay at 100% on unseen seeds (``tests/test_envs.py``).
+tipped over, 6 timed out). At the ``full`` budget of 10,000 steps (raised for every method,
+issue 13 item 5) 38/100 (15 no grasp, 10 dropped, 23 knocked off: dropped and rolled out of
+reach, 6 tipped over, 7 timed out); rolling out that policy step by step, drops follow both
+single-step grip commands under 0.5 (6 of 50 episodes) and slips with the fingers closed (9).
+Arm velocity limits (``max_speed`` 1.7 m/s, ``max_yaw_rate`` 2.5 rad/s: a Franka arm's
+Cartesian limits) 32/100. robosuite's PickPlaceCan counts a can inside the target bin, the
+gripper away, whatever its tilt; with that success test (``upright_tol`` 3.1416, the same
+weights) 44/100 [35, 54]: the point lies in the 40-90% target, its interval does not, so the
+claims table treats can as uncalibrated. The ``full`` profile keeps that last setting.
+Experts stay at 100% on unseen seeds (``tests/test_envs.py``).
 """
 
 from __future__ import annotations

@@ -26,11 +26,19 @@ above the expert's grasp height on a handle 1.9 cm tall, and early), 24 dropped 
 way, 7 knocked it out of reach, 5 timed out; none reached the peg. A 4 mm clearance and a
 0.4 s dwell: 0/100 (64 no grasp); a 4 cm handle: 1/100 (46 no grasp, 33 dropped); with a
 binary grip: 0/100 (29 no grasp, 48 dropped); rate-limited over 8 steps: 2/100 [1, 7] (37 no
-grasp, 36 dropped, 14 timed out, 5 at the peg misaligned or jammed). The task stays outside
-the 40-90% target: the ``full`` profile keeps that last, closest setting and the claims
-table treats square as uncalibrated. Making it reachable would take a different grasp (the
-nut carried by its body, not a thin handle), i.e. a different task. The experts stay at 100%
-on unseen seeds (``tests/test_envs.py``).
+grasp, 36 dropped, 14 timed out, 5 at the peg misaligned or jammed). At the ``full`` budget
+of 10,000 steps (raised for every method, issue 13 item 5; val loss 0.0314 -> 0.0246) 6/100
+[3, 12] (19 no grasp, 33 dropped, 18 knocked off, 15 timed out, 8 misaligned yaw). Rolled
+out step by step, 14 of 30 episodes lose the nut with the fingers closed, 7 of them right
+after a wrist-yaw command jump of 2-3 rad (the policy mixes the four 90-degree grasp modes;
+the wrist spun at up to 37 rad/s); the expert's own grasp survives position jerks of +-6 cm
+and yaw jumps of +-0.5 rad every 4 steps, never +-1.5 rad. Arm velocity limits
+(``max_speed`` 1.7 m/s, ``max_yaw_rate`` 2.5 rad/s, a Franka arm's) 5/100: fewer drops (27)
+and knock-offs (8), more time-outs (32). The task stays outside the 40-90% target: the
+``full`` profile keeps the setting without limits and the claims table treats square as
+uncalibrated. Making it reachable would take a different grasp (the nut carried by its body,
+not a thin handle, or one grasp orientation), i.e. a different task. The experts stay at
+100% on unseen seeds (``tests/test_envs.py``).
 """
 
 from __future__ import annotations
