@@ -8,8 +8,8 @@ columns.
   ``benchmark_runs``: the latency ratios of each independent benchmark run;
 - ``gate`` / ``uncalibrated``: why a success comparison says nothing ('' if it can speak): a
   rate under ``FLOOR`` (5%), or a simulated task (``SIM_TASKS``) whose latest
-  ``calibration.csv`` row at its knobs is not ``in_range`` (or whose rows' own ``calibrated``
-  is false);
+  ``calibration.csv`` row at its knobs (and at the training steps of its ``train_runs``) is
+  not ``in_range`` (or whose rows' own ``calibrated`` is false);
 - ``provenance_columns``: ``PROVENANCE`` of the rows behind a claim row: ``profile``,
   ``seeds``, ``n_episodes`` (per evaluation), ``train_git_sha`` (every distinct one:
   ``train_git_sha``, else the ``train_runs`` run of the task, objective and seed, else
@@ -119,11 +119,19 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
         return "" if ok else f"{task}: marked not calibrated"
     if (cal := tables.get("calibration")) is None:
         return f"{task}: not calibrated (results/calibration.csv missing)"
+    runs = tables.get("train_runs")
+    budgets = (set(runs.loc[runs["task"] == task, "steps"]) if runs is not None
+               and {"task", "steps"} <= set(runs) else set())
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["task"] == task]
         c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c
         if c.empty:
             return f"{task}: no calibration row{f' at knobs {knobs}' if knobs else ''}"
+        if budgets and "train_steps" in c:  # a calibration speaks for its training budget
+            c = c[c["train_steps"].isin(budgets)]
+            if c.empty:
+                return (f"{task}: no calibration row at the runs' training budget "
+                        f"({', '.join(map(str, sorted(budgets)))} steps)")
         last = c.sort_values("date_utc").iloc[-1] if "date_utc" in c else c.iloc[-1]
         if str(last["in_range"]).lower() != "true":
             return (f"{task}: Diffusion Policy failed calibration ({last['successes']}/"

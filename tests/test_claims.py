@@ -77,6 +77,19 @@ def test_an_uncalibrated_task_is_inconclusive_with_the_reason(tmp_path, calibrat
     assert row["verdict"] == INC and reason in row["note"]
 
 
+def test_a_calibration_speaks_only_for_its_training_budget(tmp_path):
+    cal = _calibration(("lift", {}, True)).assign(train_steps=10000)
+    runs = pd.DataFrame([dict(task="lift", objective=o, seed=0, steps=5000)
+                         for o in ("meanflow", "ddpm")])
+    tables = dict(success_vs_steps=_hyb_vs_dp("lift", 90, 50, knobs="{}"), calibration=cal)
+    (row,) = (r for r in claims.gain_over_dp(_tables(tmp_path, **tables, train_runs=runs))
+              if r["ours"] != "not run")
+    assert row["verdict"] == INC and "training budget (5000 steps)" in row["note"]
+    (row,) = (r for r in claims.gain_over_dp(_tables(
+        tmp_path, **tables, train_runs=runs.assign(steps=10000))) if r["ours"] != "not run")
+    assert row["verdict"] == EXC
+
+
 def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
     s = pd.concat([_hyb_vs_dp("lift", 90, 50, calibrated=True),
                    _hyb_vs_dp("can", 90, 50, calibrated=False)])
