@@ -28,7 +28,18 @@ quaternion (x, y, z, w) (4), eef minus block position (3), plate centre (x, y) (
 
 The expert closes across either of the block's two face axes (wrist yaws 90 deg apart: two
 modes) at a random speed and carry height. Phases (:meth:`PickPlaceColor.phase`): ``initial``,
-``grasp``, ``transport``, ``place``.
+``grasp``, ``transport``, ``place``; failure modes (``phase_signals`` / ``failure_mode``) as
+the simulated tasks'.
+
+Calibration (issue 14; Diffusion Policy DDIM-16 only, on the frozen keypoint encoder's
+features, 100 calibration-seed episodes, ``results/calibration.csv``): 3/100 at the defaults
+and 5,000 steps, 5/100 with a narrower start and a looser plate, 4/100 at 10,000 steps (60
+never grasped the block, 26 timed out, 9 dropped it). The encoder locates the block only to
+3.1 / 3.9 cm (linear probe, ``results/encoder_probe.csv``; the plate to 2.2 / 2.8 cm) on a
+4 cm block, which is where the grasps fail: the task stays far below the 40-90% target.
+The same budget on the privileged low-dim state (diagnosis only: 300 demos, 10,000 steps,
+the calibration seeds) reaches 30/100 [22, 40]: the encoder costs ~26 points, and the task
+itself sits under the target even with the block's pose given.
 """
 
 from __future__ import annotations
