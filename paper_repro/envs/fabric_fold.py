@@ -38,7 +38,15 @@ Observation ``"object"`` (24,), ``obs="low_dim"`` only: the positions (m, world 
 cloth keypoints :data:`KEYPOINTS` (4 corners and 4 edge midpoints, going round from the
 near-right corner). ``obs="image"`` has the cameras and both grippers' proprioception instead.
 The scene's look is fixed (no colour or lighting randomisation, unlike ``pick_place_color``).
-Phases (:meth:`FabricFold.phase`): ``initial``, ``left_grasp``, ``right_grasp``, ``fold``.
+Phases (:meth:`FabricFold.phase`): ``initial``, ``left_grasp``, ``right_grasp``, ``fold``;
+failure modes (``phase_signals`` / ``failure_mode``): no grasp, no handover (the two corners
+never held at once), timed out (still holding), misaligned, dropped.
+
+Calibration (issue 14; Diffusion Policy DDIM-16 only, on the frozen keypoint encoder's
+features, which locate the cloth to 1-3 mm; 100 calibration-seed episodes): 2/100 at 5,000
+steps; 20/100 [13, 29] at 10,000 (55 timed out still holding the cloth, 24 never held both
+corners); with a 30 s limit the same 20/100 (57 timed out): the policy gets stuck, it is not
+slow. Still under the 40-90% target.
 """
 
 from __future__ import annotations
