@@ -1,7 +1,8 @@
 """How a result was made: one flat dict every results CSV and figure records.
 
 ``collect(**extra)`` returns the git sha, and whether tracked files had uncommitted changes,
-of the code this process runs: both are taken when this module is first imported (every
+of the code this process runs (``results/`` and ``figures/`` are outputs, not code: see
+``git_sha`` / ``git_dirty``): both are taken when this module is first imported (every
 module that writes results imports it as it loads), so a job that runs for hours records
 the code it started with even if the checkout moves on meanwhile; ``git_sha_at_write`` is
 added when HEAD has moved since. Then the package, Python, torch and MuJoCo versions, the
@@ -29,14 +30,22 @@ def _git(*args: str) -> str:
         return ""
 
 
+OUTPUTS = ("results", "figures")  # what the code writes: not code, for the two checks below
+_CODE = (".", *(f":(exclude){d}" for d in OUTPUTS))  # git pathspec: the tree less OUTPUTS
+
+
 def git_sha() -> str:
-    """The commit of the working tree, ``"unknown"`` outside a git checkout."""
-    return _git("rev-parse", "HEAD") or "unknown"
+    """The last commit that changed the code (anything outside ``OUTPUTS``): HEAD, unless
+    only results-only commits came after it (a long run commits its rows as it goes, and
+    they still belong to the code that made them); ``"unknown"`` outside a git checkout."""
+    return (_git("log", "-1", "--format=%H", "--", *_CODE) or _git("rev-parse", "HEAD")
+            or "unknown")
 
 
 def git_dirty() -> bool:
-    """Whether tracked files differ from the commit (untracked files are ignored)."""
-    return bool(_git("status", "--porcelain", "--untracked-files=no"))
+    """Whether tracked files outside ``OUTPUTS`` differ from the commit (untracked files
+    are ignored; rows appended to ``results/`` do not make the code dirty)."""
+    return bool(_git("status", "--porcelain", "--untracked-files=no", "--", *_CODE))
 
 
 def cpu_model() -> str:

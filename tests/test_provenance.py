@@ -15,3 +15,31 @@ def test_a_moved_head_keeps_the_import_time_sha(monkeypatch):
     meta = provenance.collect()
     assert meta["git_sha"] == provenance.CODE_SHA != "f" * 40
     assert meta["git_sha_at_write"] == "f" * 40
+
+
+def test_results_are_outputs_not_code(tmp_path, monkeypatch):
+    """Rows appended to results/ leave the code clean, and a results-only commit keeps the
+    code's sha: a long run's rows name the commit of the code that made them."""
+    import subprocess
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True,
+                              text=True).stdout.strip()
+
+    git("init", "-q")
+    git("config", "user.email", "t@t"), git("config", "user.name", "t")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "rows.csv").write_text("a\n")
+    git("add", "."), git("commit", "-qm", "code")
+    code = git("rev-parse", "HEAD")
+    monkeypatch.setattr(provenance, "_ROOT", tmp_path)
+    assert provenance.git_sha() == code and not provenance.git_dirty()
+    (tmp_path / "results" / "rows.csv").write_text("a\n1\n")
+    assert not provenance.git_dirty()
+    git("commit", "-qam", "results only")
+    assert git("rev-parse", "HEAD") != code and provenance.git_sha() == code
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert provenance.git_dirty()
+    git("commit", "-qam", "code again")
+    assert provenance.git_sha() == git("rev-parse", "HEAD")
