@@ -46,7 +46,8 @@ Calibration (issue 14; Diffusion Policy DDIM-16 only, on the frozen keypoint enc
 features, which locate the cloth to 1-3 mm; 100 calibration-seed episodes): 2/100 at 5,000
 steps; 20/100 [13, 29] at 10,000 (55 timed out still holding the cloth, 24 never held both
 corners); with a 30 s limit the same 20/100 (57 timed out): the policy gets stuck, it is not
-slow. Still under the 40-90% target.
+slow. A 25 mm attachment radius: 27/100 [19, 36] (no handover 22 -> 8, 64 timed out still
+holding). Still under the 40-90% target; the defaults are kept.
 """
 
 from __future__ import annotations
