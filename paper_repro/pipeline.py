@@ -266,10 +266,9 @@ def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
         return [repro.eval_path(profile, *args)]
     if kind == "validation":
         task, objective, seed = args
-        alphas = objective == "meanflow" and task in profile.sim_tasks
         return [repro.validation_path(profile, *args)] + [
             repro.validation_path(profile, task, objective, seed, r)
-            for r in (samplers.REFINE_MODES if alphas else ())]
+            for r in _alpha_sweeps(profile, task, objective)]
     objective, sampler, steps = CALIBRATION
     seed = profile.seeds[0]
     return [repro.run_dir(profile, args[0], objective, seed),
@@ -309,9 +308,14 @@ def validate_run(profile: ReproProfile, task: str, objective: str, seed: int,
     (``repro.ensure_alpha_validation``; Fig. 4): the eval stage makes them, so the run's raw
     files hold everything notebooks 02 and 03 read."""
     repro.ensure_final_validation(profile, task, objective, seed, recompute=recompute)
-    if objective == "meanflow" and task in profile.sim_tasks:
-        for refine in samplers.REFINE_MODES:
-            repro.ensure_alpha_validation(profile, task, seed, refine, recompute=recompute)
+    for refine in _alpha_sweeps(profile, task, objective):
+        repro.ensure_alpha_validation(profile, task, seed, refine, recompute=recompute)
+
+
+def _alpha_sweeps(profile: ReproProfile, task: str, objective: str) -> tuple[str, ...]:
+    """The refine modes of the run's alpha sweep: all of them for a simulated MeanFlow run
+    (Fig. 4), none otherwise."""
+    return samplers.REFINE_MODES if objective == "meanflow" and task in profile.sim_tasks else ()
 
 
 def _init_worker() -> None:
