@@ -1,5 +1,6 @@
 """Smoke tests over every registered task, plus task-specific physics checks."""
 
+
 import numpy as np
 import pytest
 
@@ -318,3 +319,26 @@ def test_rate_limited_binary_grip_moves_the_target_step_by_step_and_replays_exac
         np.testing.assert_array_equal(value, ref[key])
     assert other.data.ctrl[other.grippers[0].act[4]] == pytest.approx(scene.FINGER_CLOSED + rate)
     assert not ts.last()
+
+
+def test_square_place_modes_keeps_the_orientations_needing_the_least_wrist_turn():
+    """``place_modes=1``: from the same grasp (same episode seed) the expert turns the nut
+    to the reachable fitting orientation needing the least wrist turn, never further than
+    with the default four modes and, over the episodes, less. A bad count is refused."""
+    from paper_repro.envs import geometry
+
+    turns = {}
+    for modes in (1, 4):
+        env = envs.make("square", place_modes=modes)
+        turns[modes] = []
+        for seed in range(8):
+            env.reset(seed=seed)
+            start = env.nut_planar()[2]
+            _rollout(env, seed)
+            assert env.is_success()
+            turns[modes].append(abs(geometry.wrap_angle(env.nut_planar()[2] - start)))
+    assert all(t1 <= t4 + 0.02 for t1, t4 in zip(turns[1], turns[4], strict=True))
+    assert sum(turns[1]) < sum(turns[4]) - 0.5
+    for bad in (0, 5, True):
+        with pytest.raises(ValueError, match="place_modes"):
+            envs.make("square", place_modes=bad)

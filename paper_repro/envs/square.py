@@ -65,6 +65,7 @@ NUT_Y_RANGE = (-0.12, 0.12)  # m, nut start y
 DOWN_HEIGHT = 0.03  # m, nut centre below this (and centred) = down around the peg
 TIME_LIMIT = 15.0  # s (300 control steps)
 GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
+PLACE_MODES = 4  # nut orientations on the peg the expert picks among (the nearest in wrist yaw)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +80,11 @@ class SquareKnobs(scene.GripperKnobs):
     down_height: float = DOWN_HEIGHT
     grasp_dwell: float = GRASP_DWELL
     time_limit: float = TIME_LIMIT
+    place_modes: int = PLACE_MODES
+
+    def __post_init__(self):
+        if isinstance(self.place_modes, bool) or self.place_modes not in (1, 2, 3, 4):
+            raise ValueError(f"place_modes must be 1, 2, 3 or 4, got {self.place_modes!r}")
 
 
 @base.register("square")
@@ -207,6 +213,9 @@ class Square(base.ManipulationEnv):
             goal = geometry.gripper_goal(cur, self.nut_planar(), nut_goal)
             if abs(goal[2]) < scene.YAW_LIMIT - 0.2:
                 options.append((nut_goal, goal))
+        if k.place_modes < len(options):  # the orientations needing the least wrist turn
+            options.sort(key=lambda o: abs(o[1][2] - cur[2]))
+            options = options[:k.place_modes]
         nut_goal, goal = options[rng.integers(len(options))]
         dz = g.eef_pos(self.data)[2] - self.nut_pose()[2]  # nut centre below the eef
         hover = np.array([*goal[:2], k.peg_height + NUT_HALF_HEIGHT + dz
