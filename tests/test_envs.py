@@ -1,6 +1,5 @@
 """Smoke tests over every registered task, plus task-specific physics checks."""
 
-
 import numpy as np
 import pytest
 

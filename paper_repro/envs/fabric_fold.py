@@ -47,7 +47,8 @@ features, which locate the cloth to 1-3 mm; 100 calibration-seed episodes): 2/10
 steps; 20/100 [13, 29] at 10,000 (55 timed out still holding the cloth, 24 never held both
 corners); with a 30 s limit the same 20/100 (57 timed out): the policy gets stuck, it is not
 slow. A 25 mm attachment radius: 27/100 [19, 36] (no handover 22 -> 8, 64 timed out still
-holding). Still under the 40-90% target; the defaults are kept.
+holding). Still under the 40-90% target; the ``full`` profile uses the 25 mm radius, the
+closest honest setting found (a looser grasp tolerance, not a change of the task's steps).
 """
 
 from __future__ import annotations
