@@ -34,11 +34,15 @@ after a wrist-yaw command jump of 2-3 rad (the policy mixes the four 90-degree g
 the wrist spun at up to 37 rad/s); the expert's own grasp survives position jerks of +-6 cm
 and yaw jumps of +-0.5 rad every 4 steps, never +-1.5 rad. Arm velocity limits
 (``max_speed`` 1.7 m/s, ``max_yaw_rate`` 2.5 rad/s, a Franka arm's) 5/100: fewer drops (27)
-and knock-offs (8), more time-outs (32). The task stays outside the 40-90% target: the
-``full`` profile keeps the setting without limits and the claims table treats square as
-uncalibrated. Making it reachable would take a different grasp (the nut carried by its body,
-not a thin handle, or one grasp orientation), i.e. a different task. The experts stay at
-100% on unseen seeds (``tests/test_envs.py``).
+and knock-offs (8), more time-outs (32). Fewer placement modes (``place_modes``: the expert
+turns the nut to the 1 or 2 fitting orientations nearest its grasp instead of any of 4; the
+handle grasp keeps its two yaws): 8/100 [4, 15] with one, 6/100 with two; drops stay at 36,
+knock-offs 24 / 20, so mixing the placement modes is not what loses the nut. The task stays
+outside the 40-90% target: the ``full`` profile keeps the setting without limits and with
+four modes, and the claims table treats square as uncalibrated (a documented exception).
+Making it reachable would take a different grasp (the nut carried by its body, not a thin
+handle), i.e. a different task. The experts stay at 100% on unseen seeds
+(``tests/test_envs.py``).
 """
 
 from __future__ import annotations
