@@ -7,9 +7,10 @@ columns.
   ``pooled`` / ``seed_counts``: their success counts, pooled or per training seed;
   ``benchmark_runs``: the latency ratios of each independent benchmark run;
 - ``gate`` / ``uncalibrated``: why a success comparison says nothing ('' if it can speak): a
-  rate under ``FLOOR`` (5%), or a simulated task (``SIM_TASKS``) whose latest
-  ``calibration.csv`` row at its knobs (and at the training steps of its ``train_runs``) is
-  not ``in_range`` (or whose rows' own ``calibrated`` is false);
+  rate under ``FLOOR`` (5%), or a stand-in (``SIM_TASKS`` and ``REAL_TASKS``: Table 1's
+  rows name theirs through ``TABLE1_TASK``) whose latest ``calibration.csv`` row at its
+  knobs (and at the training steps of its ``train_runs``) is not ``in_range`` (or whose
+  rows' own ``calibrated`` is false);
 - ``provenance_columns``: ``PROVENANCE`` of the rows behind a claim row: ``profile``,
   ``seeds``, ``n_episodes`` (per evaluation), ``train_git_sha`` (every distinct one:
   ``train_git_sha``, else the ``train_runs`` run of the task, objective and seed, else
@@ -30,6 +31,9 @@ TABLES = ("latency_summary", "success_vs_steps", "table1_success_rates", "alpha_
           "calibration", "train_runs")
 PROVENANCE = ("profile", "seeds", "n_episodes", "train_git_sha", "provenance_flag")
 SIM_TASKS = ("lift", "can", "square", "transport")  # profiles.SIM_TASKS (a test checks)
+REAL_TASKS = ("pick_place_color", "fabric_fold")  # profiles.REAL_TASKS (a test checks)
+TABLE1_TASK = {"in_distribution": "pick_place_color", "ood_pink": "pick_place_color",
+               "fabric_fold": "fabric_fold"}  # the stand-in of each Table 1 condition
 FLOOR, EPS = 0.05, 1e-9
 
 
@@ -62,9 +66,10 @@ def meanflow(s: pd.DataFrame, printed: bool) -> pd.DataFrame:
 
 
 def table1(tables: dict, condition: str) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """HybridFlow's and Diffusion Policy's Table 1 rows of ``condition`` (largest run)."""
+    """HybridFlow's and Diffusion Policy's Table 1 rows of ``condition`` (largest run), with
+    the ``task`` of the condition (``TABLE1_TASK``) for the calibration gate."""
     t1 = tables["table1_success_rates"]
-    d = t1[t1["condition"] == condition]
+    d = t1[t1["condition"] == condition].assign(task=TABLE1_TASK[condition])
     d = d[d["episodes"] == d["episodes"].max()]
     return d[d["method"] == "HybridFlow"], d[d["method"] == "Diffusion Policy"]
 
@@ -110,9 +115,9 @@ def canonical_knobs(k) -> str:
 
 
 def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
-    """Why the task of ``rows`` counts as not calibrated ('' if it is, or is not simulated)."""
+    """Why the task of ``rows`` counts as not calibrated ('' if it is, or is no stand-in)."""
     task = rows["task"].iloc[0] if "task" in rows and len(rows) else None
-    if task not in SIM_TASKS:
+    if task not in SIM_TASKS + REAL_TASKS:
         return ""
     if "calibrated" in rows:
         ok = is_true(rows["calibrated"]).all()

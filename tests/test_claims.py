@@ -103,6 +103,8 @@ def test_sim_tasks_are_the_profiles():
     except ImportError:  # before the profiles moved out of repro
         from paper_repro import repro as profiles
     assert evidence.SIM_TASKS == profiles.SIM_TASKS
+    assert evidence.REAL_TASKS == profiles.REAL_TASKS
+    assert set(evidence.TABLE1_TASK.values()) == set(profiles.REAL_TASKS)
 
 
 def test_matches_16_step_outcomes_and_overlap(tmp_path):
@@ -133,10 +135,29 @@ def test_ood_gain_outcomes(tmp_path):
                                   seed=0, successes=k, episodes=n)
                              for m, k in (("HybridFlow", hyb), ("Diffusion Policy", dp))])
 
+    cal = _calibration(("pick_place_color", {}, True))
     for (hyb, dp), verdict in (((140, 90), R), ((60, 140), NR), ((100, 95), INC),
                                ((100, 2), INC)):
-        (row,) = claims.ood_gain(_tables(tmp_path, table1_success_rates=t1(hyb, dp)))
+        (row,) = claims.ood_gain(_tables(tmp_path, table1_success_rates=t1(hyb, dp),
+                                         calibration=cal))
         assert row["verdict"] == verdict, (hyb, dp)
+
+
+def test_table1_comparisons_pass_the_calibration_gate_of_their_stand_in(tmp_path):
+    """A Table 1 row speaks only if its stand-in's Diffusion Policy calibrated: fabric_fold's
+    +24 pts is inconclusive while its latest calibration row is out of range."""
+    t1 = pd.DataFrame([dict(condition=c, method=m, trials="n", successes=k, episodes=100)
+                       for c in ("in_distribution", "fabric_fold")
+                       for m, k in (("HybridFlow", 74), ("Diffusion Policy", 54))])
+    for fabric_ok, verdict in ((False, INC), (True, R)):
+        cal = _calibration(("pick_place_color", {}, True), ("fabric_fold", {}, not fabric_ok),
+                           ("fabric_fold", {"attach_radius": 0.025}, fabric_ok))
+        rows = claims.gain_over_dp(_tables(tmp_path, table1_success_rates=t1, calibration=cal))
+        v = _verdicts(rows)
+        assert v["in_distribution"] == R and v["fabric_fold"] == verdict
+        if not fabric_ok:
+            (row,) = (r for r in rows if r["setting"].startswith("fabric_fold"))
+            assert "fabric_fold: Diffusion Policy failed calibration" in row["note"]
 
 
 def test_several_training_seeds_give_hierarchical_intervals_and_per_seed_values(tmp_path):
