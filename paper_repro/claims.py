@@ -25,8 +25,9 @@ min..max over runs. Rules (reproduced if / not reproduced if; otherwise inconclu
 8. erratum: toy > 1.1x / < 0.9x; loss ratio low > 1 / high < 1; success high < 0 / low > 0.
 
 Gates (reason in ``note``): inconclusive if either rate is under 5% (2-4), or both (5, 7, 8;
-for 5 the best alpha's), or a stand-in (simulated or real-robot) that is not calibrated. The tables, the rows a
-claim compares, the gates and the provenance columns come from ``paper_repro.evidence``.
+for 5 the best alpha's), or a stand-in (simulated or real-robot) that is not calibrated. The
+tables, the rows a claim compares, the gates and the provenance columns come from
+``paper_repro.evidence``.
 """
 
 from __future__ import annotations
