@@ -49,6 +49,12 @@ corners); with a 30 s limit the same 20/100 (57 timed out): the policy gets stuc
 slow. A 25 mm attachment radius: 27/100 [19, 36] (no handover 22 -> 8, 64 timed out still
 holding). Still under the 40-90% target; the ``full`` profile uses the 25 mm radius, the
 closest honest setting found (a looser grasp tolerance, not a change of the task's steps).
+Rolled out step by step (20 calibration episodes of that policy), 10 of the 12 failures had
+folded the cloth to within ``FOLD_TOL`` while still holding it (fold error 7-11 mm) and then
+never let go: the grip command dipped to 0.36-0.62 for a step or two, too briefly for the
+continuous finger servo to open past ``GRIP_CLOSED_GAP``, and the cloth slid back. The
+gripper knobs of the other tasks (``scene.GripperKnobs``: robosuite's binary grip, ...)
+apply here too.
 """
 
 from __future__ import annotations
@@ -86,7 +92,7 @@ KEYPOINTS = ((0, 0), (0, _M), (0, CLOTH_COUNT - 1), (_M, CLOTH_COUNT - 1),
 
 
 @dataclasses.dataclass(frozen=True)
-class FabricFoldKnobs:
+class FabricFoldKnobs(scene.GripperKnobs):
     cloth_pos_range: float = CLOTH_POS_RANGE
     cloth_yaw_range: float = CLOTH_YAW_RANGE
     attach_radius: float = ATTACH_RADIUS
@@ -142,9 +148,11 @@ class FabricFold(base.ManipulationEnv):
         tip = (0.0, 0.0, -scene.FINGER_HALF[2])
         specs = [
             scene.GripperSpec("robot0", home=(-0.2, 0.16, 0.2), low=(-0.3, -0.06, 0.015),
-                              high=(0.25, 0.35, 0.3), home_yaw=math.pi / 2),
+                              high=(0.25, 0.35, 0.3), home_yaw=math.pi / 2,
+                              **self.knobs.gripper_args()),
             scene.GripperSpec("robot1", home=(-0.2, -0.16, 0.2), low=(-0.3, -0.35, 0.015),
-                              high=(0.25, 0.06, 0.3), home_yaw=math.pi / 2),
+                              high=(0.25, 0.06, 0.3), home_yaw=math.pi / 2,
+                              **self.knobs.gripper_args()),
         ]
         for spec, rgba in zip(specs, ((0.2, 0.25, 0.3, 1), (0.3, 0.22, 0.2, 1)), strict=True):
             scene.add_gripper(root, spec, rgba=rgba)
