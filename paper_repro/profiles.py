@@ -232,13 +232,14 @@ PROFILES: dict[str, ReproProfile] = {
                           "binary_grip": True, "grip_steps": 8},
                "transport": {"bar_half": (0.09, 0.02, 0.02), "time_limit": 30.0,
                              "grasp_dwell": 0.4, "binary_grip": True, "grip_steps": 8},
-               # closest honest setting (issue 14): 27% [19, 36] against 20% at 15 mm
-               "fabric_fold": {"attach_radius": 0.025}},
+               # calibrated (issue 14): 56% [46, 65] (20% at the defaults, 27% at 25 mm alone)
+               "fabric_fold": {"attach_radius": 0.025, "binary_grip": True}},
         # real-robot stand-ins: a frozen keypoint encoder pretrained per task (issue 14).
         # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): pick_place_color
         # 3% at the defaults, 5% with xy_range (0.07, 0.12), min_separation 0.12, place_tol
         # 0.04, 20 s (not kept: the block's localisation, not the task's slack, limits it);
-        # fabric_fold 20% at 10,000 steps, 27% with a 25 mm attachment radius (kept above)
+        # fabric_fold 20% at 10,000 steps, 27% with a 25 mm attachment radius, 56% [46, 65]
+        # with robosuite's binary grip as well (kept above: in range)
         real_encoder=PretrainConfig()),
 }
 

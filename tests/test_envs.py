@@ -281,7 +281,7 @@ def test_square_handle_taller_than_the_nut_stands_on_the_nut_bottom():
     assert tilt > 0.999  # lies flat
 
 
-@pytest.mark.parametrize("task", ("lift", "can", "square", "transport"))
+@pytest.mark.parametrize("task", ("lift", "can", "square", "transport", "fabric_fold"))
 def test_the_calibrated_experts_stay_at_least_95_percent_successful(task):
     """On 20 unseen episode seeds (outside the demo, test and calibration episodes) at the
     ``full`` profile's knobs: the calibration never made a task its expert cannot solve."""

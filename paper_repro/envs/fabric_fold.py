@@ -47,14 +47,15 @@ features, which locate the cloth to 1-3 mm; 100 calibration-seed episodes): 2/10
 steps; 20/100 [13, 29] at 10,000 (55 timed out still holding the cloth, 24 never held both
 corners); with a 30 s limit the same 20/100 (57 timed out): the policy gets stuck, it is not
 slow. A 25 mm attachment radius: 27/100 [19, 36] (no handover 22 -> 8, 64 timed out still
-holding). Still under the 40-90% target; the ``full`` profile uses the 25 mm radius, the
-closest honest setting found (a looser grasp tolerance, not a change of the task's steps).
+holding), still under the 40-90% target.
 Rolled out step by step (20 calibration episodes of that policy), 10 of the 12 failures had
 folded the cloth to within ``FOLD_TOL`` while still holding it (fold error 7-11 mm) and then
 never let go: the grip command dipped to 0.36-0.62 for a step or two, too briefly for the
 continuous finger servo to open past ``GRIP_CLOSED_GAP``, and the cloth slid back. The
-gripper knobs of the other tasks (``scene.GripperKnobs``: robosuite's binary grip, ...)
-apply here too.
+gripper knobs of the other tasks (``scene.GripperKnobs``) apply here too; with robosuite's
+binary grip (a command under 0.5 opens the fingers at once) and the 25 mm radius: 56/100
+[46, 65], in the target (timed out still holding 64 -> 38, no handover 3, dropped 2). The
+``full`` profile uses that setting; the expert stays at 300/300.
 """
 
 from __future__ import annotations
