@@ -9,8 +9,8 @@ columns.
 - ``gate`` / ``uncalibrated``: why a success comparison says nothing ('' if it can speak): a
   rate under ``FLOOR`` (5%), or a stand-in (``SIM_TASKS`` and ``REAL_TASKS``: Table 1's
   rows name theirs through ``TABLE1_TASK``) whose latest ``calibration.csv`` row at its
-  knobs (and at the training steps of its ``train_runs``) is not ``in_range`` (or whose
-  rows' own ``calibrated`` is false);
+  knobs (and at the training steps of its ``train_runs``, else of the rows' own
+  ``train_steps``) is not ``in_range`` (or whose rows' own ``calibrated`` is false);
 - ``provenance_columns``: ``PROVENANCE`` of the rows behind a claim row: ``profile``,
   ``seeds``, ``n_episodes`` (per evaluation), ``train_git_sha`` (every distinct one:
   ``train_git_sha``, else the ``train_runs`` run of the task, objective and seed, else
@@ -127,6 +127,8 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     runs = tables.get("train_runs")
     budgets = (set(runs.loc[runs["task"] == task, "steps"]) if runs is not None
                and {"task", "steps"} <= set(runs) else set())
+    if not budgets and "train_steps" in rows:  # Table 1's rows carry their own budget
+        budgets = set(rows["train_steps"])
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["task"] == task]
         c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c

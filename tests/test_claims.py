@@ -158,6 +158,15 @@ def test_table1_comparisons_pass_the_calibration_gate_of_their_stand_in(tmp_path
         if not fabric_ok:
             (row,) = (r for r in rows if r["setting"].startswith("fabric_fold"))
             assert "fabric_fold: Diffusion Policy failed calibration" in row["note"]
+    # rows that name their knobs and budget are gated by the calibration at those only
+    cal = _calibration(("pick_place_color", {}, True), ("fabric_fold", {"a": 1}, False),
+                       ("fabric_fold", {"a": 2}, True)).assign(train_steps=10000)
+    for knobs, steps, note in (({"a": 1}, 10000, "failed calibration"), ({"a": 2}, 10000, ""),
+                               ({"a": 2}, 5000, "training budget (5000 steps)")):
+        rows = claims.gain_over_dp(_tables(tmp_path, calibration=cal, table1_success_rates=t1
+                                           .assign(knobs=json.dumps(knobs), train_steps=steps)))
+        (row,) = (r for r in rows if r["setting"].startswith("fabric_fold"))
+        assert (note in row["note"]) if note else row["note"] == "", (knobs, steps)
 
 
 def test_several_training_seeds_give_hierarchical_intervals_and_per_seed_values(tmp_path):
