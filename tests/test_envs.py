@@ -341,3 +341,11 @@ def test_square_place_modes_keeps_the_orientations_needing_the_least_wrist_turn(
     for bad in (0, 5, True):
         with pytest.raises(ValueError, match="place_modes"):
             envs.make("square", place_modes=bad)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_every_task_takes_the_gripper_knobs(task):
+    """``scene.GripperKnobs`` reach every gripper of every task (one home for the gripper)."""
+    env = envs.make(task, binary_grip=True, grip_steps=4)
+    assert env.grippers and all(g.spec.binary_grip and g.spec.grip_steps == 4
+                                for g in env.grippers)

@@ -86,7 +86,7 @@ PHASES = ("initial", "grasp", "transport", "place")
 
 
 @dataclasses.dataclass(frozen=True)
-class PickPlaceColorKnobs:
+class PickPlaceColorKnobs(scene.GripperKnobs):
     color: str = COLOR
     xy_range: tuple[float, float] = XY_RANGE
     min_separation: float = MIN_SEPARATION
@@ -132,7 +132,7 @@ class PickPlaceColor(base.ManipulationEnv):
         table.material = "table_plain"
         table.rgba = None  # the material's colour applies (set per episode)
         spec = scene.GripperSpec("robot0", home=(-0.24, 0.0, 0.18), low=(-0.3, -0.25, 0.015),
-                                 high=(0.25, 0.25, 0.35))
+                                 high=(0.25, 0.25, 0.35), **self.knobs.gripper_args())
         scene.add_gripper(root, spec)
         wrist = root.find("camera", "robot0_eye_in_hand")  # below the palm, tilted forward
         wrist.pos = WRIST_POS
