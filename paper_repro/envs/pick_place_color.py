@@ -81,6 +81,7 @@ TABLE_SATURATION = 0.3  # max HSV saturation of the table tint
 TABLE_VALUE = (0.35, 0.75)  # HSV value range of the table tint
 PRETRAIN_XY = (0.2, 0.25)  # m, block and plate range of the encoder-pretraining scenes
 TIME_LIMIT = 15.0  # s (300 control steps; the expert needs 5.7 s on average, 10.3 s at most)
+GRASP_DWELL = 0.0  # s, the expert holds still and open at the grasp pose before closing
 
 PHASES = ("initial", "grasp", "transport", "place")
 
@@ -92,8 +93,11 @@ class PickPlaceColorKnobs(scene.GripperKnobs):
     min_separation: float = MIN_SEPARATION
     place_tol: float = PLACE_TOL
     time_limit: float = TIME_LIMIT
+    grasp_dwell: float = GRASP_DWELL
 
     def __post_init__(self):
+        if not self.grasp_dwell >= 0:
+            raise ValueError(f"grasp_dwell must be >= 0 s, got {self.grasp_dwell}")
         valid = ("train", *COLORS)
         if self.color not in valid:
             raise ValueError(f"color must be one of {valid}, got {self.color!r}")
@@ -311,7 +315,8 @@ class PickPlaceColor(base.ManipulationEnv):
         g = self.grippers[0]
         p = self.block_pose()
         grasp, speed = yield from primitives.grasp_box(self, p, p[2], z_noise=(-0.004, 0.006),
-                                                       pre_height=(0.06, 0.12), rng=rng)
+                                                       pre_height=(0.06, 0.12), rng=rng,
+                                                       dwell=self.knobs.grasp_dwell)
         # carry over the plate at a random height and set the block down near its centre
         cur = np.array([*g.eef_pos(self.data)[:2], g.yaw(self.data)])
         p = self.block_pose()

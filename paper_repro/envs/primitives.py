@@ -97,14 +97,14 @@ def approach_and_close(env: ManipulationEnv, gripper: int, start: Pose, pre: Pos
 
 
 def grasp_box(env: ManipulationEnv, box: np.ndarray, z: float, z_noise: tuple[float, float],
-              pre_height: tuple[float, float],
-              rng: np.random.Generator) -> Iterator[np.ndarray]:
+              pre_height: tuple[float, float], rng: np.random.Generator,
+              dwell: float = 0.0) -> Iterator[np.ndarray]:
     """Gripper 0 grasps a box of square cross-section from above (:func:`approach_and_close`).
 
     It closes across either of the box's two face axes (the mode: wrist yaws 90 deg apart;
     of each, the yaw nearest 0), over the box centre (+- 3 mm) at height ``z`` + U(``z_noise``),
-    approaching from +- 1 cm beside and U(``pre_height``) m above, at 0.15-0.35 m/s. ``box`` is
-    the free-joint pose (7,). Draws from ``rng``, in order: the face axis, the speed, the grasp
+    approaching from +- 1 cm beside and U(``pre_height``) m above, at 0.15-0.35 m/s, holding
+    still and open ``dwell`` s before it closes. ``box`` is the free-joint pose (7,). Draws from ``rng``, in order: the face axis, the speed, the grasp
     and approach offsets, then the closing time. ``yield from`` returns ``(grasp, speed)``.
     """
     yaw0 = quat_to_yaw(box[3:])
@@ -115,7 +115,7 @@ def grasp_box(env: ManipulationEnv, box: np.ndarray, z: float, z_noise: tuple[fl
     grasp = np.array([*(box[:2] + rng.uniform(-0.003, 0.003, 2)),
                       z + rng.uniform(*z_noise), yaw])
     pre = grasp + [*rng.uniform(-0.01, 0.01, 2), rng.uniform(*pre_height), 0.0]
-    yield from approach_and_close(env, 0, start, pre, grasp, speed, rng)
+    yield from approach_and_close(env, 0, start, pre, grasp, speed, rng, dwell=dwell)
     return grasp, speed
 
 
