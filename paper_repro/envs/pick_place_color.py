@@ -61,6 +61,7 @@ COLORS = {  # RGB in [0, 1]; pink differs from orange by ~0.8 in blue, from blac
 TRAIN_COLORS = ("black", "orange")
 COLOR = "train"  # "train" (black or orange per episode) or a key of COLORS
 BLOCK_HALF = (0.02, 0.02, 0.03)  # m, half extents of the block (square cross-section)
+# (``block_half_height`` sets the third: 0.02 makes it a 4 cm cube)
 PLATE_RADIUS = 0.06  # m, outer radius (a white disc in a dark rim, visible on any table)
 PLATE_RIM = 0.008  # m, width of the dark rim
 PLATE_HALF_HEIGHT = 0.004  # m, half height of the white disc (the rim is lower)
@@ -94,8 +95,12 @@ class PickPlaceColorKnobs(scene.GripperKnobs):
     place_tol: float = PLACE_TOL
     time_limit: float = TIME_LIMIT
     grasp_dwell: float = GRASP_DWELL
+    block_half_height: float = BLOCK_HALF[2]
 
     def __post_init__(self):
+        if not 0.01 <= self.block_half_height <= 0.06:
+            raise ValueError(f"block_half_height must be in [0.01, 0.06] m, got "
+                             f"{self.block_half_height}")
         if not self.grasp_dwell >= 0:
             raise ValueError(f"grasp_dwell must be >= 0 s, got {self.grasp_dwell}")
         valid = ("train", *COLORS)
@@ -113,7 +118,7 @@ class PickPlaceColor(base.ManipulationEnv):
              "agentview_fovy": 50.0, "table_half": (1.0, 1.0)}  # no horizon in agentview
 
     def _build(self, root):
-        hx, hy, hz = BLOCK_HALF
+        (hx, hy, _), hz = BLOCK_HALF, self.knobs.block_half_height
         scene.add_free_body(root, "block", [dict(
             type="box", size=(hx, hy, hz), density=500, rgba=(*COLORS["black"], 1),
             condim=4, friction=(1.0, 0.01, 0.0005))])
@@ -162,7 +167,7 @@ class PickPlaceColor(base.ManipulationEnv):
             block, plate = rng.uniform((-rx, -ry), (rx, ry), (2, 2))
             if np.linalg.norm(block - plate) >= k.min_separation:
                 break
-        geometry.set_free_pose(self.model, self.data, "block", (*block, BLOCK_HALF[2]),
+        geometry.set_free_pose(self.model, self.data, "block", (*block, k.block_half_height),
                                rng.uniform(-math.pi / 4, math.pi / 4))
         self.data.mocap_pos[self._plate] = (*plate, 0.0)
 
@@ -225,7 +230,8 @@ class PickPlaceColor(base.ManipulationEnv):
         mujoco.mj_resetData(m, d)
         rgb = self.pretraining_appearance(rng, hue_exclude)
         px, py = PRETRAIN_XY
-        block = np.array([*rng.uniform((-px, -py), (px, py)), BLOCK_HALF[2]])
+        hz = self.knobs.block_half_height
+        block = np.array([*rng.uniform((-px, -py), (px, py)), hz])
         yaw = rng.uniform(-math.pi, math.pi)
         self.data.mocap_pos[self._plate] = (*rng.uniform((-px, -py), (px, py)), 0.0)
         mode = rng.choice(3, p=(0.5, 0.3, 0.2))
@@ -235,7 +241,7 @@ class PickPlaceColor(base.ManipulationEnv):
             eef = block + [*rng.uniform(-0.05, 0.05, 2), rng.uniform(0.03, 0.15)]
         grip, wrist = rng.uniform(0.0, scene.FINGER_OPEN), rng.uniform(-math.pi, math.pi)
         if mode == 2:  # held: block centre at the grasp point, pads closed on its faces
-            eef[2] = rng.uniform(BLOCK_HALF[2], 0.2)
+            eef[2] = rng.uniform(hz, 0.2)
         eef = np.clip(eef, g.low[:3], g.high[:3])
         if mode == 2:
             block, yaw, grip = eef, wrist, BLOCK_HALF[1]
@@ -274,8 +280,9 @@ class PickPlaceColor(base.ManipulationEnv):
     def is_success(self) -> bool:
         p = self.block_pose()
         on_plate = np.linalg.norm(p[:2] - self.plate_xy()) < self.knobs.place_tol
-        resting = abs(p[2] - 2 * PLATE_HALF_HEIGHT - BLOCK_HALF[2]) < 0.005  # upright on it
-        clear = self.grippers[0].eef_pos(self.data)[2] > p[2] + BLOCK_HALF[2] + CLEARANCE
+        hz = self.knobs.block_half_height
+        resting = abs(p[2] - 2 * PLATE_HALF_HEIGHT - hz) < 0.005  # upright on it
+        clear = self.grippers[0].eef_pos(self.data)[2] > p[2] + hz + CLEARANCE
         return bool(on_plate and resting and clear and self.body_speed("block") < REST_SPEED
                     and self.grippers[0].touching(self.data, self.geom_ids("block")) == 0)
 
@@ -285,7 +292,7 @@ class PickPlaceColor(base.ManipulationEnv):
             return "place"
         if not self._held():
             return "initial"
-        lifted = self.block_pose()[2] > BLOCK_HALF[2] + LIFT_CLEARANCE
+        lifted = self.block_pose()[2] > self.knobs.block_half_height + LIFT_CLEARANCE
         return "transport" if lifted else "grasp"
 
     def phase_signals(self) -> dict[str, float]:
@@ -293,7 +300,7 @@ class PickPlaceColor(base.ManipulationEnv):
         height, m), ``plate_dist`` (block centre to plate centre, xy, m), ``out_of_reach``:
         ``envs.diagnostics``."""
         p = self.block_pose()
-        return {"held": float(self._held()), "height": p[2] - BLOCK_HALF[2],
+        return {"held": float(self._held()), "height": p[2] - self.knobs.block_half_height,
                 "plate_dist": float(np.linalg.norm(p[:2] - self.plate_xy())),
                 "out_of_reach": float(diagnostics.out_of_reach(self, p[:2]))}
 
@@ -314,7 +321,8 @@ class PickPlaceColor(base.ManipulationEnv):
     def make_expert(self, rng):
         g = self.grippers[0]
         p = self.block_pose()
-        grasp, speed = yield from primitives.grasp_box(self, p, p[2], z_noise=(-0.004, 0.006),
+        z = max(p[2], scene.FINGER_HALF[2] + 0.004)  # pads clear of the table (as lift)
+        grasp, speed = yield from primitives.grasp_box(self, p, z, z_noise=(-0.004, 0.006),
                                                        pre_height=(0.06, 0.12), rng=rng,
                                                        dwell=self.knobs.grasp_dwell)
         # carry over the plate at a random height and set the block down near its centre
@@ -328,7 +336,7 @@ class PickPlaceColor(base.ManipulationEnv):
         z_carry = rng.uniform(0.1, 0.18)
         up = np.array([*grasp[:2], z_carry, grasp[3]])
         above = np.array([*goal[:2], z_carry, goal[2]])
-        place = np.array([*goal[:2], 2 * PLATE_HALF_HEIGHT + BLOCK_HALF[2] + dz
+        place = np.array([*goal[:2], 2 * PLATE_HALF_HEIGHT + self.knobs.block_half_height + dz
                           + rng.uniform(0.002, 0.006), goal[2]])
         for a, b in ((grasp, up), (up, above)):
             yield from primitives.move(a, b, 1.0, primitives.travel_time(a, b, speed))
