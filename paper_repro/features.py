@@ -245,15 +245,16 @@ def probe_data(task: str, net: KeypointNet, n: int, **knobs) -> tuple[np.ndarray
 
 
 def linear_probe(task: str, encoder_dir: str | os.PathLike, n_fit: int = 1500,
-                 n_test: int = 500, ridge: float = 1e-3) -> list[dict]:
+                 n_test: int = 500, ridge: float = 1e-3, knobs: dict | None = None) -> list[dict]:
     """Ridge regression of the probe labels on the frozen features (diagnosis only).
 
-    Fit on ``n_fit`` scenes at the task's default knobs (``pick_place_color``: the
+    Fit on ``n_fit`` scenes of the task built with ``knobs`` (``pick_place_color``: the
     training colours), tested on ``n_test`` other scenes, and for ``pick_place_color`` also
     on the same test scenes with the pink block. Per (condition, label): ``rmse_cm``,
     ``r2 = 1 - MSE / Var`` and ``std_cm`` (the RMSE of predicting the mean)."""
     net, _ = pretrain.load_encoder(encoder_dir)
-    x, y = probe_data(task, net, n_fit + n_test)
+    knobs = {k: v for k, v in (knobs or {}).items() if k != "color"}
+    x, y = probe_data(task, net, n_fit + n_test, **knobs)
     mu, sd = x[:n_fit].mean(0), x[:n_fit].std(0) + 1e-6
     z = np.column_stack([(x - mu) / sd, np.ones(len(x))])
     names = list(y)
@@ -263,7 +264,7 @@ def linear_probe(task: str, encoder_dir: str | os.PathLike, n_fit: int = 1500,
     tests = {"train_colors" if task == "pick_place_color" else "default":
              (z[n_fit:], targets[n_fit:])}
     if task == "pick_place_color":
-        xp, yp = probe_data(task, net, n_fit + n_test, color="pink")
+        xp, yp = probe_data(task, net, n_fit + n_test, **knobs, color="pink")
         zp = np.column_stack([(xp - mu) / sd, np.ones(len(xp))])
         tests["pink"] = (zp[n_fit:], np.column_stack([yp[k] for k in names])[n_fit:])
     rows = []

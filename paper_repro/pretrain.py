@@ -34,7 +34,7 @@ and ~0 on pink).
 Adam at ``lr``, ``steps`` steps of batch ``batch_size`` drawn uniformly over (scene, camera).
 
 Files (``save_encoder`` / ``load_encoder``): ``<dir>/model.safetensors`` (the
-``KeypointNet``; the decoders are dropped) and ``<dir>/encoder.json`` (format, task, the
+``KeypointNet``; the decoders are dropped) and ``<dir>/encoder.json`` (format, task, its knobs, the
 ``KeypointNetConfig``, the ``PretrainConfig``, the weights' sha256, train / held-out
 reconstruction losses, wall times, provenance). ``encoder_sha256`` hashes the config and the
 weights: it keys the feature cache (``paper_repro.features``).
@@ -156,10 +156,11 @@ def _default_scene(env, generator: np.random.Generator) -> dict:
 
 
 def render_scenes(task: str, scenes: int, seed: int, hue_exclude=None, views: int = 1,
-                  progress: bool = False) -> tuple[np.ndarray, tuple[str, ...], dict]:
-    """Render ``scenes`` random scenes of ``task`` from every camera, in ``views`` looks
-    (view ``v > 0``: ``env.pretraining_appearance`` redrawn, the geometry kept; a task
-    without it repeats view 0).
+                  progress: bool = False,
+                  knobs: dict | None = None) -> tuple[np.ndarray, tuple[str, ...], dict]:
+    """Render ``scenes`` random scenes of ``task`` (built with ``knobs``: its geometry) from
+    every camera, in ``views`` looks (view ``v > 0``: ``env.pretraining_appearance`` redrawn,
+    the geometry kept; a task without it repeats view 0).
 
     Returns ``(images (S, V, C, 84, 84, 3) uint8, camera names (C,), labels)``; ``labels``
     are the stacked diagnosis dicts of ``pretraining_scene`` (``{}`` for the default
@@ -169,7 +170,7 @@ def render_scenes(task: str, scenes: int, seed: int, hue_exclude=None, views: in
 
     from paper_repro import envs
 
-    env = envs.make(task, obs="image")
+    env = envs.make(task, obs="image", **(knobs or {}))
     generator = np.random.default_rng(rng.derive_seed(seed, PRETRAIN, 0))
     images = np.empty((scenes, views, len(env.cameras), 84, 84, 3), np.uint8)
     labels: dict[str, list] = {}
@@ -274,14 +275,16 @@ def reconstruction_loss(model: SpatialAutoencoder, images: np.ndarray, pool: int
     return total / n
 
 
-def pretrain(task: str, cfg: PretrainConfig, out_dir: str | Path,
-             progress: bool = False) -> dict:
-    """Render the scenes, train the spatial autoencoder, save the encoder to ``out_dir``.
+def pretrain(task: str, cfg: PretrainConfig, out_dir: str | Path, progress: bool = False,
+             knobs: dict | None = None) -> dict:
+    """Render the scenes (the task built with ``knobs``), train the spatial autoencoder, save
+    the encoder to ``out_dir``.
 
     Returns the ``encoder.json`` record."""
     t0 = time.perf_counter()
+    knobs = dict(knobs or {})
     images, cameras, _ = render_scenes(task, cfg.scenes + cfg.val_scenes, cfg.seed,
-                                       cfg.hue_exclude, cfg.views, progress)
+                                       cfg.hue_exclude, cfg.views, progress, knobs)
     train_images, val_images = images[:cfg.scenes], images[cfg.scenes:]
     render_s = time.perf_counter() - t0
     torch.manual_seed(rng.derive_seed(cfg.seed, PRETRAIN, 1))
@@ -303,7 +306,7 @@ def pretrain(task: str, cfg: PretrainConfig, out_dir: str | Path,
         losses.append(loss.item())
     train_s = time.perf_counter() - t1
     model.eval()
-    record = {"format": ENCODER_FORMAT, "task": task, "cameras": list(cameras),
+    record = {"format": ENCODER_FORMAT, "task": task, "knobs": knobs, "cameras": list(cameras),
               "net": dataclasses.asdict(cfg.net), "pretrain": cfg.to_dict(),
               "train_loss_last100": float(np.mean(losses[-100:])),
               "val_loss": reconstruction_loss(model, val_images, cfg.pool),

@@ -198,9 +198,10 @@ def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int
 
 
 def encoder_dir(profile: str | ReproProfile, task: str) -> Path:
-    """``encoders/<task>-<8 hex of the profile's PretrainConfig>/``."""
+    """``encoders/<task>-<8 hex of the profile's PretrainConfig and the task's knobs>/``."""
     profile = get_profile(profile)
-    key = json.dumps(profile.real_encoder.to_dict(), sort_keys=True).encode()
+    cfg, kn = profile.real_encoder.to_dict(), profile.knobs_of(task)
+    key = json.dumps({"pretrain": cfg, "knobs": kn} if kn else cfg, sort_keys=True).encode()
     return cache_root(profile) / "encoders" / f"{task}-{hashlib.sha256(key).hexdigest()[:8]}"
 
 
@@ -214,9 +215,12 @@ def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = Fals
         raise ValueError(f"profile {profile.name!r} has no frozen encoder for task {task!r}")
     out = encoder_dir(profile, task)
     _recompute(out, recompute)
-    if not pretrain.is_encoder(out) or (json.loads((out / pretrain.RECORD_FILE).read_text())
-                                        ["pretrain"] != profile.real_encoder.to_dict()):
-        pretrain.pretrain(task, profile.real_encoder, out, progress)
+    kn = profile.knobs_of(task)
+    record = (json.loads((out / pretrain.RECORD_FILE).read_text())
+              if pretrain.is_encoder(out) else {})
+    if (record.get("pretrain") != profile.real_encoder.to_dict()
+            or record.get("knobs", {}) != json.loads(json.dumps(kn))):
+        pretrain.pretrain(task, profile.real_encoder, out, progress, knobs=kn)
     return out
 
 
@@ -255,8 +259,8 @@ def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = Fa
         return path
     t0 = time.perf_counter()
     n_fit, n_test = (1500, 500) if profile.eval_episodes >= 100 else (40, 20)
-    rows = [r | {"encoder_sha256": sha}
-            for r in features.linear_probe(task, encoder, n_fit, n_test)]
+    rows = [r | {"encoder_sha256": sha} for r in features.linear_probe(
+        task, encoder, n_fit, n_test, knobs=profile.knobs_of(task))]
     _write_csv(path, rows, provenance.collect(profile=profile.name,
                                               wall_time_s=time.perf_counter() - t0))
     return path

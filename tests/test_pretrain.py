@@ -208,3 +208,25 @@ def test_linear_probe_rows(encoder):
     assert {r["condition"] for r in rows} == {"train_colors", "pink"}
     assert {r["label"] for r in rows} == {"block_x", "block_y", "plate_x", "plate_y"}
     assert all(np.isfinite(r["rmse_cm"]) and r["std_cm"] > 0 for r in rows)
+
+
+def test_pretraining_scenes_are_built_with_the_task_knobs():
+    _, _, lab = pretrain.render_scenes("pick_place_color", 10, seed=0,
+                                       knobs={"block_half_height": 0.02})
+    _, _, ref = pretrain.render_scenes("pick_place_color", 10, seed=0)
+    resting = lab["block_xyz"][:, 2] < 0.025  # the free blocks rest on the table
+    assert resting.any() and np.allclose(lab["block_xyz"][resting, 2], 0.02, atol=1e-3)
+    assert np.allclose(ref["block_xyz"][resting, 2], 0.03, atol=1e-3)
+
+
+def test_encoder_dir_is_keyed_by_the_task_knobs():
+    import dataclasses
+
+    from paper_repro import repro
+    from paper_repro.profiles import PROFILES
+
+    smoke = PROFILES["smoke"]
+    cube = dataclasses.replace(smoke, knobs={"pick_place_color": {"block_half_height": 0.02}})
+    assert (repro.encoder_dir(smoke, "pick_place_color")
+            != repro.encoder_dir(cube, "pick_place_color"))
+    assert repro.encoder_dir(smoke, "fabric_fold") == repro.encoder_dir(cube, "fabric_fold")
