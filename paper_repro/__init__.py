@@ -8,6 +8,11 @@ not pull in MuJoCo or rerun.
 """
 
 import importlib
+import os
+
+# headless rendering by default; it must precede the first mujoco import, which any submodule
+# may make (provenance records mujoco's version), so it lives here and not in ``envs``
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 __version__ = "0.1.0"
 

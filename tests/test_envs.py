@@ -349,3 +349,21 @@ def test_every_task_takes_the_gripper_knobs(task):
     env = envs.make(task, binary_grip=True, grip_steps=4)
     assert env.grippers and all(g.spec.binary_grip and g.spec.grip_steps == 4
                                 for g in env.grippers)
+
+
+def test_headless_rendering_whatever_imports_mujoco_first():
+    """``provenance.collect()`` imports mujoco before ``paper_repro.envs`` does; rendering
+    must still work without a display (the package sets MUJOCO_GL=egl on import)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from paper_repro import pretrain, provenance\n"
+            "provenance.collect()\n"
+            "img, _, _ = pretrain.render_scenes('lift', 1, seed=0)\n"
+            "print(img.shape)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "(1, 1," in out.stdout

@@ -31,7 +31,7 @@ import importlib
 import os
 from collections.abc import Callable
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless by default; must precede mujoco/dm_control
+os.environ.setdefault("MUJOCO_GL", "egl")  # as paper_repro/__init__.py (already set there)
 
 import dm_env  # noqa: E402
 import numpy as np  # noqa: E402
