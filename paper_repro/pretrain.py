@@ -16,11 +16,9 @@ has pink in it, too).
 
 Model: a deep spatial autoencoder (Finn et al. 2016). ``encoders.KeypointNet`` (convs ->
 spatial softmax, one network for all cameras) maps an image to ``K`` keypoints
-``kp in [-1, 1]^(2K)``; a per-camera decoder ``D_c`` must reconstruct the image, downsampled
-by ``pool x pool`` average pooling (84 -> 28 at ``pool=3``), from the keypoints alone:
-``decoder="linear"`` is Finn et al.'s linear map, ``"heatmap"`` renders each keypoint as a
-Gaussian blob and decodes the blobs with small convs (Jakab et al. 2018,
-``SpatialAutoencoder``). Loss, per batch of ``B`` (scene, camera) pairs, views ``v = 1, 2``::
+``kp in [-1, 1]^(2K)``; a per-camera linear decoder ``D_c`` must reconstruct the image,
+downsampled by ``pool x pool`` average pooling (84 -> 28 at ``pool=3``), from the keypoints
+alone. Loss, per batch of ``B`` (scene, camera) pairs, views ``v = 1, 2``::
 
     L = 1/2 sum_v mean_b mean_pixels (D_{c_b}(kp_b^v) - avgpool(img_b^v))^2
         + invariance * mean_b mean_k (kp_b^1 - kp_b^2)^2,             img in [0, 1]
@@ -66,7 +64,6 @@ from paper_repro.io import atomic_write
 
 ENCODER_FORMAT = "paper_repro.encoder/1"
 WEIGHTS_FILE, RECORD_FILE = "model.safetensors", "encoder.json"
-DECODERS = ("linear", "heatmap")
 PRETRAIN = 5  # rng stream of the pretraining draws (rng.DATA .. rng.VAL are 1-4)
 
 
@@ -86,9 +83,6 @@ class PretrainConfig:
             or ``None`` for the whole colour wheel.
         invariance: weight of the keypoints' appearance invariance between the two views
             of a scene; ``0`` renders and trains on one view only.
-        decoder: ``"linear"`` (Finn et al.) or ``"heatmap"`` (Gaussian maps + convs), see
-            ``SpatialAutoencoder``.
-        sigma: width of the ``"heatmap"`` decoder's Gaussians, in ``[-1, 1]`` image units.
         net: the ``encoders.KeypointNetConfig`` (a dict is converted).
     """
 
@@ -101,15 +95,9 @@ class PretrainConfig:
     seed: int = 0
     hue_exclude: tuple[float, float] | None = None
     invariance: float = 1.0
-    decoder: str = "linear"
-    sigma: float = 0.1
     net: KeypointNetConfig = KeypointNetConfig()
 
     def __post_init__(self):
-        if self.decoder not in DECODERS:
-            raise ValueError(f"pretrain decoder must be one of {DECODERS}, got {self.decoder!r}")
-        if not (isinstance(self.sigma, float | int) and 0 < self.sigma <= 2):
-            raise ValueError(f"pretrain sigma must be in (0, 2], got {self.sigma!r}")
         for name in ("scenes", "val_scenes", "steps", "batch_size", "pool"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -164,7 +152,8 @@ def render_scenes(task: str, scenes: int, seed: int, hue_exclude=None, views: in
 
     Returns ``(images (S, V, C, 84, 84, 3) uint8, camera names (C,), labels)``; ``labels``
     are the stacked diagnosis dicts of ``pretraining_scene`` (``{}`` for the default
-    scenes). The scenes are a pure function of ``(task, scenes, seed, hue_exclude, views)``.
+    scenes). The scenes are a pure function of ``(task, scenes, seed, hue_exclude, views,
+    knobs)``.
     """
     from tqdm import tqdm
 
@@ -195,60 +184,21 @@ def render_scenes(task: str, scenes: int, seed: int, hue_exclude=None, views: in
 # --------------------------------------------------------------------------- training
 
 
-def gaussian_maps(kp: torch.Tensor, side: int, sigma: float) -> torch.Tensor:
-    """Render keypoints as Gaussian blobs (Jakab et al. 2018): ``(N, 2K)`` ``(x, y)`` pairs in
-    ``[-1, 1]`` -> ``(N, K, side, side)``, ``G_k(i, j) = exp(-((u_j - x_k)^2 + (u_i - y_k)^2)
-    / (2 sigma^2))`` on the pixel centres ``u = linspace(-1, 1, side)`` (``SpatialSoftmax``'s
-    grid)."""
-    u = torch.linspace(-1.0, 1.0, side, device=kp.device, dtype=kp.dtype)
-    x, y = kp.view(len(kp), -1, 2).unbind(-1)  # (N, K) each
-    gx = torch.exp(-(u - x[..., None]) ** 2 / (2 * sigma ** 2))  # (N, K, side)
-    gy = torch.exp(-(u - y[..., None]) ** 2 / (2 * sigma ** 2))
-    return gy[..., :, None] * gx[..., None, :]
-
-
 class SpatialAutoencoder(nn.Module):
-    """``KeypointNet`` + one decoder per camera: ``(N, H, W, 3), (N,) camera ids ->
-    (N, 3, H / pool, W / pool)`` reconstructions of the pooled images.
-
-    ``decoder="linear"`` (Finn et al. 2016): ``D_c(kp) = W_c kp + b_c``. ``"heatmap"``: the
-    keypoints rendered as ``gaussian_maps`` of width ``sigma``, then per camera a 1x1 conv
-    (K -> 32), ReLU, 3x3 conv (32 -> 16), ReLU, 3x3 conv (16 -> 3), plus a learnt background
-    image ``b_c``: a keypoint can only paint where it *is*, so moving the right keypoint onto a
-    small object is the one way to draw it.
-    """
+    """``KeypointNet`` + one linear decoder per camera: ``(N, H, W, 3), (N,) camera ids ->
+    (N, 3, H / pool, W / pool)`` reconstructions of the pooled images."""
 
     def __init__(self, cfg: PretrainConfig, cameras: int, image_size: int = 84):
         super().__init__()
-        self.side, self.kind, self.sigma = image_size // cfg.pool, cfg.decoder, cfg.sigma
+        self.side = image_size // cfg.pool
         self.encoder = KeypointNet(cfg.net)
-        k, s = cfg.net.num_keypoints, self.side
-        if self.kind == "linear":
-            self.decoders = nn.ModuleList(nn.Linear(2 * k, 3 * s * s) for _ in range(cameras))
-        else:
-            self.decoders = nn.ModuleList(nn.Sequential(
-                nn.Conv2d(k, 32, 1), nn.ReLU(), nn.Conv2d(32, 16, 3, padding=1), nn.ReLU(),
-                nn.Conv2d(16, 3, 3, padding=1)) for _ in range(cameras))
-        self.background = nn.Parameter(torch.zeros(cameras, 3, s, s))
-
-    def init_background(self, means: list[torch.Tensor]) -> None:
-        """Start from each camera's mean pooled image ``(3, s, s)`` (loss = its variance)."""
-        with torch.no_grad():
-            for c, (dec, mean) in enumerate(zip(self.decoders, means, strict=True)):
-                self.background[c].copy_(mean)
-                last = dec if self.kind == "linear" else dec[-1]
-                last.weight.mul_(0.05)
-                last.bias.zero_()
+        self.decoders = nn.ModuleList(nn.Linear(cfg.net.feature_dim, 3 * self.side ** 2)
+                                      for _ in range(cameras))
 
     def decode(self, kp: torch.Tensor, cams: torch.Tensor) -> torch.Tensor:
         """``(N, 2K)`` keypoints, ``(N,)`` camera ids -> ``(N, 3, s, s)``."""
-        out = self.background[cams].clone()
-        maps = gaussian_maps(kp, self.side, self.sigma) if self.kind == "heatmap" else kp
-        for c, dec in enumerate(self.decoders):
-            rows = (cams == c).nonzero().flatten()
-            if len(rows):
-                out[rows] += dec(maps[rows]).view(-1, 3, self.side, self.side)
-        return out
+        out = torch.stack([dec(kp) for dec in self.decoders], dim=1)  # (N, C, 3 s s)
+        return out[torch.arange(len(kp)), cams].view(-1, 3, self.side, self.side)
 
     def forward(self, images: torch.Tensor, cams: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encoder(images), cams)
@@ -290,7 +240,10 @@ def pretrain(task: str, cfg: PretrainConfig, out_dir: str | Path, progress: bool
     torch.manual_seed(rng.derive_seed(cfg.seed, PRETRAIN, 1))
     model = SpatialAutoencoder(cfg, len(cameras))
     means = _pooled_means(train_images, cfg.pool)
-    model.init_background(means)
+    with torch.no_grad():  # start from the mean image of each camera (loss = its variance)
+        for dec, mean in zip(model.decoders, means, strict=True):
+            dec.weight.mul_(0.05)
+            dec.bias.copy_(mean.flatten())
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     draw = np.random.default_rng(rng.derive_seed(cfg.seed, PRETRAIN, 2))
     n = train_images.shape[0] * train_images.shape[2]

@@ -43,36 +43,6 @@ def test_config_validation_names_the_field():
     assert cfg.net.feature_dim == 16 and cfg.to_dict()["net"]["num_keypoints"] == 8
 
 
-def test_gaussian_maps_peak_at_the_keypoint_and_match_the_formula():
-    kp = torch.tensor([[0.5, -0.25, -1.0, 1.0]])  # two keypoints (x, y)
-    maps = pretrain.gaussian_maps(kp, 9, sigma=0.3)
-    u = torch.linspace(-1, 1, 9)
-    assert maps.shape == (1, 2, 9, 9)
-    for k, (x, y) in enumerate(kp.view(2, 2)):
-        i, j = divmod(int(maps[0, k].argmax()), 9)
-        assert abs(u[j] - x) <= 0.125 and abs(u[i] - y) <= 0.125  # the nearest pixel centre
-    want = torch.exp(-((u[4] - 0.5) ** 2 + (u[2] + 0.25) ** 2) / (2 * 0.3 ** 2))
-    assert torch.isclose(maps[0, 0, 2, 4], want)
-
-
-@pytest.mark.parametrize("decoder", pretrain.DECODERS)
-def test_decoders_start_from_the_mean_image_and_move_with_the_keypoints(decoder):
-    cfg = pretrain.PretrainConfig(decoder=decoder, pool=12, net=TINY_NET)
-    model = pretrain.SpatialAutoencoder(cfg, cameras=2)
-    means = [torch.full((3, 7, 7), 0.2), torch.full((3, 7, 7), 0.7)]
-    model.init_background(means)
-    kp = torch.zeros(3, 8)
-    out = model.decode(kp, torch.tensor([0, 1, 0]))
-    assert out.shape == (3, 3, 7, 7)
-    assert torch.allclose(out[1], means[1], atol=0.1) and torch.allclose(out[0], out[2])
-    for p in model.decoders.parameters():  # a decoder whose output depends on positions
-        torch.nn.init.normal_(p)
-    moved = model.decode(torch.full((1, 8), 0.5), torch.tensor([0]))
-    assert not torch.allclose(moved, model.decode(kp[:1], torch.tensor([0])))
-    with pytest.raises(ValueError, match="decoder"):
-        pretrain.PretrainConfig(decoder="mlp")
-
-
 def test_render_scenes_shapes_determinism_and_hue_band():
     a, cams, labels = pretrain.render_scenes("pick_place_color", 6, seed=3)
     b, _, _ = pretrain.render_scenes("pick_place_color", 6, seed=3)
