@@ -233,7 +233,14 @@ PROFILES: dict[str, ReproProfile] = {
                "transport": {"bar_half": (0.09, 0.02, 0.02), "time_limit": 30.0,
                              "grasp_dwell": 0.4, "binary_grip": True, "grip_steps": 8},
                # calibrated (issue 14): 56% [46, 65] (20% at the defaults, 27% at 25 mm alone)
-               "fabric_fold": {"attach_radius": 0.025, "binary_grip": True}},
+               "fabric_fold": {"attach_radius": 0.025, "binary_grip": True},
+               # issue 14, chosen on Diffusion Policy's privileged low-dim state (diagnosis:
+               # 300 demos, 10,000 steps, calibration seeds): 30% at the defaults, 32% with the
+               # simulated tasks' gripper recipe, 34% with a 4 cm cube as well, 61% [51, 70]
+               # with the recipe and a narrower workspace (the knobs below)
+               "pick_place_color": {"binary_grip": True, "grip_steps": 8, "grasp_dwell": 0.4,
+                                    "time_limit": 30.0, "xy_range": (0.07, 0.12),
+                                    "min_separation": 0.12}},
         # real-robot stand-ins: a frozen keypoint encoder pretrained per task (issue 14).
         # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): pick_place_color
         # 3% at the defaults, 5% with xy_range (0.07, 0.12), min_separation 0.12, place_tol
