@@ -242,11 +242,11 @@ PROFILES: dict[str, ReproProfile] = {
                                     "time_limit": 30.0, "xy_range": (0.07, 0.12),
                                     "min_separation": 0.12}},
         # real-robot stand-ins: a frozen keypoint encoder pretrained per task (issue 14).
-        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): pick_place_color
-        # 3% at the defaults, 5% with xy_range (0.07, 0.12), min_separation 0.12, place_tol
-        # 0.04, 20 s (not kept: the block's localisation, not the task's slack, limits it);
-        # fabric_fold 20% at 10,000 steps, 27% with a 25 mm attachment radius, 56% [46, 65]
-        # with robosuite's binary grip as well (kept above: in range)
+        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): fabric_fold 20% at
+        # 10,000 steps, 27% with a 25 mm attachment radius, 56% [46, 65] with robosuite's
+        # binary grip as well (kept above: in range); pick_place_color 3-5% at every setting
+        # tried, 2% at the knobs above, where the privileged low-dim state reaches 61%: the
+        # encoder's localisation of the block, not the task, keeps it uncalibrated
         real_encoder=PretrainConfig()),
 }
 

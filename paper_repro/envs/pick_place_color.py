@@ -31,15 +31,20 @@ modes) at a random speed and carry height. Phases (:meth:`PickPlaceColor.phase`)
 ``grasp``, ``transport``, ``place``; failure modes (``phase_signals`` / ``failure_mode``) as
 the simulated tasks'.
 
-Calibration (issue 14; Diffusion Policy DDIM-16 only, on the frozen keypoint encoder's
-features, 100 calibration-seed episodes, ``results/calibration.csv``): 3/100 at the defaults
-and 5,000 steps, 5/100 with a narrower start and a looser plate, 4/100 at 10,000 steps (60
-never grasped the block, 26 timed out, 9 dropped it). The encoder locates the block only to
-3.1 / 3.9 cm (linear probe, ``results/encoder_probe.csv``; the plate to 2.2 / 2.8 cm) on a
-4 cm block, which is where the grasps fail: the task stays far below the 40-90% target.
-The same budget on the privileged low-dim state (diagnosis only: 300 demos, 10,000 steps,
-the calibration seeds) reaches 30/100 [22, 40]: the encoder costs ~26 points, and the task
-itself sits under the target even with the block's pose given.
+Calibration (issue 14; Diffusion Policy DDIM-16 only, 100 calibration-seed episodes,
+``results/calibration.csv``; image rows on the frozen keypoint encoder's features): 3/100 at
+the defaults and 5,000 steps, 4/100 at 10,000 steps (60 never grasped the block), 5/100 with
+the simulated tasks' gripper recipe (``binary_grip``, ``grip_steps=8``, ``grasp_dwell=0.4``,
+30 s), 2/100 [1, 7] with the recipe and a (0.07, 0.12) m workspace 12 cm apart (the ``full``
+profile's knobs: 62 never grasped the block, 22 timed out, 10 misplaced on the plate). On the
+privileged low-dim state (diagnosis, ``results/calibration_privileged.csv``: 300 demos,
+10,000 steps) the same policy reaches 30/100 at the defaults, 32 with the recipe, 34 with a
+4 cm cube as well (``block_half_height=0.02``; its failures had mostly ended with the tall
+block on its side), 42 with 600 demos, and **61/100 [51, 70]** with the recipe and the
+narrower workspace. The task is in range; the encoder is what fails: its linear probe
+(``results/encoder_probe.csv``) puts the block at 2.6 / 3.1 cm in that workspace (the plate
+1.6 / 2.1 cm) on a 4 cm block, and neither a Gaussian-heatmap nor an MLP decoder nor a
+foreground-weighted loss localised it better in 600-step pretraining tests.
 """
 
 from __future__ import annotations
