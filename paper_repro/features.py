@@ -253,7 +253,7 @@ def linear_probe(task: str, encoder_dir: str | os.PathLike, n_fit: int = 1500,
     on the same test scenes with the pink block. Per (condition, label): ``rmse_cm``,
     ``r2 = 1 - MSE / Var`` and ``std_cm`` (the RMSE of predicting the mean)."""
     net, _ = pretrain.load_encoder(encoder_dir)
-    knobs = {k: v for k, v in (knobs or {}).items() if k != "color"}
+    knobs = {k: v for k, v in (knobs or {}).items() if k != "color"}  # it sets the colours
     x, y = probe_data(task, net, n_fit + n_test, **knobs)
     mu, sd = x[:n_fit].mean(0), x[:n_fit].std(0) + 1e-6
     z = np.column_stack([(x - mu) / sd, np.ones(len(x))])

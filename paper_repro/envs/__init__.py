@@ -28,15 +28,13 @@ knobs are never chosen on a test episode. ``SEED_BLOCKS`` maps a block name to i
 from __future__ import annotations
 
 import importlib
-import os
 from collections.abc import Callable
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # as paper_repro/__init__.py (already set there)
+import dm_env
+import numpy as np
 
-import dm_env  # noqa: E402
-import numpy as np  # noqa: E402
-
-from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register  # noqa: E402
+# MUJOCO_GL (headless by default) is set by paper_repro/__init__.py, before any mujoco import
+from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register
 
 DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
 SEED_BLOCK = 1_000_000  # episode seeds per block

@@ -104,8 +104,9 @@ def grasp_box(env: ManipulationEnv, box: np.ndarray, z: float, z_noise: tuple[fl
     It closes across either of the box's two face axes (the mode: wrist yaws 90 deg apart;
     of each, the yaw nearest 0), over the box centre (+- 3 mm) at height ``z`` + U(``z_noise``),
     approaching from +- 1 cm beside and U(``pre_height``) m above, at 0.15-0.35 m/s, holding
-    still and open ``dwell`` s before it closes. ``box`` is the free-joint pose (7,). Draws from ``rng``, in order: the face axis, the speed, the grasp
-    and approach offsets, then the closing time. ``yield from`` returns ``(grasp, speed)``.
+    still and open ``dwell`` s before it closes. ``box`` is the free-joint pose (7,). Draws
+    from ``rng``, in order: the face axis, the speed, the grasp and approach offsets, then the
+    closing time. ``yield from`` returns ``(grasp, speed)``.
     """
     yaw0 = quat_to_yaw(box[3:])
     face = rng.integers(2)  # mode: close across face axis 0 or 1 (90 deg apart)
