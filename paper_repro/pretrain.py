@@ -42,6 +42,14 @@ profile's config (12,500 scenes x 2 views, 4,000 steps of batch 64): ``pick_plac
 664 s (rendering 143 s, training 516 s), ``fabric_fold`` 572 s (114 s, 445 s); without the
 invariance term (one view) ``pick_place_color`` took 269 s on a quieter machine. Held-out
 reconstruction MSE 0.0059 on both tasks against 0.028 / 0.037 for each camera's mean image.
+
+Variants measured on ``pick_place_color`` (issue 14, exploration; block probe RMSE x / y on the
+wide workspace, 3.15 / 3.89 cm for the default): a stride-4 stem, ``KeypointNetConfig(
+channels=(16, 32), kernels=(4, 3), strides=(4, 1))``, 3.48 / 4.05 cm, pretraining 275 s
+instead of 581 s, 0.91 instead of 1.50 ms for 4 images at batch 1; at 600 steps an MLP
+decoder, a 42 px target (``pool=2``) and a foreground-weighted loss probed no better than the
+linear decoder (4.5-4.6 / 6.2-6.5 vs 4.35 / 6.22 cm), and a Gaussian-heatmap decoder's
+keypoints collapsed to a constant.
 """
 
 from __future__ import annotations
