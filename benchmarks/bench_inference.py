@@ -126,9 +126,9 @@ def full_preset_variants(tmp: str) -> dict[str, tuple[dict, int]]:
     keypoints = KeypointNet(pre.net).eval()
     episodes = lift_episodes(tmp, "image", IMAGE_KEYS)
     cams = [k for k in IMAGE_KEYS if data.is_image_key(k)]
-    feature_keys = [features.feature_key(k) if k in cams else k for k in IMAGE_KEYS]
-    cached = [{**ep, "obs": {features.feature_key(k) if k in cams else k:
-                             features.encode(keypoints, v) if k in cams else v
+    feature_keys = [data.feature_map_key(k) if k in cams else k for k in IMAGE_KEYS]
+    cached = [{**ep, "obs": {data.feature_map_key(k) if k in cams else k:
+                             features.encode_maps(keypoints, v) if k in cams else v
                              for k, v in ep["obs"].items()}} for ep in episodes]
     image_shape = episodes[0]["obs"][cams[0]].shape[1:]
     obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in IMAGE_KEYS}

@@ -4,7 +4,9 @@ File layout (ours and robomimic's ``low_dim.hdf5`` / ``image.hdf5``)::
 
     data/                 attrs: total, env_args (JSON)
       demo_<i>/           attrs: num_samples
-        obs/<key>         (T, ...)   low-dim float, or ``*_image`` uint8 (T, H, W, 3)
+        obs/<key>         (T, ...)   low-dim float, ``*_image`` uint8 (T, H, W, 3), or
+                                     ``*_featmap`` float16 (T, C, h, w) (a frozen encoder's
+                                     feature maps of a camera, ``paper_repro.features``)
         actions           (T, Da)
         rewards, dones    (T,)       optional
         states            (T, Ds)    optional
@@ -19,7 +21,8 @@ first observed step (the current step is ``n_obs_steps - 1`` into the chunk).
 Normalisation follows Diffusion Policy's ``LinearNormalizer`` in ``limits`` mode: per dimension
 ``y = x * scale + offset`` maps ``[min, max]`` to ``[-1, 1]``; a dimension whose range is below
 ``1e-4`` keeps ``scale = 1`` and is shifted so its value maps to 0. Images map ``uint8`` to
-float ``[0, 1]`` (``scale = 1/255``); the image encoder standardises further.
+float ``[0, 1]`` (``scale = 1/255``); the image encoder standardises further. Feature maps
+keep their values (``scale = 1``, ``offset = 0``): the encoder reading them learns its scale.
 """
 
 from __future__ import annotations
@@ -34,12 +37,32 @@ import torch
 from torch import nn
 
 IMAGE_SUFFIX = "_image"
+FEATURE_MAP_SUFFIX = "_featmap"
 RANGE_EPS = 1e-4
 
 
 def is_image_key(key: str) -> bool:
     """Whether an observation key holds camera images (``uint8`` ``(H, W, 3)`` per step)."""
     return key.endswith(IMAGE_SUFFIX)
+
+
+def is_feature_map_key(key: str) -> bool:
+    """Whether an observation key holds a camera's feature maps (``(C, h, w)`` per step)."""
+    return key.endswith(FEATURE_MAP_SUFFIX)
+
+
+def feature_map_key(image_key: str) -> str:
+    """``agentview_image`` -> ``agentview_featmap``."""
+    if not is_image_key(image_key):
+        raise ValueError(f"{image_key!r} is not a camera key (*{IMAGE_SUFFIX})")
+    return image_key[: -len(IMAGE_SUFFIX)] + FEATURE_MAP_SUFFIX
+
+
+def camera_key(feature_key: str) -> str:
+    """``agentview_featmap`` -> ``agentview_image``."""
+    if not is_feature_map_key(feature_key):
+        raise ValueError(f"{feature_key!r} is not a feature-map key (*{FEATURE_MAP_SUFFIX})")
+    return feature_key[: -len(FEATURE_MAP_SUFFIX)] + IMAGE_SUFFIX
 
 
 # robomimic's env names of its simulated tasks -> our stand-ins of them
@@ -100,7 +123,8 @@ def read_episodes(
         Episodes sorted by demo index, each
         ``{"name": str, "obs": {key: (T, ...)}, "actions": (T, Da) float32}`` plus
         ``"rewards"``, ``"dones"`` (``(T,)``) and ``"states"`` ``(T, Ds)`` where the file has
-        them. Low-dim observations are float32; images keep their stored dtype (uint8).
+        them. Low-dim observations are float32; images and feature maps keep their stored
+        dtype (uint8, float16).
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
@@ -146,7 +170,11 @@ def _read_demo(group: h5py.Group, name: str, obs_keys: list[str], path: str) -> 
     episode = {"name": name, "obs": {}, "actions": actions}
     for key in obs_keys:
         value = group["obs"][key][()]
-        if not is_image_key(key):
+        if is_feature_map_key(key):
+            if value.ndim != 4:
+                raise ValueError(f"{path}:{name}/obs/{key} must be (T, C, h, w), got "
+                                 f"{value.shape}")
+        elif not is_image_key(key):
             value = np.asarray(value, dtype=np.float32)
             value = value[:, None] if value.ndim == 1 else value
             if value.ndim != 2:
@@ -237,7 +265,8 @@ class Normalizer(nn.Module):
     """Per-key affine map ``y = x * scale + offset`` over the last dimension.
 
     Fields: ``"action"`` and each observation key. Low-dim fields map the fitted ``[min, max]``
-    to ``[-1, 1]``; image fields map ``[0, 255]`` to ``[0, 1]``. All parameters are buffers
+    to ``[-1, 1]``; image fields map ``[0, 255]`` to ``[0, 1]``; feature-map fields are the
+    identity (``min`` / ``max`` unused). All parameters are buffers
     (``fields.<key>.{scale,offset,min,max}``), so the normalizer travels inside a model's
     ``state_dict`` and rebuilds from it with ``from_state_dict`` alone.
     """
@@ -265,9 +294,11 @@ class Normalizer(nn.Module):
         """Fit on every frame of ``episodes`` (pass the training split)."""
         params = {"action": _limits(np.concatenate([ep["actions"] for ep in episodes]))}
         for key in obs_keys:
+            one, zero = torch.ones(1), torch.zeros(1)
             if is_image_key(key):
-                one, zero = torch.ones(1), torch.zeros(1)
                 params[key] = {"scale": one / 255, "offset": zero, "min": zero, "max": one * 255}
+            elif is_feature_map_key(key):
+                params[key] = {"scale": one, "offset": zero, "min": zero, "max": one}
             else:
                 params[key] = _limits(np.concatenate([ep["obs"][key] for ep in episodes]))
         return cls(params)

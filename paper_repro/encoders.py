@@ -12,12 +12,15 @@ Every encoder maps ``obs = {key: (B, n_obs_steps, ...)}`` (already normalised by
   default); eval takes the centre crop.
 - ``KeypointNet``: the camera encoder that ``paper_repro.pretrain`` pretrains once per task,
   self-supervised (a deep spatial autoencoder, Finn et al. 2016), then freezes: images ->
-  ``K`` spatial-softmax keypoints per image, one network shared by every camera.
-- ``FrozenEncoder``: a frozen ``KeypointNet`` + the per-feature affine map the policy was
-  trained with + the proprioception keys, in the trained policy's concatenation order. It is
-  the inference-time encoder of a policy trained on cached features
-  (``paper_repro.features.compose_policy``): the same cond as the cached features, computed
-  from the cameras, so rollouts and latency include the encoder.
+  a conv trunk's feature maps -> ``K`` spatial-softmax keypoints, one network for every
+  camera.
+- ``KeypointHead``: the policy's trainable read-out of the frozen trunk's cached feature maps
+  (``*_featmap`` keys, ``paper_repro.features``): a spatial softmax per camera, concatenated
+  with the proprioception keys. The policy learns which features to localise (the
+  pretrained keypoints follow what the reconstruction needed, not the block).
+- ``FrozenEncoder``: the frozen trunk + a trained ``KeypointHead``: the inference-time
+  encoder of a policy trained on cached feature maps (``features.compose_policy``), the
+  same cond computed from the cameras, so rollouts and latency include the encoder.
 
 Cost (dev machine, 2-core CPU shared with other jobs, 1 torch thread, min of 10 runs):
 the default ``ImageEncoder`` for two 84x84 cameras + 9 proprioception dims at
@@ -36,7 +39,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from paper_repro.data import is_image_key
+from paper_repro.data import feature_map_key, is_feature_map_key, is_image_key
 
 
 def _shapes(obs_shapes: Mapping) -> dict[str, tuple[int, ...]]:
@@ -298,9 +301,81 @@ class KeypointNet(nn.Module):
         self.feature_dim = cfg.feature_dim
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.keypoints(self.feature_maps(images))
+
+    def feature_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """``(N, H, W, 3)`` in ``[0, 1]`` -> ``(N, C, h, w)``: the trunk's output, the maps the
+        keypoints are read from (what ``KeypointHead`` reads)."""
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"images must be (N, H, W, 3), got {tuple(images.shape)}")
-        return self.keypoints(self.convs(images.permute(0, 3, 1, 2) * 2.0 - 1.0))
+        return self.convs(images.permute(0, 3, 1, 2) * 2.0 - 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class KeypointHeadConfig:
+    """Config of ``KeypointHead``.
+
+    Attributes:
+        obs_shapes: ``{key: shape}`` in concatenation order: ``*_featmap`` keys ``(C, h, w)``
+            (a frozen trunk's feature maps of one camera), low-dim keys ``(D,)``.
+        n_obs_steps: observation steps in the window.
+        num_keypoints: ``K``, learned spatial-softmax keypoints per camera.
+    """
+
+    obs_shapes: dict
+    n_obs_steps: int = 2
+    num_keypoints: int = 16
+
+    def __post_init__(self):
+        object.__setattr__(self, "obs_shapes", _shapes(self.obs_shapes))
+        if not any(is_feature_map_key(k) for k in self.obs_shapes):
+            raise ValueError("KeypointHeadConfig.obs_shapes has no '*_featmap' key")
+        for key, shape in self.obs_shapes.items():
+            ok = len(shape) == 3 if is_feature_map_key(key) else len(shape) == 1
+            if not ok or is_image_key(key) or min(shape) < 1:
+                want = "(C, h, w)" if is_feature_map_key(key) else "(D,)"
+                raise ValueError(f"obs key {key!r} must have shape {want}, got {shape}")
+        if min(self.n_obs_steps, self.num_keypoints) < 1:
+            raise ValueError("n_obs_steps and num_keypoints must be >= 1")
+
+
+class KeypointHead(nn.Module):
+    """Feature maps + proprioception -> ``(B, cond_dim)``: the trainable read-out of a frozen
+    camera trunk, like a frozen DINO backbone's trained attention-pooling head.
+
+    Camera ``c``'s maps ``(B, To, C, h, w)`` go through its own ``SpatialSoftmax(C, K)`` (a
+    1x1 conv to ``K`` heat maps, softmax over the pixels, expected ``(x, y)``): the policy
+    learns *which* of the trunk's features to localise. The ``2 K`` keypoints per camera and
+    the low-dim keys are concatenated in ``obs_shapes`` order and the window flattened:
+    ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``.
+    """
+
+    def __init__(self, cfg: KeypointHeadConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_shapes = cfg.obs_shapes
+        self.n_obs_steps = cfg.n_obs_steps
+        self.map_keys = [k for k in cfg.obs_shapes if is_feature_map_key(k)]
+        self.keypoints = nn.ModuleDict({k: SpatialSoftmax(cfg.obs_shapes[k][0],
+                                                          cfg.num_keypoints)
+                                        for k in self.map_keys})
+        lowdim = sum(s[0] for k, s in cfg.obs_shapes.items() if k not in self.keypoints)
+        self.cond_dim = cfg.n_obs_steps * (len(self.map_keys) * 2 * cfg.num_keypoints + lowdim)
+
+    @property
+    def config(self) -> dict:
+        return {"kind": "keypoint_head", **dataclasses.asdict(self.cfg)}
+
+    def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Args: obs: ``{key: (B, To, ...)}`` normalised. Returns: ``(B, cond_dim)``."""
+        batch, steps = obs[self.map_keys[0]].shape[:2]
+        parts = []
+        for key in self.obs_shapes:
+            if key in self.keypoints:
+                parts.append(self.keypoints[key](obs[key].flatten(0, 1)).view(batch, steps, -1))
+            else:
+                parts.append(obs[key])
+        return torch.cat(parts, dim=-1).flatten(1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -309,14 +384,17 @@ class FrozenEncoderConfig:
 
     Attributes:
         obs_shapes: ``{key: shape}`` in concatenation order: ``*_image`` keys ``(H, W, 3)``
-            stand where the trained policy had their cached features, low-dim keys ``(D,)``.
+            stand where the trained policy had their cached feature maps, low-dim keys
+            ``(D,)``.
         n_obs_steps: observation steps in the window.
-        net: the ``KeypointNetConfig`` (a dict is converted).
+        net: the ``KeypointNetConfig`` of the frozen trunk (a dict is converted).
+        num_keypoints: the ``KeypointHead``'s keypoints per camera.
     """
 
     obs_shapes: dict
     n_obs_steps: int = 2
     net: KeypointNetConfig = KeypointNetConfig()
+    num_keypoints: int = 16
 
     def __post_init__(self):
         object.__setattr__(self, "obs_shapes", _shapes(self.obs_shapes))
@@ -330,19 +408,19 @@ class FrozenEncoderConfig:
             ok = (len(shape) == 3 and shape[2] == 3) if is_image_key(key) else len(shape) == 1
             if not ok:
                 raise ValueError(f"obs key {key!r} has a bad shape {shape}")
-        if self.n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        if min(self.n_obs_steps, self.num_keypoints) < 1:
+            raise ValueError("n_obs_steps and num_keypoints must be >= 1")
 
 
 class FrozenEncoder(nn.Module):
-    """Cameras + proprioception -> ``(B, cond_dim)`` through a frozen ``KeypointNet``.
+    """Cameras + proprioception -> ``(B, cond_dim)``: a frozen ``KeypointNet`` trunk and the
+    trained ``KeypointHead`` of a policy that learnt on cached feature maps.
 
-    Per step, camera ``c`` gives ``f_c = KeypointNet(img_c) * scale_c + offset_c`` (the
-    min/max normalisation the policy's normalizer fitted on the cached features); the
-    ``f_c`` and the (normalised) low-dim keys are concatenated in ``obs_shapes`` order and
-    the window flattened: ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``, exactly the
-    ``LowDimEncoder`` cond of the cached features. All cameras go through the network in
-    one call. No parameter requires a gradient.
+    Per step, camera ``c`` gives ``m_c = fp16(KeypointNet.feature_maps(img_c))`` (rounded to
+    float16 as the cached features are: the same numbers as in training); the head reads
+    the ``m_c`` and the (normalised) low-dim keys exactly as it read the cached features, so
+    ``cond_dim`` is the head's. All cameras go through the trunk in one call. Every
+    parameter is frozen: this is an inference-time module.
     """
 
     def __init__(self, cfg: FrozenEncoderConfig):
@@ -352,17 +430,20 @@ class FrozenEncoder(nn.Module):
         self.n_obs_steps = cfg.n_obs_steps
         self.image_keys = [k for k in cfg.obs_shapes if is_image_key(k)]
         self.net = KeypointNet(cfg.net).requires_grad_(False)
-        dim = cfg.net.feature_dim
-        self.register_buffer("feature_scale", torch.ones(len(self.image_keys), dim))
-        self.register_buffer("feature_offset", torch.zeros(len(self.image_keys), dim))
-        lowdim = sum(s[0] for k, s in cfg.obs_shapes.items() if not is_image_key(k))
-        self.cond_dim = cfg.n_obs_steps * (len(self.image_keys) * dim + lowdim)
+        with torch.no_grad():
+            maps = {k: tuple(self.net.feature_maps(torch.zeros(1, *cfg.obs_shapes[k])).shape[1:])
+                    for k in self.image_keys}
+        head_shapes = {feature_map_key(k) if k in maps else k: maps.get(k, s)
+                       for k, s in cfg.obs_shapes.items()}
+        self.head = KeypointHead(KeypointHeadConfig(head_shapes, cfg.n_obs_steps,
+                                                    cfg.num_keypoints)).requires_grad_(False)
+        self.cond_dim = self.head.cond_dim
 
     @property
     def config(self) -> dict:
         return {"kind": "frozen", **dataclasses.asdict(self.cfg)}
 
-    def train(self, mode: bool = True):  # the frozen network always runs in eval mode
+    def train(self, mode: bool = True):  # the frozen trunk always runs in eval mode
         super().train(mode)
         self.net.eval()
         return self
@@ -372,20 +453,21 @@ class FrozenEncoder(nn.Module):
         batch, steps = obs[self.image_keys[0]].shape[:2]
         images = torch.cat([obs[k].flatten(0, 1) for k in self.image_keys])
         with torch.no_grad():
-            feats = self.net(images).view(len(self.image_keys), batch, steps, -1)
-        feats = feats * self.feature_scale[:, None, None] + self.feature_offset[:, None, None]
-        cam = {k: feats[i] for i, k in enumerate(self.image_keys)}
-        return torch.cat([cam[k] if k in cam else obs[k] for k in self.obs_shapes],
-                         dim=-1).flatten(1)
+            maps = self.net.feature_maps(images).half().float()
+        maps = maps.view(len(self.image_keys), batch, steps, *maps.shape[1:])
+        head_obs = {k: obs[k] for k in self.obs_shapes if k not in self.image_keys}
+        head_obs |= {feature_map_key(k): maps[i] for i, k in enumerate(self.image_keys)}
+        return self.head(head_obs)
 
 
-def make_encoder(config: Mapping) -> LowDimEncoder | ImageEncoder | FrozenEncoder:
+def make_encoder(config: Mapping) -> nn.Module:
     """Rebuild an encoder from its ``.config``."""
     config = dict(config)
     kind = config.pop("kind", None)
     kinds = {
         "lowdim": (LowDimEncoder, LowDimEncoderConfig),
         "image": (ImageEncoder, ImageEncoderConfig),
+        "keypoint_head": (KeypointHead, KeypointHeadConfig),
         "frozen": (FrozenEncoder, FrozenEncoderConfig),
     }
     if kind not in kinds:
@@ -400,9 +482,12 @@ def make_encoder(config: Mapping) -> LowDimEncoder | ImageEncoder | FrozenEncode
 
 def default_encoder(
     obs_shapes: Mapping, n_obs_steps: int = 2, **kwargs
-) -> LowDimEncoder | ImageEncoder:
-    """``ImageEncoder`` when any key is a camera, else ``LowDimEncoder`` (by default the plain
-    concatenation); ``kwargs`` are further fields of the chosen config."""
+) -> LowDimEncoder | ImageEncoder | KeypointHead:
+    """``ImageEncoder`` when any key is a camera, ``KeypointHead`` when any is a camera's
+    cached feature maps, else ``LowDimEncoder`` (by default the plain concatenation);
+    ``kwargs`` are further fields of the chosen config."""
+    if any(is_feature_map_key(k) for k in obs_shapes):
+        return KeypointHead(KeypointHeadConfig(obs_shapes, n_obs_steps, **kwargs))
     if any(is_image_key(k) for k in obs_shapes):
         return ImageEncoder(ImageEncoderConfig(obs_shapes, n_obs_steps, **kwargs))
     return LowDimEncoder(LowDimEncoderConfig(obs_shapes, n_obs_steps, **kwargs))

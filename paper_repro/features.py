@@ -1,8 +1,20 @@
 """Frozen-encoder features: the cached feature datasets, the image policy, the linear probe.
 
 With a frozen encoder (``paper_repro.pretrain``) a frame's features never change, so they
-are computed once per demo file and stored beside it; both policies then train on features
-+ proprioception exactly like low-dim policies (a training step costs a low-dim step).
+are computed once per demo file and stored beside it: the trunk's feature maps (``C x h x w``,
+32 x 21 x 21 for the default ``KeypointNet``). Both policies train on them through a
+``encoders.KeypointHead`` (a learned spatial softmax per camera, the only trainable part of
+the image path) + proprioception, at about the cost of a low-dim step.
+
+Why maps and not the pretrained keypoints (issue 14, ``pick_place_color``, 3,000 initial
+scenes at the full profile's knobs, block position RMSE x / y on 500 held-out scenes; the
+block's spread is 4.3 / 8.0 cm): a ridge probe of the pretrained keypoints 2.6 / 3.1 cm, an
+MLP on them 2.4 / 2.4 cm, a spatial-softmax read-out (K=16) of the trunk's maps trained on
+the position 0.7 / 0.9 cm (0.6 / 0.8 from the third-person camera alone; 1.3 / 1.5 cm on
+maps average-pooled to 11 x 11; unchanged in float16). The autoencoder's keypoints follow
+what reconstructing the image needed (gripper, plate, lighting); the trunk also sees the
+4 cm block, so the read-out is learned with the policy. Fit on black and orange, the read-out
+does not transfer to the pink block (5.3 / 8.0 cm): the trunk's channels are colour-specific.
 
 Feature file (``write_features``), robomimic layout, so ``data.read_episodes`` and
 ``train.train`` read it like any dataset::
@@ -11,7 +23,7 @@ Feature file (``write_features``), robomimic layout, so ``data.read_episodes`` a
                  source_sha256 (sha256 of the demo file), encoder_sha256
                  (``pretrain.encoder_sha256``), content_sha256 (of every array below)
       demo_<i>/  attrs copied (num_samples, seed, episode_info)
-        obs/<camera>_keypoints   (T, 2K) float32: the encoder's keypoints of <camera>_image
+        obs/<camera>_featmap     (T, C, h, w) float16: the trunk's maps of <camera>_image
         obs/<low-dim key>        copied (proprioception)
         actions, rewards, dones  copied
     mask/train, mask/valid       copied
@@ -22,8 +34,8 @@ file (other demos or another encoder) or a corrupt one (a changed array, a trunc
 is never used.
 
 ``compose_policy`` turns a policy trained on the cached features into one that takes the
-cameras (``encoders.FrozenEncoder``): the same network, normalizer and cond, so evaluation
-and latency run the encoder on every chunk.
+cameras (``encoders.FrozenEncoder``: the trunk, then the policy's trained head): the same
+network, normalizer and cond, so evaluation and latency run the encoder on every chunk.
 
 Cost (dev machine, 1 torch thread): the features of the ``full`` demos, 34,887 frames x 2
 cameras of ``pick_place_color`` in 26-35 s, 39,815 x 3 of ``fabric_fold`` in 55 s. A
@@ -43,27 +55,12 @@ import numpy as np
 import torch
 
 from paper_repro import pretrain
-from paper_repro.data import IMAGE_SUFFIX, Normalizer, is_image_key
-from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointNet, LowDimEncoder
+from paper_repro.data import Normalizer, camera_key, feature_map_key, is_image_key
+from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointHead, KeypointNet
 from paper_repro.io import atomic_h5, atomic_write, sha256_file
 
-FEATURE_FORMAT = "paper_repro.features/1"
-FEATURE_SUFFIX = "_keypoints"
+FEATURE_FORMAT = "paper_repro.features/2"
 SOURCE_FILE = "source.json"  # next to a composed image policy: what it was composed from
-
-
-def feature_key(image_key: str) -> str:
-    """``agentview_image`` -> ``agentview_keypoints``."""
-    if not is_image_key(image_key):
-        raise ValueError(f"{image_key!r} is not a camera key (*{IMAGE_SUFFIX})")
-    return image_key[: -len(IMAGE_SUFFIX)] + FEATURE_SUFFIX
-
-
-def image_key(key: str) -> str:
-    """``agentview_keypoints`` -> ``agentview_image``."""
-    if not key.endswith(FEATURE_SUFFIX):
-        raise ValueError(f"{key!r} is not a feature key (*{FEATURE_SUFFIX})")
-    return key[: -len(FEATURE_SUFFIX)] + IMAGE_SUFFIX
 
 
 @torch.no_grad()
@@ -72,6 +69,14 @@ def encode(net: KeypointNet, images: np.ndarray, batch: int = 256) -> np.ndarray
     out = [net(torch.from_numpy(images[i:i + batch]).float() / 255.0).numpy()
            for i in range(0, len(images), batch)]
     return np.concatenate(out).astype(np.float32)
+
+
+@torch.no_grad()
+def encode_maps(net: KeypointNet, images: np.ndarray, batch: int = 256) -> np.ndarray:
+    """``(N, H, W, 3)`` uint8 images -> ``(N, C, h, w)`` float16 trunk feature maps."""
+    out = [net.feature_maps(torch.from_numpy(images[i:i + batch]).float() / 255.0).half()
+           .numpy() for i in range(0, len(images), batch)]
+    return np.concatenate(out)
 
 
 # --------------------------------------------------------------------------- the cache
@@ -117,7 +122,8 @@ def _copy_demo(src: h5py.Group, dst: h5py.Group, net: KeypointNet) -> None:
         dst.attrs[key] = value
     for key in src["obs"]:
         if is_image_key(key):
-            dst.create_dataset(f"obs/{feature_key(key)}", data=encode(net, src["obs"][key][()]))
+            dst.create_dataset(f"obs/{feature_map_key(key)}",
+                               data=encode_maps(net, src["obs"][key][()]))
         else:
             dst.create_dataset(f"obs/{key}", data=src["obs"][key][()])
     for key in ("actions", "rewards", "dones"):
@@ -154,33 +160,34 @@ def ensure_features(demos: str | os.PathLike, encoder_dir: str | os.PathLike,
 
 
 def compose_policy(policy, net: KeypointNet, image_shape=(84, 84, 3)):
-    """A ``Policy`` on cameras from ``policy`` (trained on ``*_keypoints`` features).
+    """A ``Policy`` on cameras from ``policy`` (trained on ``*_featmap`` features through an
+    ``encoders.KeypointHead``).
 
-    The encoder becomes ``encoders.FrozenEncoder`` (``net`` + the feature fields of the
-    normalizer, in the trained concatenation order); the camera fields of the new normalizer
-    map uint8 to [0, 1]; network, objective, shapes and sampling are copied. For the same
+    The encoder becomes ``encoders.FrozenEncoder``: ``net``'s trunk + a copy of the trained
+    head; the camera fields of the new normalizer map uint8 to [0, 1] (the feature-map fields
+    were the identity); network, objective, shapes and sampling are copied. For the same
     frames and noise both policies give the same chunks (up to float summation order)."""
     from paper_repro.policy import Policy
 
     enc = policy.encoder
-    if not isinstance(enc, LowDimEncoder) or enc.cfg.hidden_dims:
-        raise ValueError("compose_policy needs a policy with the plain low-dim encoder")
-    cams = [k for k in enc.obs_shapes if k.endswith(FEATURE_SUFFIX)]
-    if not cams:
-        raise ValueError(f"the policy has no *{FEATURE_SUFFIX} key: {list(enc.obs_shapes)}")
-    shapes = {image_key(k) if k in cams else k: (tuple(image_shape) if k in cams else s)
-              for k, s in enc.obs_shapes.items()}
-    frozen = FrozenEncoder(FrozenEncoderConfig(shapes, policy.n_obs_steps, net.cfg))
+    if not isinstance(enc, KeypointHead):
+        raise ValueError("compose_policy needs a policy trained on *_featmap feature maps "
+                         f"(a KeypointHead encoder), got {type(enc).__name__}")
+    shapes = {camera_key(k) if k in enc.map_keys else k: (tuple(image_shape)
+              if k in enc.map_keys else s) for k, s in enc.obs_shapes.items()}
+    frozen = FrozenEncoder(FrozenEncoderConfig(shapes, policy.n_obs_steps, net.cfg,
+                                               enc.cfg.num_keypoints))
+    if frozen.head.obs_shapes != enc.obs_shapes:
+        raise ValueError(f"the encoder's maps {frozen.head.obs_shapes} are not the ones the "
+                         f"policy was trained on {enc.obs_shapes}")
     frozen.net.load_state_dict(net.state_dict())
-    fields = policy.normalizer.fields
-    with torch.no_grad():
-        frozen.feature_scale.copy_(torch.stack([fields[k].scale for k in cams]))
-        frozen.feature_offset.copy_(torch.stack([fields[k].offset for k in cams]))
+    frozen.head.load_state_dict(enc.state_dict())
     names = ("scale", "offset", "min", "max")
-    params = {k: {n: getattr(f, n) for n in names} for k, f in fields.items() if k not in cams}
+    params = {k: {n: getattr(f, n) for n in names}
+              for k, f in policy.normalizer.fields.items() if k not in enc.map_keys}
     one, zero = torch.ones(1), torch.zeros(1)
-    params |= {image_key(k): {"scale": one / 255, "offset": zero, "min": zero,
-                              "max": one * 255} for k in cams}
+    params |= {camera_key(k): {"scale": one / 255, "offset": zero, "min": zero,
+                               "max": one * 255} for k in enc.map_keys}
     return Policy(Normalizer(params), frozen, copy.deepcopy(policy.net), policy.objective,
                   policy.action_dim, policy.chunk_horizon, policy.n_obs_steps,
                   policy.n_action_steps, policy.sampling)

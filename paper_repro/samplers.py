@@ -98,8 +98,11 @@ def _check_inputs(z1, cond):
 def all_finite(x: torch.Tensor) -> bool:
     """Whether every element of ``x`` is finite; exact, and one reduction when it is: a NaN
     or inf makes the sum non-finite, and only then (or when the sum of finite values
-    overflows) the elementwise ``torch.isfinite`` decides."""
-    if x.is_floating_point() and math.isfinite(x.sum().item()):
+    overflows) the elementwise ``torch.isfinite`` decides. Half-precision tensors (cached
+    feature maps) are summed in float32, so a large finite sum does not overflow."""
+    half = x.dtype in (torch.float16, torch.bfloat16)
+    if x.is_floating_point() and math.isfinite(
+            (x.sum(dtype=torch.float32) if half else x.sum()).item()):
         return True
     return bool(torch.isfinite(x).all())
 

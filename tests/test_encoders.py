@@ -128,23 +128,49 @@ def test_keypoints_follow_a_bright_spot():
     assert abs(ss(left)[0, 1]) < 1e-4
 
 
-def test_frozen_encoder_matches_the_lowdim_concatenation():
+def test_keypoint_head_reads_each_camera_and_keeps_the_order():
+    from paper_repro.encoders import KeypointHead, KeypointHeadConfig
+
+    shapes = {"agentview_featmap": (8, 5, 5), "robot0_eef_pos": (3,), "wrist_featmap": (8, 5, 5)}
+    head = KeypointHead(KeypointHeadConfig(shapes, n_obs_steps=2, num_keypoints=3))
+    assert head.cond_dim == 2 * (6 + 3 + 6)
+    assert all(p.requires_grad for p in head.parameters())  # the policy trains it
+    obs = {k: torch.rand(4, 2, *s) for k, s in shapes.items()}
+    cond = head(obs)
+    kp = {k: head.keypoints[k](obs[k].flatten(0, 1)).view(4, 2, 6)
+          for k in ("agentview_featmap", "wrist_featmap")}
+    expected = torch.cat([kp["agentview_featmap"], obs["robot0_eef_pos"], kp["wrist_featmap"]],
+                         dim=-1).flatten(1)
+    assert torch.equal(cond, expected) and kp["wrist_featmap"].abs().max() <= 1
+    cond.sum().backward()  # gradients reach the read-out
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    again = make_encoder(json.loads(json.dumps(head.config)))
+    again.load_state_dict(head.state_dict())
+    assert torch.equal(again(obs), cond)
+    with pytest.raises(ValueError, match="no '\\*_featmap' key"):
+        KeypointHeadConfig({"robot0_eef_pos": (3,)})
+    with pytest.raises(ValueError, match="agentview_featmap.*\\(C, h, w\\)"):
+        KeypointHeadConfig({"agentview_featmap": (8, 5)})
+
+
+def test_frozen_encoder_is_the_head_on_the_trunk_maps():
+    from paper_repro.data import feature_map_key
     from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig
 
     shapes = {"agentview_image": (20, 20, 3), "robot0_eef_pos": (3,), "wrist_image": (20, 20, 3)}
-    enc = FrozenEncoder(FrozenEncoderConfig(shapes, n_obs_steps=2, net=TINY_KP))
-    enc.train()  # the network stays in eval mode and frozen
+    enc = FrozenEncoder(FrozenEncoderConfig(shapes, n_obs_steps=2, net=TINY_KP,
+                                            num_keypoints=2))
+    enc.train()  # the trunk stays in eval mode and everything frozen
     assert not enc.net.training and not any(p.requires_grad for p in enc.parameters())
+    assert enc.head.obs_shapes["wrist_featmap"] == (8, 5, 5) and enc.cond_dim == 2 * (4 + 3 + 4)
     with torch.no_grad():
-        enc.feature_scale.uniform_(0.5, 2.0)
-        enc.feature_offset.uniform_(-1.0, 1.0)
+        for p in enc.parameters():
+            p.uniform_(-1.0, 1.0)
     obs = {k: torch.rand(4, 2, *s) for k, s in shapes.items()}
     cond = enc(obs)
-    assert cond.shape == (4, enc.cond_dim) and enc.cond_dim == 2 * (6 + 3 + 6)
-    feats = {k: enc.net(obs[k].flatten(0, 1)).view(4, 2, -1) * enc.feature_scale[i]
-             + enc.feature_offset[i] for i, k in enumerate(["agentview_image", "wrist_image"])}
-    expected = torch.cat([feats["agentview_image"], obs["robot0_eef_pos"],
-                          feats["wrist_image"]], dim=-1).flatten(1)
+    maps = {feature_map_key(k): enc.net.feature_maps(obs[k].flatten(0, 1)).half().float()
+            .view(4, 2, 8, 5, 5) for k in ("agentview_image", "wrist_image")}
+    expected = enc.head({"robot0_eef_pos": obs["robot0_eef_pos"], **maps})
     torch.testing.assert_close(cond, expected)
     again = make_encoder(json.loads(json.dumps(enc.config)))
     again.load_state_dict(enc.state_dict())

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from paper_repro import demos, features, pretrain
-from paper_repro.data import read_episodes
+from paper_repro.data import feature_map_key, read_episodes
 from paper_repro.encoders import FrozenEncoder, KeypointNetConfig
 from paper_repro.policy import Policy
 
@@ -94,13 +94,13 @@ def test_features_are_the_encoder_of_every_frame(encoder, demo_file, tmp_path):
     src, feats = read_episodes(demo_file), read_episodes(out)
     assert [e["name"] for e in src] == [e["name"] for e in feats]
     for s, f in zip(src, feats, strict=True):
-        assert set(f["obs"]) == {features.feature_key(k) if k.endswith("_image") else k
+        assert set(f["obs"]) == {feature_map_key(k) if k.endswith("_image") else k
                                  for k in s["obs"]}
         assert np.array_equal(f["actions"], s["actions"])
-        got = f["obs"]["agentview_keypoints"]
-        assert got.shape == (len(s["actions"]), 8)
-        np.testing.assert_allclose(got, features.encode(net, s["obs"]["agentview_image"]),
-                                   atol=1e-6)
+        got = f["obs"]["agentview_featmap"]
+        assert got.dtype == np.float16 and got.shape == (len(s["actions"]), 8, 11, 11)
+        img = torch.from_numpy(s["obs"]["agentview_image"]).float() / 255
+        np.testing.assert_array_equal(got, net.feature_maps(img).half().numpy())
     with h5py.File(out) as f, h5py.File(demo_file) as d:
         assert list(f["mask/valid"][()]) == list(d["mask/valid"][()])
 
@@ -112,7 +112,7 @@ def test_cached_features_reused_stale_or_corrupt_rebuilt(encoder, demo_file, tmp
     assert features.ensure_features(demo_file, encoder, path) == path
     assert path.stat().st_mtime_ns == stamp  # valid: reused
     with h5py.File(path, "r+") as f:  # corrupt one value
-        f["data/demo_0/obs/agentview_keypoints"][0, 0] += 0.5
+        f["data/demo_0/obs/agentview_featmap"][0, 0, 0, 0] += 0.5
     assert not features.features_valid(path, demo_file, encoder)
     features.ensure_features(demo_file, encoder, path)
     assert features.features_valid(path, demo_file, encoder)
@@ -154,7 +154,7 @@ def test_compose_policy_rejects_a_policy_without_features(demo_file, encoder):
     policy = Policy.from_dataset(eps, ["robot0_eef_pos"], "ddpm", chunk_horizon=8,
                                  n_action_steps=4)
     net, _ = pretrain.load_encoder(encoder)
-    with pytest.raises(ValueError, match="_keypoints"):
+    with pytest.raises(ValueError, match="_featmap"):
         features.compose_policy(policy, net)
 
 
