@@ -5,7 +5,7 @@ File layout (ours and robomimic's ``low_dim.hdf5`` / ``image.hdf5``)::
     data/                 attrs: total, env_args (JSON)
       demo_<i>/           attrs: num_samples
         obs/<key>         (T, ...)   low-dim float, ``*_image`` uint8 (T, H, W, 3), or
-                                     ``*_featmap`` float16 (T, C, h, w) (a frozen encoder's
+                                     ``*_featmap`` float16 (T, h, w, C) (a frozen encoder's
                                      feature maps of a camera, ``paper_repro.features``)
         actions           (T, Da)
         rewards, dones    (T,)       optional
@@ -47,7 +47,7 @@ def is_image_key(key: str) -> bool:
 
 
 def is_feature_map_key(key: str) -> bool:
-    """Whether an observation key holds a camera's feature maps (``(C, h, w)`` per step)."""
+    """Whether an observation key holds a camera's feature maps (``(h, w, C)`` per step)."""
     return key.endswith(FEATURE_MAP_SUFFIX)
 
 
@@ -172,7 +172,7 @@ def _read_demo(group: h5py.Group, name: str, obs_keys: list[str], path: str) -> 
         value = group["obs"][key][()]
         if is_feature_map_key(key):
             if value.ndim != 4:
-                raise ValueError(f"{path}:{name}/obs/{key} must be (T, C, h, w), got "
+                raise ValueError(f"{path}:{name}/obs/{key} must be (T, h, w, C), got "
                                  f"{value.shape}")
         elif not is_image_key(key):
             value = np.asarray(value, dtype=np.float32)
@@ -331,6 +331,8 @@ class Normalizer(nn.Module):
         """``(..., D)`` raw -> ``(..., D)`` float32 normalised, on the normalizer's device."""
         f = self._field(key)
         x = torch.as_tensor(x).to(device=f.scale.device, dtype=torch.float32)
+        if is_feature_map_key(key):  # the identity: no pass over ~7M values a batch
+            return x
         return x * f.scale + f.offset
 
     def unnormalize(self, key: str, y: torch.Tensor | np.ndarray) -> torch.Tensor:

@@ -316,8 +316,9 @@ class KeypointHeadConfig:
     """Config of ``KeypointHead``.
 
     Attributes:
-        obs_shapes: ``{key: shape}`` in concatenation order: ``*_featmap`` keys ``(C, h, w)``
-            (a frozen trunk's feature maps of one camera), low-dim keys ``(D,)``.
+        obs_shapes: ``{key: shape}`` in concatenation order: ``*_featmap`` keys ``(h, w, C)``
+            (a frozen trunk's feature maps of one camera, channels last), low-dim keys
+            ``(D,)``.
         n_obs_steps: observation steps in the window.
         num_keypoints: ``K``, learned spatial-softmax keypoints per camera.
     """
@@ -333,7 +334,7 @@ class KeypointHeadConfig:
         for key, shape in self.obs_shapes.items():
             ok = len(shape) == 3 if is_feature_map_key(key) else len(shape) == 1
             if not ok or is_image_key(key) or min(shape) < 1:
-                want = "(C, h, w)" if is_feature_map_key(key) else "(D,)"
+                want = "(h, w, C)" if is_feature_map_key(key) else "(D,)"
                 raise ValueError(f"obs key {key!r} must have shape {want}, got {shape}")
         if min(self.n_obs_steps, self.num_keypoints) < 1:
             raise ValueError("n_obs_steps and num_keypoints must be >= 1")
@@ -343,11 +344,15 @@ class KeypointHead(nn.Module):
     """Feature maps + proprioception -> ``(B, cond_dim)``: the trainable read-out of a frozen
     camera trunk, like a frozen DINO backbone's trained attention-pooling head.
 
-    Camera ``c``'s maps ``(B, To, C, h, w)`` go through its own ``SpatialSoftmax(C, K)`` (a
-    1x1 conv to ``K`` heat maps, softmax over the pixels, expected ``(x, y)``): the policy
-    learns *which* of the trunk's features to localise. The ``2 K`` keypoints per camera and
-    the low-dim keys are concatenated in ``obs_shapes`` order and the window flattened:
-    ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``.
+    Camera ``c``'s maps ``m`` of shape ``(B, To, h, w, C)`` (channels last) get their own
+    ``K`` heat maps ``a_k = m W_k + b_k`` (a 1x1 conv, ``W: (C, K)``), softmaxed over the
+    ``h w`` pixels and reduced to expected positions: keypoint ``k`` is
+    ``sum_ij softmax(a_k)_ij (x_j, y_i)`` with ``x, y`` on ``linspace(-1, 1)`` (the
+    ``SpatialSoftmax`` of the same weights, computed as two matmuls over the channels-last
+    maps, which costs a third of the channels-first conv here). The policy learns *which*
+    of the trunk's features to localise. The ``2 K`` keypoints per camera (``x_0, y_0, x_1,
+    ...``) and the low-dim keys are concatenated in ``obs_shapes`` order and the window
+    flattened: ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``.
     """
 
     def __init__(self, cfg: KeypointHeadConfig):
@@ -356,23 +361,34 @@ class KeypointHead(nn.Module):
         self.obs_shapes = cfg.obs_shapes
         self.n_obs_steps = cfg.n_obs_steps
         self.map_keys = [k for k in cfg.obs_shapes if is_feature_map_key(k)]
-        self.keypoints = nn.ModuleDict({k: SpatialSoftmax(cfg.obs_shapes[k][0],
-                                                          cfg.num_keypoints)
-                                        for k in self.map_keys})
-        lowdim = sum(s[0] for k, s in cfg.obs_shapes.items() if k not in self.keypoints)
+        self.heatmaps = nn.ModuleDict({k: nn.Linear(cfg.obs_shapes[k][2], cfg.num_keypoints)
+                                       for k in self.map_keys})
+        for key in self.map_keys:  # (h w, 2) pixel positions (x_j, y_i), row-major
+            h, w, _ = cfg.obs_shapes[key]
+            ys, xs = torch.meshgrid(torch.linspace(-1.0, 1.0, h), torch.linspace(-1.0, 1.0, w),
+                                    indexing="ij")
+            self.register_buffer(f"_grid_{key}", torch.stack([xs, ys], -1).view(h * w, 2),
+                                 persistent=False)
+        lowdim = sum(s[0] for k, s in cfg.obs_shapes.items() if k not in self.heatmaps)
         self.cond_dim = cfg.n_obs_steps * (len(self.map_keys) * 2 * cfg.num_keypoints + lowdim)
 
     @property
     def config(self) -> dict:
         return {"kind": "keypoint_head", **dataclasses.asdict(self.cfg)}
 
+    def keypoints(self, key: str, maps: torch.Tensor) -> torch.Tensor:
+        """``(N, h, w, C)`` maps of camera ``key`` -> ``(N, 2 K)`` keypoints in ``[-1, 1]``."""
+        logits = self.heatmaps[key](maps.flatten(1, 2))  # (N, h w, K)
+        attn = logits.softmax(dim=1)
+        return (attn.transpose(1, 2) @ getattr(self, f"_grid_{key}")).flatten(1)
+
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Args: obs: ``{key: (B, To, ...)}`` normalised. Returns: ``(B, cond_dim)``."""
         batch, steps = obs[self.map_keys[0]].shape[:2]
         parts = []
         for key in self.obs_shapes:
-            if key in self.keypoints:
-                parts.append(self.keypoints[key](obs[key].flatten(0, 1)).view(batch, steps, -1))
+            if key in self.heatmaps:
+                parts.append(self.keypoints(key, obs[key].flatten(0, 1)).view(batch, steps, -1))
             else:
                 parts.append(obs[key])
         return torch.cat(parts, dim=-1).flatten(1)
@@ -416,8 +432,9 @@ class FrozenEncoder(nn.Module):
     """Cameras + proprioception -> ``(B, cond_dim)``: a frozen ``KeypointNet`` trunk and the
     trained ``KeypointHead`` of a policy that learnt on cached feature maps.
 
-    Per step, camera ``c`` gives ``m_c = fp16(KeypointNet.feature_maps(img_c))`` (rounded to
-    float16 as the cached features are: the same numbers as in training); the head reads
+    Per step, camera ``c`` gives ``m_c = fp16(KeypointNet.feature_maps(img_c))``, channels
+    last and rounded to float16 as the cached features are (the same numbers as in
+    training); the head reads
     the ``m_c`` and the (normalised) low-dim keys exactly as it read the cached features, so
     ``cond_dim`` is the head's. All cameras go through the trunk in one call. Every
     parameter is frozen: this is an inference-time module.
@@ -431,8 +448,8 @@ class FrozenEncoder(nn.Module):
         self.image_keys = [k for k in cfg.obs_shapes if is_image_key(k)]
         self.net = KeypointNet(cfg.net).requires_grad_(False)
         with torch.no_grad():
-            maps = {k: tuple(self.net.feature_maps(torch.zeros(1, *cfg.obs_shapes[k])).shape[1:])
-                    for k in self.image_keys}
+            maps = {k: tuple(self.net.feature_maps(torch.zeros(1, *cfg.obs_shapes[k]))
+                             .permute(0, 2, 3, 1).shape[1:]) for k in self.image_keys}
         head_shapes = {feature_map_key(k) if k in maps else k: maps.get(k, s)
                        for k, s in cfg.obs_shapes.items()}
         self.head = KeypointHead(KeypointHeadConfig(head_shapes, cfg.n_obs_steps,
@@ -453,7 +470,7 @@ class FrozenEncoder(nn.Module):
         batch, steps = obs[self.image_keys[0]].shape[:2]
         images = torch.cat([obs[k].flatten(0, 1) for k in self.image_keys])
         with torch.no_grad():
-            maps = self.net.feature_maps(images).half().float()
+            maps = self.net.feature_maps(images).permute(0, 2, 3, 1).half().float()
         maps = maps.view(len(self.image_keys), batch, steps, *maps.shape[1:])
         head_obs = {k: obs[k] for k in self.obs_shapes if k not in self.image_keys}
         head_obs |= {feature_map_key(k): maps[i] for i, k in enumerate(self.image_keys)}

@@ -1,8 +1,8 @@
 """Frozen-encoder features: the cached feature datasets, the image policy, the linear probe.
 
 With a frozen encoder (``paper_repro.pretrain``) a frame's features never change, so they
-are computed once per demo file and stored beside it: the trunk's feature maps (``C x h x w``,
-32 x 21 x 21 for the default ``KeypointNet``). Both policies train on them through a
+are computed once per demo file and stored beside it: the trunk's feature maps (``h x w x C``,
+21 x 21 x 32 for the default ``KeypointNet``). Both policies train on them through a
 ``encoders.KeypointHead`` (a learned spatial softmax per camera, the only trainable part of
 the image path) + proprioception, at about the cost of a low-dim step.
 
@@ -23,7 +23,7 @@ Feature file (``write_features``), robomimic layout, so ``data.read_episodes`` a
                  source_sha256 (sha256 of the demo file), encoder_sha256
                  (``pretrain.encoder_sha256``), content_sha256 (of every array below)
       demo_<i>/  attrs copied (num_samples, seed, episode_info)
-        obs/<camera>_featmap     (T, C, h, w) float16: the trunk's maps of <camera>_image
+        obs/<camera>_featmap     (T, h, w, C) float16: the trunk's maps of <camera>_image
         obs/<low-dim key>        copied (proprioception)
         actions, rewards, dones  copied
     mask/train, mask/valid       copied
@@ -59,7 +59,7 @@ from paper_repro.data import Normalizer, camera_key, feature_map_key, is_image_k
 from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointHead, KeypointNet
 from paper_repro.io import atomic_h5, atomic_write, sha256_file
 
-FEATURE_FORMAT = "paper_repro.features/2"
+FEATURE_FORMAT = "paper_repro.features/3"
 SOURCE_FILE = "source.json"  # next to a composed image policy: what it was composed from
 
 
@@ -73,9 +73,10 @@ def encode(net: KeypointNet, images: np.ndarray, batch: int = 256) -> np.ndarray
 
 @torch.no_grad()
 def encode_maps(net: KeypointNet, images: np.ndarray, batch: int = 256) -> np.ndarray:
-    """``(N, H, W, 3)`` uint8 images -> ``(N, C, h, w)`` float16 trunk feature maps."""
-    out = [net.feature_maps(torch.from_numpy(images[i:i + batch]).float() / 255.0).half()
-           .numpy() for i in range(0, len(images), batch)]
+    """``(N, H, W, 3)`` uint8 images -> ``(N, h, w, C)`` float16 trunk feature maps (channels
+    last, what ``encoders.KeypointHead`` reads)."""
+    out = [net.feature_maps(torch.from_numpy(images[i:i + batch]).float() / 255.0)
+           .permute(0, 2, 3, 1).half().numpy() for i in range(0, len(images), batch)]
     return np.concatenate(out)
 
 

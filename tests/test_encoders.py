@@ -129,19 +129,24 @@ def test_keypoints_follow_a_bright_spot():
 
 
 def test_keypoint_head_reads_each_camera_and_keeps_the_order():
-    from paper_repro.encoders import KeypointHead, KeypointHeadConfig
+    from paper_repro.encoders import KeypointHead, KeypointHeadConfig, SpatialSoftmax
 
-    shapes = {"agentview_featmap": (8, 5, 5), "robot0_eef_pos": (3,), "wrist_featmap": (8, 5, 5)}
+    shapes = {"agentview_featmap": (5, 7, 8), "robot0_eef_pos": (3,), "wrist_featmap": (5, 7, 8)}
     head = KeypointHead(KeypointHeadConfig(shapes, n_obs_steps=2, num_keypoints=3))
     assert head.cond_dim == 2 * (6 + 3 + 6)
     assert all(p.requires_grad for p in head.parameters())  # the policy trains it
     obs = {k: torch.rand(4, 2, *s) for k, s in shapes.items()}
     cond = head(obs)
-    kp = {k: head.keypoints[k](obs[k].flatten(0, 1)).view(4, 2, 6)
-          for k in ("agentview_featmap", "wrist_featmap")}
+    kp = {}
+    for k in ("agentview_featmap", "wrist_featmap"):  # the SpatialSoftmax of the same weights
+        ss = SpatialSoftmax(8, 3)
+        with torch.no_grad():
+            ss.heatmaps.weight.copy_(head.heatmaps[k].weight[:, :, None, None])
+            ss.heatmaps.bias.copy_(head.heatmaps[k].bias)
+        kp[k] = ss(obs[k].flatten(0, 1).permute(0, 3, 1, 2)).view(4, 2, 6)
     expected = torch.cat([kp["agentview_featmap"], obs["robot0_eef_pos"], kp["wrist_featmap"]],
                          dim=-1).flatten(1)
-    assert torch.equal(cond, expected) and kp["wrist_featmap"].abs().max() <= 1
+    torch.testing.assert_close(cond, expected)
     cond.sum().backward()  # gradients reach the read-out
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
     again = make_encoder(json.loads(json.dumps(head.config)))
@@ -149,7 +154,7 @@ def test_keypoint_head_reads_each_camera_and_keeps_the_order():
     assert torch.equal(again(obs), cond)
     with pytest.raises(ValueError, match="no '\\*_featmap' key"):
         KeypointHeadConfig({"robot0_eef_pos": (3,)})
-    with pytest.raises(ValueError, match="agentview_featmap.*\\(C, h, w\\)"):
+    with pytest.raises(ValueError, match="agentview_featmap.*\\(h, w, C\\)"):
         KeypointHeadConfig({"agentview_featmap": (8, 5)})
 
 
@@ -162,14 +167,14 @@ def test_frozen_encoder_is_the_head_on_the_trunk_maps():
                                             num_keypoints=2))
     enc.train()  # the trunk stays in eval mode and everything frozen
     assert not enc.net.training and not any(p.requires_grad for p in enc.parameters())
-    assert enc.head.obs_shapes["wrist_featmap"] == (8, 5, 5) and enc.cond_dim == 2 * (4 + 3 + 4)
+    assert enc.head.obs_shapes["wrist_featmap"] == (5, 5, 8) and enc.cond_dim == 2 * (4 + 3 + 4)
     with torch.no_grad():
         for p in enc.parameters():
             p.uniform_(-1.0, 1.0)
     obs = {k: torch.rand(4, 2, *s) for k, s in shapes.items()}
     cond = enc(obs)
-    maps = {feature_map_key(k): enc.net.feature_maps(obs[k].flatten(0, 1)).half().float()
-            .view(4, 2, 8, 5, 5) for k in ("agentview_image", "wrist_image")}
+    maps = {feature_map_key(k): enc.net.feature_maps(obs[k].flatten(0, 1)).permute(0, 2, 3, 1)
+            .half().float().view(4, 2, 5, 5, 8) for k in ("agentview_image", "wrist_image")}
     expected = enc.head({"robot0_eef_pos": obs["robot0_eef_pos"], **maps})
     torch.testing.assert_close(cond, expected)
     again = make_encoder(json.loads(json.dumps(enc.config)))

@@ -241,7 +241,7 @@ def test_policy_follows_changes_of_its_normalizer():
 
 def test_image_policies_equal_the_public_route():
     rng = np.random.default_rng(0)
-    keys = {"agentview_featmap": (4, 6, 6), "robot0_eef_pos": (3,)}
+    keys = {"agentview_featmap": (6, 6, 4), "robot0_eef_pos": (3,)}
     eps = [{"name": f"demo_{i}", "obs": {k: rng.uniform(0, 1, (20, *d)).astype(np.float32)
                                          for k, d in keys.items()},
             "actions": rng.normal(size=(20, DA)).astype(np.float32)} for i in range(3)]

@@ -98,9 +98,9 @@ def test_features_are_the_encoder_of_every_frame(encoder, demo_file, tmp_path):
                                  for k in s["obs"]}
         assert np.array_equal(f["actions"], s["actions"])
         got = f["obs"]["agentview_featmap"]
-        assert got.dtype == np.float16 and got.shape == (len(s["actions"]), 8, 11, 11)
+        assert got.dtype == np.float16 and got.shape == (len(s["actions"]), 11, 11, 8)
         img = torch.from_numpy(s["obs"]["agentview_image"]).float() / 255
-        np.testing.assert_array_equal(got, net.feature_maps(img).half().numpy())
+        np.testing.assert_array_equal(got, net.feature_maps(img).permute(0, 2, 3, 1).half())
     with h5py.File(out) as f, h5py.File(demo_file) as d:
         assert list(f["mask/valid"][()]) == list(d["mask/valid"][()])
 
