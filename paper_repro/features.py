@@ -234,55 +234,102 @@ def _probe_labels(env) -> dict[str, float]:
     return {"eef_x": gx, "eef_y": gy, "eef_z": gz}
 
 
-def probe_data(task: str, net: KeypointNet, n: int, **knobs) -> tuple[np.ndarray, dict]:
-    """Initial scenes ``PROBE_SEED_OFFSET + i`` (``i < n``): ``(features (n, C * 2K),
-    {label: (n,)})``; the features of every camera concatenated."""
+def probe_data(task: str, net: KeypointNet, n: int,
+               **knobs) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Initial scenes ``PROBE_SEED_OFFSET + i`` (``i < n``): ``(keypoints (n, cams * 2K),
+    feature maps (n, cams, h, w, C) float16, {label: (n,)})``, the cameras in the task's
+    order."""
     from paper_repro import envs
 
     env = envs.make(task, obs="image", **knobs)
-    feats, labels = [], []
+    images, labels = [], []
     try:
         for i in range(n):
             obs = env.reset(seed=PROBE_SEED_OFFSET + i).observation
-            feats.append(np.stack([obs[f"{c}_image"] for c in env.cameras]))
+            images.append(np.stack([obs[f"{c}_image"] for c in env.cameras]))
             labels.append(_probe_labels(env))
     finally:
         env.close()
-    x = encode(net, np.concatenate(feats)).reshape(n, -1)
-    return x, {k: np.array([lab[k] for lab in labels]) for k in labels[0]}
+    flat = np.concatenate(images)
+    x = encode(net, flat).reshape(n, -1)
+    maps = encode_maps(net, flat)
+    return (x, maps.reshape(n, -1, *maps.shape[1:]),
+            {k: np.array([lab[k] for lab in labels]) for k in labels[0]})
+
+
+def _readout_fit(maps: np.ndarray, targets: np.ndarray, steps: int,
+                 num_keypoints: int) -> torch.nn.Module:
+    """A ``KeypointHead`` per camera + an MLP (256, ReLU) fit by Adam (lr 3e-3, batch 128,
+    seed 0) to the standardised ``targets (n, L)`` from ``maps (n, cams, h, w, C)``; returns
+    ``f: maps -> targets``."""
+    from torch import nn
+
+    from paper_repro.encoders import KeypointHead, KeypointHeadConfig
+
+    torch.manual_seed(0)
+    keys = [f"cam{c}_featmap" for c in range(maps.shape[1])]
+    head = KeypointHead(KeypointHeadConfig({k: maps.shape[2:] for k in keys}, 1, num_keypoints))
+    mu, sd = targets.mean(0), targets.std(0) + 1e-9
+    model = nn.Sequential(head, nn.Linear(head.cond_dim, 256), nn.ReLU(),
+                          nn.Linear(256, targets.shape[1]))
+    x = torch.from_numpy(maps).float()
+    y = torch.from_numpy((targets - mu) / sd).float()
+    as_obs = lambda m: {k: m[:, None, c] for c, k in enumerate(keys)}  # noqa: E731
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(steps):
+        i = torch.randint(0, len(x), (min(128, len(x)),), generator=g)
+        loss = (model(as_obs(x[i])) - y[i]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+
+    @torch.no_grad()
+    def predict(m: np.ndarray) -> np.ndarray:
+        return model(as_obs(torch.from_numpy(m).float())).numpy() * sd + mu
+
+    return predict
 
 
 def linear_probe(task: str, encoder_dir: str | os.PathLike, n_fit: int = 1500,
-                 n_test: int = 500, ridge: float = 1e-3, knobs: dict | None = None) -> list[dict]:
-    """Ridge regression of the probe labels on the frozen features (diagnosis only).
+                 n_test: int = 500, ridge: float = 1e-3, knobs: dict | None = None,
+                 readout_steps: int = 3000, num_keypoints: int = 16) -> list[dict]:
+    """Two probes of the probe labels on the frozen encoder (diagnosis only):
+
+    - ``probe="ridge_keypoints"``: ridge regression on the pretrained keypoints;
+    - ``probe="readout_maps"``: what the policies' features can say, a ``KeypointHead``
+      (``num_keypoints`` per camera) + MLP trained on the trunk's feature maps for
+      ``readout_steps`` Adam steps (``_readout_fit``).
 
     Fit on ``n_fit`` scenes of the task built with ``knobs`` (``pick_place_color``: the
     training colours), tested on ``n_test`` other scenes, and for ``pick_place_color`` also
-    on the same test scenes with the pink block. Per (condition, label): ``rmse_cm``,
+    on the same test scenes with the pink block. Per (probe, condition, label): ``rmse_cm``,
     ``r2 = 1 - MSE / Var`` and ``std_cm`` (the RMSE of predicting the mean)."""
     net, _ = pretrain.load_encoder(encoder_dir)
     knobs = {k: v for k, v in (knobs or {}).items() if k != "color"}  # it sets the colours
-    x, y = probe_data(task, net, n_fit + n_test, **knobs)
-    mu, sd = x[:n_fit].mean(0), x[:n_fit].std(0) + 1e-6
-    z = np.column_stack([(x - mu) / sd, np.ones(len(x))])
+    x, maps, y = probe_data(task, net, n_fit + n_test, **knobs)
     names = list(y)
     targets = np.column_stack([y[k] for k in names])
-    a = z[:n_fit].T @ z[:n_fit] + ridge * n_fit * np.eye(z.shape[1])
-    beta = np.linalg.solve(a, z[:n_fit].T @ targets[:n_fit])
     tests = {"train_colors" if task == "pick_place_color" else "default":
-             (z[n_fit:], targets[n_fit:])}
+             (x[n_fit:], maps[n_fit:], targets[n_fit:])}
     if task == "pick_place_color":
-        xp, yp = probe_data(task, net, n_fit + n_test, **knobs, color="pink")
-        zp = np.column_stack([(xp - mu) / sd, np.ones(len(xp))])
-        tests["pink"] = (zp[n_fit:], np.column_stack([yp[k] for k in names])[n_fit:])
+        xp, mp, yp = probe_data(task, net, n_fit + n_test, **knobs, color="pink")
+        tests["pink"] = (xp[n_fit:], mp[n_fit:], np.column_stack([yp[k] for k in names])[n_fit:])
+    mu, sd = x[:n_fit].mean(0), x[:n_fit].std(0) + 1e-6
+    design = lambda v: np.column_stack([(v - mu) / sd, np.ones(len(v))])  # noqa: E731
+    z = design(x[:n_fit])
+    beta = np.linalg.solve(z.T @ z + ridge * n_fit * np.eye(z.shape[1]), z.T @ targets[:n_fit])
+    readout = _readout_fit(maps[:n_fit], targets[:n_fit], readout_steps, num_keypoints)
     rows = []
-    for condition, (zt, yt) in tests.items():
-        err = zt @ beta - yt
-        for j, name in enumerate(names):
-            var = yt[:, j].var()
-            rows.append({"task": task, "condition": condition, "label": name,
-                         "n_fit": n_fit, "n_test": len(yt),
-                         "rmse_cm": 100 * float(np.sqrt((err[:, j] ** 2).mean())),
-                         "std_cm": 100 * float(np.sqrt(var)),
-                         "r2": float(1 - (err[:, j] ** 2).mean() / var)})
+    for condition, (xt, mt, yt) in tests.items():
+        for probe, pred in (("ridge_keypoints", design(xt) @ beta), ("readout_maps", readout(mt))):
+            err = pred - yt
+            for j, name in enumerate(names):
+                var = yt[:, j].var()
+                rows.append({"task": task, "probe": probe, "condition": condition,
+                             "label": name, "n_fit": n_fit, "n_test": len(yt),
+                             "rmse_cm": 100 * float(np.sqrt((err[:, j] ** 2).mean())),
+                             "std_cm": 100 * float(np.sqrt(var)),
+                             "r2": float(1 - (err[:, j] ** 2).mean() / var)})
     return rows

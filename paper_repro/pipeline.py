@@ -127,7 +127,7 @@ def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = Fal
 def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = False) -> dict:
     """Pretrain ``task``'s frozen encoder (``repro.ensure_encoder``), probe it
     (``repro.ensure_probe``) and append the probe's rows, with the pretraining record, to
-    ``results/encoder_probe.csv`` (one row per task, encoder, condition and label)."""
+    ``results/encoder_probe.csv`` (one row per task, encoder, probe, condition and label)."""
     import colorsys
 
     from paper_repro import pretrain
@@ -148,7 +148,7 @@ def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = Fa
     rows = probe.drop(columns=[c for c in probe if c in provenance.collect()]).assign(**info)
     _append_rows(_table_name(profile, "encoder_probe"),
                  rows.assign(**provenance.collect(profile=profile.name)),
-                 ["task", "encoder_sha256", "condition", "label"])
+                 ["task", "encoder_sha256", "probe", "condition", "label"])
     return info
 
 

@@ -245,8 +245,8 @@ def ensure_features(profile: str | ReproProfile, task: str, progress: bool = Fal
 
 def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = False) -> Path:
     """``evals/<task>/encoder-probe.csv``: ``features.linear_probe`` of the task's encoder
-    (block / cloth position from the frozen features; diagnosis only), redone when the
-    encoder changed."""
+    (block / cloth position from the frozen keypoints and from a read-out of its feature
+    maps; diagnosis only), redone when the encoder or the probe changed."""
     from paper_repro import features, pretrain
 
     profile = get_profile(profile)
@@ -255,12 +255,14 @@ def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = Fa
     path = (cache_root(profile) / "evals" / task_dir(profile, task, budget=False)
             / "encoder-probe.csv")
     _recompute(path, recompute)
-    if path.is_file() and set(pd.read_csv(path)["encoder_sha256"]) == {sha}:
-        return path
+    if path.is_file():
+        old = pd.read_csv(path)
+        if "probe" in old and set(old["encoder_sha256"]) == {sha}:
+            return path
     t0 = time.perf_counter()
-    n_fit, n_test = (1500, 500) if profile.eval_episodes >= 100 else (40, 20)
+    n_fit, n_test, steps = (1500, 500, 3000) if profile.eval_episodes >= 100 else (40, 20, 20)
     rows = [r | {"encoder_sha256": sha} for r in features.linear_probe(
-        task, encoder, n_fit, n_test, knobs=profile.knobs_of(task))]
+        task, encoder, n_fit, n_test, knobs=profile.knobs_of(task), readout_steps=steps)]
     _write_csv(path, rows, provenance.collect(profile=profile.name,
                                               wall_time_s=time.perf_counter() - t0))
     return path

@@ -174,10 +174,26 @@ def test_image_policy_cache(encoder, demo_file, tmp_path):
 
 
 def test_linear_probe_rows(encoder):
-    rows = features.linear_probe("pick_place_color", encoder, n_fit=12, n_test=6)
+    rows = features.linear_probe("pick_place_color", encoder, n_fit=12, n_test=6,
+                                 readout_steps=5)
     assert {r["condition"] for r in rows} == {"train_colors", "pink"}
+    assert {r["probe"] for r in rows} == {"ridge_keypoints", "readout_maps"} and len(rows) == 16
     assert {r["label"] for r in rows} == {"block_x", "block_y", "plate_x", "plate_y"}
     assert all(np.isfinite(r["rmse_cm"]) and r["std_cm"] > 0 for r in rows)
+
+
+def test_readout_probe_finds_a_hot_pixel():
+    """The read-out (a KeypointHead + MLP) recovers the position of the one active pixel of
+    a channel: its spatial softmax peaks there and the keypoint is that pixel's (x, y)."""
+    g = np.random.default_rng(0)
+    n, h, w = 400, 9, 9
+    rows, cols = g.integers(0, h, n), g.integers(0, w, n)
+    maps = g.uniform(0, 0.1, (n, 1, h, w, 2)).astype(np.float16)
+    maps[np.arange(n), 0, rows, cols, 0] = 5.0
+    targets = np.column_stack([np.linspace(-1, 1, w)[cols], np.linspace(-1, 1, h)[rows]])
+    predict = features._readout_fit(maps[:300], targets[:300], steps=600, num_keypoints=2)
+    rmse = np.sqrt(((predict(maps[300:]) - targets[300:]) ** 2).mean(0))
+    assert (rmse < 0.1).all(), rmse  # a pixel is 0.25 wide; the targets' spread is ~0.6
 
 
 def test_pretraining_scenes_are_built_with_the_task_knobs():
