@@ -53,6 +53,21 @@ GATE = ("; inconclusive if HybridFlow or the baseline is under 5%, or the task f
         "calibration (results/calibration.csv)")
 ABLATION_GATE = "; inconclusive if both rates are under 5%, or the task failed its calibration"
 README_BEGIN, README_END = "<!-- claims:begin -->", "<!-- claims:end -->"
+SUMMARY_BEGIN, SUMMARY_END = "<!-- reproduced:begin -->", "<!-- reproduced:end -->"
+VERDICTS = (REPRODUCED, EXCEEDED, NOT_REPRODUCED, INCONCLUSIVE)
+CAVEATS = (
+    "The tasks are MuJoCo stand-ins with scripted experts, not robomimic's or the paper's "
+    "robots: a verdict is about the method on these tasks, not a re-run of the paper's "
+    "experiments.",
+    "The simulated stand-ins (lift, can, square, transport) give the policies low-dim state; "
+    "the paper's simulated runs saw three 84x84 cameras through a ViT encoder.",
+    "Table 1's stand-ins see two cameras through a frozen encoder pretrained here, "
+    "self-supervised, on renders of the stand-in scenes under random appearance (no demo "
+    "actions, no task labels; its hues cover the colour wheel, pink included, as DINOv3's "
+    "data does), in place of DINOv3.",
+    "Every run trains on a 2-core CPU at a budget sized to fit it; latencies are this CPU's "
+    "at batch 1, not the paper's Jetson AGX Thor GPU.",
+)
 
 
 def _decide(reproduced: bool, refuted: bool, exceeded: bool = False) -> str:
@@ -393,13 +408,38 @@ def markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n\nVerdict rules:\n\n" + "\n".join(rules) + "\n"
 
 
-def update_readme(text: str, table_md: str) -> str:
-    """``text`` with the block between the claims markers replaced by ``table_md``."""
-    if README_BEGIN not in text or README_END not in text:
-        raise ValueError(f"README lacks the markers {README_BEGIN} ... {README_END}")
-    head, rest = text.split(README_BEGIN, 1)
-    _, tail = rest.split(README_END, 1)
-    return f"{head}{README_BEGIN}\n{table_md}{README_END}{tail}"
+def summary(table: pd.DataFrame, code_sha: str) -> str:
+    """README's "What reproduced" prose, every number filled from ``table``: per claim, the
+    paper's value, how many settings got each verdict and, for each verdict, the settings
+    with our value; then the stand-in caveats (``CAVEATS``), the commits of the trainings
+    behind it and ``code_sha``, the code that built the table."""
+    lines = []
+    for claim, rows in table.groupby("claim", sort=False):
+        counts = rows["verdict"].value_counts()
+        tally = ", ".join(f"{v} in {counts[v]}" for v in VERDICTS if v in counts)
+        lines.append(f"- **{claim}** (paper: {rows['paper'].iloc[0]}): {tally} of "
+                     f"{len(rows)} settings.")
+        for verdict in (v for v in VERDICTS if v in counts):
+            got = rows[rows["verdict"] == verdict]
+            lines.append(f"  - {verdict}: " + "; ".join(
+                f"{r.setting}: {r.ours}" for r in got.itertuples()) + ".")
+    shas = sorted({s for v in table.get("train_git_sha", pd.Series(dtype=str)).dropna()
+                   for s in str(v).split(";") if s})
+    made = (f"Trainings at {', '.join(s[:10] for s in shas)}; " if shas else "") + \
+        f"table made at {code_sha[:10]}."
+    return ("\n".join(lines) + "\n\nCaveats:\n\n" + "\n".join(f"- {c}" for c in CAVEATS)
+            + f"\n\n{made}\n")
+
+
+def update_readme(text: str, table_md: str, begin: str = README_BEGIN,
+                  end: str = README_END) -> str:
+    """``text`` with the block between the markers ``begin`` ... ``end`` replaced by
+    ``table_md``."""
+    if begin not in text or end not in text:
+        raise ValueError(f"README lacks the markers {begin} ... {end}")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    return f"{head}{begin}\n{table_md}{end}{tail}"
 
 
 def write(readme: Path | None = None) -> pd.DataFrame:
@@ -412,7 +452,10 @@ def write(readme: Path | None = None) -> pd.DataFrame:
     stamp = f"\nMade by `paper-repro claims` at {meta['git_sha'][:10]} on {meta['date_utc']}.\n"
     io.atomic_write(io.out_root() / "results" / "claims.md", f"# Claims\n\n{md}{stamp}".encode())
     if readme is not None:
-        io.atomic_write(readme, update_readme(readme.read_text(), md).encode())
+        text = update_readme(readme.read_text(), md)
+        text = update_readme(text, summary(table, meta["git_sha"]), SUMMARY_BEGIN,
+                             SUMMARY_END)
+        io.atomic_write(readme, text.encode())
     return table
 
 

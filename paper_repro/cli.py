@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("bench", "per-call latency of every sampler (p50/p95)"),
     "repro": ("pipeline", "run the reproduction stage by stage (cached)"),
     "claims": ("claims", "build the claims table from results/"),
+    "release": ("release", "start, check or finish the release run (results/RELEASE.json)"),
     "config": ("cli", "list the config fields that --set accepts (type, default, doc)"),
     "gallery": ("viz.video", "film one scripted-expert episode per task (GIF + JSON provenance)"),
     "viz-rollout": ("viz.rerun", "record one policy rollout to a .rrd file"),

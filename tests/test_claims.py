@@ -346,11 +346,41 @@ def test_write_uses_io(tmp_path, monkeypatch):
     monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
     (tmp_path / "results").mkdir()
     readme = tmp_path / "README.md"
-    readme.write_text(f"x\n{claims.README_BEGIN}\n{claims.README_END}\n")
+    readme.write_text(f"x\n{claims.README_BEGIN}\n{claims.README_END}\n"
+                      f"{claims.SUMMARY_BEGIN}\n{claims.SUMMARY_END}\n")
     table = claims.write(readme)
     assert (tmp_path / "results" / "claims.csv").is_file()
     assert (tmp_path / "results" / "claims.md").read_text().startswith("# Claims")
-    assert "Verdict rules" in readme.read_text() and len(table) == len(claims.CLAIMS)
+    text = readme.read_text()
+    assert "Verdict rules" in text and len(table) == len(claims.CLAIMS)
+    assert "Caveats:" in text.split(claims.SUMMARY_BEGIN)[1]
+
+
+def test_summary_fills_every_number_from_the_table():
+    rows = [claims._row("speed", "low-dim", "8.0x", "7.41x", 7.3, 7.5, R, "rule", "e"),
+            claims._row("speed", "image", "8.0x", "3.90x", 3.8, 4.0, NR, "rule", "e"),
+            claims._row("gain", "lift", "+20 pts", "-6 pts", -0.17, 0.06, INC, "rule", "e")]
+    table = pd.DataFrame(rows).drop(columns="_src").assign(
+        train_git_sha=["a" * 40, "", "b" * 40 + ";" + "a" * 40])
+    text = claims.summary(table, "c" * 40)
+    assert ("- **speed** (paper: 8.0x): reproduced in 1, not reproduced in 1 of 2 settings."
+            in text)
+    assert "  - reproduced: low-dim: 7.41x." in text and "  - not reproduced: image: 3.90x." in text
+    assert "- **gain** (paper: +20 pts): inconclusive in 1 of 1 settings." in text
+    assert "Trainings at aaaaaaaaaa, bbbbbbbbbb; table made at cccccccccc." in text
+    assert all(c in text for c in claims.CAVEATS)
+
+
+def test_readme_summary_is_generated_from_the_committed_claims_table():
+    """README's "What reproduced" block is `claims.summary` of results/claims.csv: no number
+    in it was typed by hand."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    table = pd.read_csv(root / "results" / "claims.csv", dtype={"train_git_sha": str})
+    block = (root / "README.md").read_text().split(claims.SUMMARY_BEGIN)[1].split(
+        claims.SUMMARY_END)[0]
+    assert block == "\n" + claims.summary(table, table["git_sha"].iloc[0])
 
 
 def test_committed_claims_table_is_the_rebuild_of_the_committed_results():

@@ -1,0 +1,147 @@
+"""The release: the one commit whose code made every committed result the package stands by.
+
+    paper-repro release start    # results/RELEASE.json names HEAD (a clean tree only)
+    paper-repro release check    # the committed rows that do not come from it (exit 1 if any)
+    paper-repro release finish   # check, then mark the release complete
+
+``results/RELEASE.json`` is ``{"sha", "status", "started_utc", "finished_utc"}`` with
+``status`` ``"running"`` while the release run goes on (only results-only commits are allowed
+then: ``provenance.git_sha`` keeps naming the code commit) and ``"complete"`` once every row
+comes from it. A row comes from the release when every provenance sha column it has
+(``git_sha``, ``train_git_sha``, ``eval_git_sha``, ``git_sha_at_write``; a ``;``-joined list
+in the claims table) names the release sha and every ``*git_dirty`` column is false; a
+table with no sha column cannot be traced and fails as a whole. The calibration logs
+(``HISTORY``) keep every attempt at the commit that made it, so they are not checked: they
+record how the knobs were chosen, before the release.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from paper_repro import io, provenance
+
+RELEASE_FILE = "RELEASE.json"
+STATUSES = ("running", "complete")
+HISTORY = ("calibration", "calibration_failures", "calibration_privileged")
+SHA_COLUMNS = ("git_sha", "train_git_sha", "eval_git_sha", "git_sha_at_write")
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def read(results: Path) -> dict | None:
+    """The release record under ``results`` (``None`` before any release), validated."""
+    path = Path(results) / RELEASE_FILE
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    sha, status = record.get("sha", ""), record.get("status")
+    if len(sha) != 40 or any(c not in "0123456789abcdef" for c in sha) or status not in STATUSES:
+        raise ValueError(f"{path}: needs a 40-hex 'sha' and a 'status' in {STATUSES}, "
+                         f"got {record!r}")
+    return record
+
+
+def _tables(results: Path):
+    """``(name, frame)`` of every CSV under ``results`` (``raw/`` included) but ``HISTORY``."""
+    for path in sorted(Path(results).rglob("*.csv")):
+        if path.stem not in HISTORY:
+            yield path.relative_to(results).as_posix(), pd.read_csv(path, dtype=str)
+
+
+def stray_rows(results: Path, sha: str) -> pd.DataFrame:
+    """Every committed row under ``results`` that does not come from commit ``sha``: one row
+    per ``(table, row, column, value)`` at fault (``row`` -1: the whole table)."""
+    found = []
+    for name, df in _tables(results):
+        shas = [c for c in SHA_COLUMNS if c in df]
+        if not shas:
+            found.append((name, -1, "git_sha", "no sha column"))
+            continue
+        for col in shas:
+            # git_sha_at_write is only there when the code moved during the run
+            ok = df[col].isna() if col == "git_sha_at_write" else df[col].map(
+                lambda v: isinstance(v, str) and set(v.split(";")) == {sha})
+            found += [(name, i, col, df.at[i, col]) for i in df.index[~ok]]
+        for col in (c for c in df if c.endswith("git_dirty")):
+            bad = df[col].fillna("True").str.lower() != "false"
+            found += [(name, i, col, df.at[i, col]) for i in df.index[bad]]
+    return pd.DataFrame(found, columns=["table", "row", "column", "value"])
+
+
+def start(results: Path) -> dict:
+    """Write ``RELEASE.json`` naming the code commit this process runs (refuses a dirty tree
+    or an unknown sha)."""
+    if provenance.CODE_DIRTY or provenance.CODE_SHA == "unknown":
+        raise ValueError("a release starts from a clean commit: commit or stash the code first "
+                         f"(sha {provenance.CODE_SHA}, dirty {provenance.CODE_DIRTY})")
+    record = {"sha": provenance.CODE_SHA, "status": "running", "started_utc": _now(),
+              "finished_utc": None}
+    io.atomic_write(Path(results) / RELEASE_FILE, (json.dumps(record, indent=1) + "\n").encode())
+    return record
+
+
+def finish(results: Path) -> dict:
+    """Mark the release complete once ``stray_rows`` is empty (else a ``ValueError`` that
+    names the first tables at fault)."""
+    record = read(results)
+    if record is None:
+        raise FileNotFoundError(f"{Path(results) / RELEASE_FILE}: no release started")
+    stray = stray_rows(results, record["sha"])
+    if not stray.empty:
+        raise ValueError(f"{len(stray)} rows do not come from {record['sha'][:10]}: "
+                         f"{', '.join(stray['table'].unique()[:5])}")
+    record |= {"status": "complete", "finished_utc": _now()}
+    io.atomic_write(Path(results) / RELEASE_FILE, (json.dumps(record, indent=1) + "\n").encode())
+    return record
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``paper-repro release``."""
+    from paper_repro import cli
+
+    p = subparsers.add_parser(
+        "release", help=cli.COMMANDS["release"][1], formatter_class=cli.FORMATTER,
+        description=cli.describe(cli.summary(__doc__), "Works on the repository's results/ "
+                                 "(the full profile's output root)."),
+        epilog=cli.examples("paper-repro release start", "paper-repro release check",
+                            "paper-repro release finish"))
+    p.add_argument("action", choices=("start", "check", "finish"),
+                   help="start: write RELEASE.json for HEAD; check: list the rows from other "
+                        "code (exit 1 if any); finish: check, then mark the release complete")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``paper-repro release``."""
+    results = io.out_root() / "results"
+    if args.action == "start":
+        print(json.dumps(start(results)))
+        return 0
+    if args.action == "finish":
+        print(json.dumps(finish(results)))
+        return 0
+    record = read(results)
+    if record is None:
+        raise FileNotFoundError(f"{results / RELEASE_FILE}: no release started")
+    stray = stray_rows(results, record["sha"])
+    print(f"release {record['sha'][:10]} ({record['status']}): {len(stray)} rows from other "
+          f"code or a dirty tree")
+    if not stray.empty:
+        print(stray.groupby("table").size().to_string())
+    return 1 if len(stray) else 0
+
+
+if __name__ == "__main__":
+    from paper_repro import cli
+
+    sys.exit(cli.main(["release", *sys.argv[1:]]))

@@ -1,0 +1,83 @@
+"""The release check finds every committed row not made by the release commit's clean code."""
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from paper_repro import cli, provenance, release
+
+SHA, OTHER = "a" * 40, "b" * 40
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+
+def _results(tmp_path: Path) -> Path:
+    results = tmp_path / "results"
+    (results / "raw" / "lift").mkdir(parents=True)
+    pd.DataFrame({"x": [1, 2], "git_sha": [SHA, SHA], "git_dirty": [False, False],
+                  "train_git_sha": [SHA, SHA], "train_git_dirty": [False, False]}
+                 ).to_csv(results / "success_rates.csv", index=False)
+    pd.DataFrame({"x": [1], "git_sha": [SHA], "git_dirty": [False]}
+                 ).to_csv(results / "raw" / "lift" / "eval.csv", index=False)
+    pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [True]}  # history: not checked
+                 ).to_csv(results / "calibration.csv", index=False)
+    return results
+
+
+def test_rows_of_the_release_pass(tmp_path):
+    assert release.stray_rows(_results(tmp_path), SHA).empty
+
+
+def test_another_sha_a_dirty_tree_a_moved_head_and_no_sha_are_each_found(tmp_path):
+    results = _results(tmp_path)
+    rates = pd.read_csv(results / "success_rates.csv")
+    rates.loc[1, "train_git_sha"] = OTHER  # trained by other code
+    rates.loc[0, "train_git_dirty"] = True  # trained on a dirty tree
+    rates["git_sha_at_write"] = [None, OTHER]  # the code moved during the run
+    rates.to_csv(results / "success_rates.csv", index=False)
+    pd.DataFrame({"claim": ["c"], "train_git_sha": [f"{SHA};{OTHER}"], "git_sha": [SHA],
+                  "git_dirty": [False]}).to_csv(results / "claims.csv", index=False)
+    pd.DataFrame({"x": [1]}).to_csv(results / "raw" / "lift" / "untraced.csv", index=False)
+    stray = release.stray_rows(results, SHA)
+    got = set(stray[["table", "row", "column"]].itertuples(index=False, name=None))
+    assert got == {("success_rates.csv", 1, "train_git_sha"),
+                   ("success_rates.csv", 0, "train_git_dirty"),
+                   ("success_rates.csv", 1, "git_sha_at_write"),
+                   ("claims.csv", 0, "train_git_sha"),
+                   ("raw/lift/untraced.csv", -1, "git_sha")}
+
+
+def test_start_finish_and_check(tmp_path, monkeypatch, capsys):
+    results = _results(tmp_path)
+    monkeypatch.setattr(provenance, "CODE_SHA", SHA)
+    monkeypatch.setattr(provenance, "CODE_DIRTY", True)
+    with pytest.raises(ValueError, match="clean commit"):
+        release.start(results)
+    monkeypatch.setattr(provenance, "CODE_DIRTY", False)
+    assert release.start(results)["status"] == "running"
+    assert release.read(results)["sha"] == SHA
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
+    assert cli.main(["release", "check"]) == 0
+    pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [False]}
+                 ).to_csv(results / "latency.csv", index=False)
+    with pytest.raises(ValueError, match="1 rows do not come from aaaaaaaaaa: latency.csv"):
+        release.finish(results)
+    assert cli.main(["release", "check"]) == 1 and "latency.csv" in capsys.readouterr().out
+    (results / "latency.csv").unlink()
+    assert release.finish(results)["status"] == "complete"
+
+
+def test_a_malformed_release_file_is_refused(tmp_path):
+    (tmp_path / release.RELEASE_FILE).write_text(json.dumps({"sha": "abc", "status": "done"}))
+    with pytest.raises(ValueError, match="40-hex"):
+        release.read(tmp_path)
+
+
+def test_the_committed_results_come_from_the_release():
+    """Once the release is complete, every committed row names its sha and a clean tree."""
+    record = release.read(RESULTS)
+    if record is None or record["status"] != "complete":
+        pytest.skip("no complete release in results/RELEASE.json yet")
+    stray = release.stray_rows(RESULTS, record["sha"])
+    assert stray.empty, stray.groupby("table").size().to_string()
