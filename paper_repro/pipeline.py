@@ -163,6 +163,7 @@ def _append_rows(name: str, new: pd.DataFrame, key: list[str]) -> pd.DataFrame:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             prev = pd.read_csv(path, dtype={k: str for k in key})
+            prev = prev.assign(**{k: "" for k in key if k not in prev})  # an older schema
             new = new.astype({k: str for k in key})
             same = prev[key].apply(tuple, axis=1).isin(set(new[key].apply(tuple, axis=1)))
             new = pd.concat([prev[~same], new], ignore_index=True)

@@ -335,3 +335,20 @@ def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos():
     assert profiles.with_train_overrides(tiny(), []) == tiny()
     with pytest.raises(ValueError):
         profiles.with_train_overrides(tiny(), ["no_such_field=1"])
+
+
+def test_appended_rows_replace_their_key_and_keep_rows_of_an_older_schema(tmp_path,
+                                                                          monkeypatch):
+    """A table written before a key column existed (encoder_probe.csv before `probe`) keeps
+    its rows, with that column empty, and takes the new rows; a new row replaces the one of
+    the same key."""
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
+    (tmp_path / "results").mkdir()
+    pd.DataFrame({"task": ["a", "b"], "rmse": [1.0, 2.0]}).to_csv(
+        tmp_path / "results" / "t.csv", index=False)
+    key = ["task", "probe"]
+    pipeline._append_rows("t", pd.DataFrame({"task": ["a"], "probe": ["p"], "rmse": [3.0]}), key)
+    table = pipeline._append_rows(
+        "t", pd.DataFrame({"task": ["a", "c"], "probe": ["p", "p"], "rmse": [4.0, 5.0]}), key)
+    got = sorted(zip(table["task"], table["probe"].fillna(""), table["rmse"], strict=True))
+    assert got == [("a", "", 1.0), ("a", "p", 4.0), ("b", "", 2.0), ("c", "p", 5.0)]
