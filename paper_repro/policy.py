@@ -217,7 +217,7 @@ class Policy(nn.Module):
 
         Returns: ``(scalar loss, metrics)`` of ``losses.OBJECTIVES[objective].loss``.
         """
-        obs, b = self._check_obs(batch["obs"], self.n_obs_steps)
+        obs, b = self._check_obs(batch["obs"], self.n_obs_steps, finite=False)
         action = torch.as_tensor(batch["action"]).to(self.device)
         if tuple(action.shape) != (b, self.chunk_horizon, self.action_dim):
             raise ValueError(
@@ -226,7 +226,12 @@ class Policy(nn.Module):
             )
         if not torch.isfinite(action).all():
             raise ValueError("batch['action'] contains NaN or inf")
-        cond = (self.encoder if encoder is None else encoder)(self.normalizer.normalize_obs(obs))
+        nobs = self.normalizer.normalize_obs(obs)
+        for key, value in obs.items():  # checked once normalised to float32 (NaN / inf stay
+            # NaN / inf): a float16 feature map costs a third of checking it before
+            if value.is_floating_point() and not samplers.all_finite(nobs[key]):
+                self._raise_non_finite(obs, [key], [nobs[key].shape[-1]], nobs[key])
+        cond = (self.encoder if encoder is None else encoder)(nobs)
         x = self.normalizer.normalize("action", action)
         net = self.net if net is None else net
         return losses.OBJECTIVES[self.objective].loss(net, x, cond, **loss_kwargs)

@@ -275,6 +275,8 @@ def test_observation_that_overflows_float32_once_normalised():
     obs["robot0_eef_quat"][0, 1, 2] = 1e300  # finite in float64, inf in float32
     with pytest.raises(ValueError, match=r"obs\['robot0_eef_quat'\] is finite but overflows"):
         policy.predict_action_chunk(obs)
+    with pytest.raises(ValueError, match=r"obs\['robot0_eef_quat'\] is finite but overflows"):
+        policy.compute_loss({"obs": obs, "action": torch.zeros(2, H, DA)})
 
 
 def test_finite_observations_whose_sum_overflows_are_accepted():

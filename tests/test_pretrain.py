@@ -143,6 +143,12 @@ def test_composed_policy_matches_the_feature_policy(encoder, demo_file, tmp_path
     a = policy.predict_action_chunk(obs_f, generator=torch.Generator().manual_seed(1))
     b = composed.predict_action_chunk(obs_i, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    window = {k: torch.from_numpy(feats[0]["obs"][k][:2])[None] for k in keys}
+    batch = {"obs": window, "action": torch.from_numpy(feats[0]["actions"][:8])[None]}
+    assert torch.isfinite(policy.compute_loss(batch)[0])
+    window["agentview_featmap"][0, 1, 2, 3, 4] = float("nan")  # a float16 map: named
+    with pytest.raises(ValueError, match=r"^obs\['agentview_featmap'\] contains NaN or inf$"):
+        policy.compute_loss(batch)
     composed.save(tmp_path / "p")
     again = Policy.load(tmp_path / "p")
     c = again.predict_action_chunk(obs_i, generator=torch.Generator().manual_seed(1))
