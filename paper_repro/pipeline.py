@@ -320,8 +320,17 @@ def _alpha_sweeps(profile: ReproProfile, task: str, objective: str) -> tuple[str
 
 
 def _init_worker() -> None:
-    """A worker: one torch thread (``recompute`` stays off: the parent deleted the targets)."""
+    """A worker: one torch thread (``recompute`` stays off: the parent deleted the targets).
+    On Linux it also ends with its parent (``prctl(PR_SET_PDEATHSIG, SIGTERM)``): a killed
+    or stopped run leaves no worker training on; what a worker finished stays cached."""
     torch.set_num_threads(1)
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            os._exit(1)
 
 
 def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int = 1,

@@ -2,6 +2,9 @@
 
 import dataclasses
 import json
+import os
+import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -352,3 +355,39 @@ def test_appended_rows_replace_their_key_and_keep_rows_of_an_older_schema(tmp_pa
         "t", pd.DataFrame({"task": ["a", "c"], "probe": ["p", "p"], "rmse": [4.0, 5.0]}), key)
     got = sorted(zip(table["task"], table["probe"].fillna(""), table["rmse"], strict=True))
     assert got == [("a", "", 1.0), ("a", "p", 4.0), ("b", "", 2.0), ("c", "p", 5.0)]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_end_with_a_killed_parent():
+    """A stage killed mid-run (SIGKILL: no cleanup runs) leaves no worker behind."""
+    import signal
+    import subprocess
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", (
+        "import multiprocessing, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from paper_repro import pipeline\n"
+        "if __name__ == '__main__':\n"
+        "    ctx = multiprocessing.get_context('spawn')\n"
+        "    pool = ProcessPoolExecutor(2, mp_context=ctx, initializer=pipeline._init_worker)\n"
+        "    pids = {pool.submit(__import__('os').getpid).result() for _ in range(8)}\n"
+        "    fut = [pool.submit(time.sleep, 120) for _ in range(2)]\n"
+        "    print(*pids, flush=True)\n"
+        "    time.sleep(120)\n")], stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in parent.stdout.readline().split()]
+    assert pids, "the pool started no worker"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"  # not a zombie
+
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in pids)
