@@ -9,8 +9,9 @@ columns.
 - ``gate`` / ``uncalibrated``: why a success comparison says nothing ('' if it can speak): a
   rate under ``FLOOR`` (5%), or a stand-in (``SIM_TASKS`` and ``REAL_TASKS``: Table 1's
   rows name theirs through ``TABLE1_TASK``) whose latest ``calibration.csv`` row at its
-  knobs (and at the training steps of its ``train_runs``, else of the rows' own
-  ``train_steps``) is not ``in_range`` (or whose rows' own ``calibrated`` is false);
+  knobs (and at the training steps and batch size of its ``train_runs``, else of the rows'
+  own ``train_steps`` / ``batch_size``; a table without the batch size matches any) is not
+  ``in_range`` (or whose rows' own ``calibrated`` is false);
 - ``provenance_columns``: ``PROVENANCE`` of the rows behind a claim row: ``profile``,
   ``seeds``, ``n_episodes`` (per evaluation), ``train_git_sha`` (every distinct one:
   ``train_git_sha``, else the ``train_runs`` run of the task, objective and seed, else
@@ -114,6 +115,20 @@ def canonical_knobs(k) -> str:
     return json.dumps(json.loads(k) if isinstance(k, str) else {}, sort_keys=True)
 
 
+def _budgets(df: pd.DataFrame, steps: str, unique: bool = True):
+    """``(train steps, batch size)`` of each row of ``df`` (batch ``None`` where the table
+    has no ``batch_size``: a table from before it was recorded matches any batch)."""
+    batch = df["batch_size"] if "batch_size" in df else [None] * len(df)
+    pairs = [(int(s), None if b is None or pd.isna(b) else int(b))
+             for s, b in zip(df[steps], batch, strict=True)]
+    return set(pairs) if unique else pairs
+
+
+def _budget_text(budget: tuple) -> str:
+    steps, batch = budget
+    return f"{steps} steps" + ("" if batch is None else f" of batch {batch}")
+
+
 def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     """Why the task of ``rows`` counts as not calibrated ('' if it is, or is no stand-in)."""
     task = rows["task"].iloc[0] if "task" in rows and len(rows) else None
@@ -125,20 +140,22 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     if (cal := tables.get("calibration")) is None:
         return f"{task}: not calibrated (results/calibration.csv missing)"
     runs = tables.get("train_runs")
-    budgets = (set(runs.loc[runs["task"] == task, "steps"]) if runs is not None
+    budgets = (_budgets(runs[runs["task"] == task], "steps") if runs is not None
                and {"task", "steps"} <= set(runs) else set())
     if not budgets and "train_steps" in rows:  # Table 1's rows carry their own budget
-        budgets = set(rows["train_steps"])
+        budgets = _budgets(rows, "train_steps")
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["task"] == task]
         c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c
         if c.empty:
             return f"{task}: no calibration row{f' at knobs {knobs}' if knobs else ''}"
         if budgets and "train_steps" in c:  # a calibration speaks for its training budget
-            c = c[c["train_steps"].isin(budgets)]
+            c = c[[any(s == steps and None in (b, batch) or (s, b) == (steps, batch)
+                       for steps, batch in budgets)
+                   for s, b in _budgets(c, "train_steps", unique=False)]]
             if c.empty:
                 return (f"{task}: no calibration row at the runs' training budget "
-                        f"({', '.join(map(str, sorted(budgets)))} steps)")
+                        f"({', '.join(_budget_text(b) for b in sorted(budgets, key=str))})")
         last = c.sort_values("date_utc").iloc[-1] if "date_utc" in c else c.iloc[-1]
         if str(last["in_range"]).lower() != "true":
             return (f"{task}: Diffusion Policy failed calibration ({last['successes']}/"

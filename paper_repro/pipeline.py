@@ -103,7 +103,7 @@ def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = Fal
                "in_range": bool(low <= s["ci_low"] and s["ci_high"] <= high),
                "point_in_range": bool(low <= s["success_rate"] <= high),
                "demos": profile.demos_of(task), "train_preset": profile.train_preset,
-               "train_overrides": json.dumps(profile.train_overrides + profile.budget_overrides),
+               "train_overrides": json.dumps(profile.train_overrides_of(task)),
                "train_steps": run["config"]["train_steps"],
                "batch_size": run["config"]["batch_size"],
                "train_time_s": run["train_time_s"],

@@ -68,6 +68,8 @@ class ReproProfile:
             ``encoders.ImageEncoder``.
         train_preset: key of ``config.TRAIN``.
         train_overrides: ``config.override`` assignments applied on top of the preset.
+        real_train_overrides: further assignments for the real-robot stand-ins only (both
+            methods alike: their image policies cost more a step than the low-dim ones).
         eval_episodes: episodes per evaluation point.
         eval_batch: environments stepped together.
         step_counts: inference steps of the multi-step samplers (Fig. 5).
@@ -102,6 +104,7 @@ class ReproProfile:
     calibration_range: tuple[float, float] = (0.4, 0.9)
     real_encoder: PretrainConfig | None = None
     budget_overrides: tuple[str, ...] = ()
+    real_train_overrides: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -132,8 +135,9 @@ class ReproProfile:
                              f"known: {sorted(cfgs.TRAIN)}")
         _check_tuple(self, "train_overrides")
         _check_tuple(self, "budget_overrides")
+        _check_tuple(self, "real_train_overrides")
         cfgs.override(cfgs.TRAIN[self.train_preset],  # validates them
-                      self.train_overrides + self.budget_overrides)
+                      self.train_overrides + self.real_train_overrides + self.budget_overrides)
         _check_tuple(self, "step_counts", item_type=int)
         if not self.step_counts or min(self.step_counts) < 1:
             raise ValueError(f"step_counts must be integers >= 1, got {self.step_counts}")
@@ -165,6 +169,11 @@ class ReproProfile:
 
     def objectives_of(self, task: str) -> tuple[str, ...]:
         return self.real_objectives if task in self.real_tasks else self.objectives
+
+    def train_overrides_of(self, task: str) -> tuple[str, ...]:
+        """The ``config.override`` assignments of ``task``'s runs, in the order applied."""
+        real = self.real_train_overrides if task in self.real_tasks else ()
+        return self.train_overrides + real + self.budget_overrides
 
     def demos_of(self, task: str) -> int:
         return self.real_demos if task in self.real_tasks else self.sim_demos

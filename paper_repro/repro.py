@@ -157,7 +157,7 @@ def train_config(profile: str | ReproProfile, task: str, objective: str,
     fields = {"task": task, "dataset": str(dataset), "objective": objective, "seed": seed}
     return cfgs.override(cfgs.TRAIN[profile.train_preset],
                          [f"{k}={json.dumps(v)}" for k, v in fields.items()]
-                         + list(profile.train_overrides) + list(profile.budget_overrides))
+                         + list(profile.train_overrides_of(task)))
 
 
 def run_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:

@@ -88,6 +88,15 @@ def test_a_calibration_speaks_only_for_its_training_budget(tmp_path):
     (row,) = (r for r in claims.gain_over_dp(_tables(
         tmp_path, **tables, train_runs=runs.assign(steps=10000))) if r["ours"] != "not run")
     assert row["verdict"] == EXC
+    # and for its batch size, where both tables record it
+    for cal_batch, run_batch, note in ((256, 64, "training budget (10000 steps of batch 64)"),
+                                       (64, 64, ""), (None, 64, "")):
+        c = cal if cal_batch is None else cal.assign(batch_size=cal_batch)
+        (row,) = (r for r in claims.gain_over_dp(_tables(
+            tmp_path, **tables | {"calibration": c},
+            train_runs=runs.assign(steps=10000, batch_size=run_batch)))
+            if r["ours"] != "not run")
+        assert (note in row["note"]) if note else row["verdict"] == EXC, cal_batch
 
 
 def test_a_calibrated_column_of_the_rows_is_used(tmp_path):

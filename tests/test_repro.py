@@ -81,6 +81,7 @@ def test_presets_are_valid_and_fair():
     (dict(train_preset="huge"), "train_preset"),
     (dict(train_overrides=("stepz=3",)), "stepz"),
     (dict(train_overrides=("steps=3",)), "unknown field 'steps'"),  # renamed: train_steps
+    (dict(real_train_overrides=("batch=64",)), "unknown field 'batch'"),
     (dict(success_tasks=("can",)), "success_tasks"),
     (dict(knobs={"lift": {"cube_size": 1.0}}), "unknown knob"),
     (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
@@ -89,6 +90,16 @@ def test_presets_are_valid_and_fair():
 def test_bad_profile_raises(changes, match):
     with pytest.raises((ValueError, TypeError), match=match):
         tiny(**changes)
+
+
+def test_real_train_overrides_reach_the_real_tasks_only():
+    p = dataclasses.replace(profiles.PROFILES["full"], real_train_overrides=("batch_size=48",))
+    p = profiles.with_train_overrides(p, ["train_steps=123"])
+    assert p.train_overrides_of("fabric_fold")[-2:] == ("batch_size=48", "train_steps=123")
+    real, sim = (repro.train_config(p, t, "ddpm", 0) for t in ("fabric_fold", "lift"))
+    assert (real.batch_size, real.train_steps) == (48, 123)
+    base = repro.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
+    assert (sim.batch_size, sim.train_steps) == (base.batch_size, 123)
 
 
 def test_check_task():
