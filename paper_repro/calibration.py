@@ -64,7 +64,7 @@ def rollout_modes(policy, environments: list, seeds: list[int], generator,
 
     recorder = TraceRecorder(environments)
     results = rollout_batch(policy, environments, seeds, generator, sampling,
-                            on_step=recorder)
+                            on_step=recorder, all_frames=False)  # it reads physics only
     out = []
     for j, (env, r) in enumerate(zip(environments, results, strict=True)):
         trace = recorder.arrays(j)

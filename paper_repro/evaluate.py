@@ -100,9 +100,17 @@ def _stack(observations: list[dict], keys) -> dict[str, np.ndarray]:
     return {k: np.stack([o[k] for o in observations]) for k in keys}
 
 
+def policy_reads(step: int, n_obs_steps: int, n_action_steps: int) -> bool:
+    """Whether the observation of control step ``step`` (0: the reset's) is in the window of
+    a chunk call: calls come at ``t = k A`` and read steps ``t - To + 1 .. t``, so step
+    ``s`` is read iff ``(s + To - 1) mod A < To`` (always when ``To >= A``)."""
+    return (step + n_obs_steps - 1) % n_action_steps < n_obs_steps
+
+
 def rollout_batch(policy: Policy, environments: list, seeds: list[int],
                   generator: torch.Generator, sampling: cfgs.SamplingConfig | None = None,
-                  on_step=None, max_steps: int | None = None) -> list[dict]:
+                  on_step=None, max_steps: int | None = None,
+                  all_frames: bool | None = None) -> list[dict]:
     """Run one episode in each environment (reset with ``seeds``) with the batched policy.
 
     Args:
@@ -113,11 +121,19 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
             states)`` of the chunk predicted at this step (``None`` between chunks); the
             recordings of ``viz.rerun`` are built from it.
         max_steps: stop after this many control steps (default: when every episode ended).
+        all_frames: render the cameras at every step (``None``: when ``on_step`` is given,
+            which may film them); otherwise only the observations the policy reads
+            (``policy_reads``) are rendered and the others carry black frames: the same
+            episodes and actions, bit for bit, at a fraction of the rendering (``To = 2``,
+            ``A = 8``: a quarter).
 
     Returns per episode ``{"success", "episode_length", "policy_ms_per_call",
     "episode_info"}`` (``episode_info``: the task's ``env.episode_info()`` dict).
     """
     n = len(environments)
+    all_frames = on_step is not None if all_frames is None else all_frames
+    for env in environments:
+        env.render_images = True
     steps = [env.reset(seed=s) for env, s in zip(environments, seeds, strict=True)]
     missing = [k for k in policy.obs_shapes if k not in steps[0].observation]
     if missing:
@@ -144,7 +160,9 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
         if t % policy.n_action_steps == 0:  # the call predicted a new chunk
             call_ms[~done] += dt * 1e3
             calls[~done] += 1
+        render = all_frames or policy_reads(t + 1, policy.n_obs_steps, policy.n_action_steps)
         for j in np.flatnonzero(~done):
+            environments[j].render_images = render
             ts = steps[j] = environments[j].step(actions[j])
             obs[j] = ts.observation
             length[j] += 1
@@ -156,6 +174,8 @@ def rollout_batch(policy: Policy, environments: list, seeds: list[int],
         t += 1
     for j in np.flatnonzero(~done):  # stopped by max_steps
         success[j] = environments[j].is_success()
+    for env in environments:
+        env.render_images = True
     return [{"success": int(success[j]), "episode_length": int(length[j]),
              "policy_ms_per_call": round(call_ms[j] / calls[j], 3), "episode_info": info[j]}
             for j in range(n)]

@@ -313,3 +313,43 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
     assert "is a directory; give the file to write" in capsys.readouterr().err
     assert list((tmp_path / "dir").iterdir()) == []
     assert json.loads((run_dir / "run.json").read_text())["task"] == "lift"
+
+
+def test_policy_reads_the_last_frames_before_each_chunk_call():
+    reads = [s for s in range(20) if E.policy_reads(s, n_obs_steps=2, n_action_steps=8)]
+    assert reads == [0, 7, 8, 15, 16]  # calls at 0, 8, 16 read steps (t - 1, t)
+    assert all(E.policy_reads(s, 3, 2) for s in range(9))  # To >= A: every frame
+    assert [s for s in range(9) if E.policy_reads(s, 1, 4)] == [0, 4, 8]
+
+
+def test_rendering_only_the_frames_the_policy_reads_changes_nothing(tmp_path):
+    """An image policy's episodes and actions are bit for bit those of rendering every step;
+    the skipped frames are black and never reach a chunk call."""
+    demos.collect("lift", episodes=2, out=tmp_path / "img.hdf5", obs="image")
+    keys = ["agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos"]
+    torch.manual_seed(0)
+    from paper_repro.data import read_episodes
+
+    policy = Policy.from_dataset(
+        read_episodes(tmp_path / "img.hdf5"), keys, "ddpm", chunk_horizon=8, n_action_steps=4,
+        make_net=lambda da, h, c: nets.ResidualMLP([h, da], c, width=32, depth=1)).eval()
+    sampling = SamplingConfig(sampler="ddim", steps=2)
+    seeds = [envs.EVAL_SEED_OFFSET + i for i in range(2)]
+    logs = {}
+    for all_frames in (True, False):
+        batch = [envs.make("lift", obs="image", time_limit=0.8) for _ in seeds]
+        log = logs[all_frames] = []
+        out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0), sampling,
+                              all_frames=all_frames, on_step=lambda t, before, actions, after,
+                              chunk, log=log: log.append((t, before[0]["agentview_image"].max(),
+                                                          actions.copy())))
+        log.append(out)
+        assert all(env.render_images for env in batch)  # left rendering for the next user
+    full, lazy = logs[True], logs[False]
+    def outcome(rows):
+        return [{k: v for k, v in r.items() if k != "policy_ms_per_call"} for r in rows]
+
+    assert outcome(full[-1]) == outcome(lazy[-1]) and len(full) == len(lazy)
+    for (t, _, a), (_, bright, b) in zip(full[:-1], lazy[:-1], strict=True):
+        np.testing.assert_array_equal(a, b)
+        assert (bright > 0) == E.policy_reads(t, 2, 4), t  # black exactly where unread

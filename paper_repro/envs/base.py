@@ -96,6 +96,9 @@ class ManipulationEnv(dm_env.Environment):
                              f"known knobs: {names}")
         self.knobs = self.Knobs(**knobs)
         self.obs_mode = obs
+        # False: the next observations carry black camera frames instead of renders (rollouts
+        # render only the frames the policy reads: ``evaluate.rollout_batch``)
+        self.render_images = True
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         root = make_scene(self.name, **self.SCENE)
@@ -229,7 +232,8 @@ class ManipulationEnv(dm_env.Environment):
         obs = {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
         if self.obs_mode == "image":
             for cam in self.cameras:
-                obs[f"{cam}_image"] = self.render(cam)
+                obs[f"{cam}_image"] = (self.render(cam) if self.render_images else
+                                       np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8))
         return obs
 
     def render(self, camera: str = "agentview") -> np.ndarray:
