@@ -4,7 +4,7 @@ With a frozen encoder (``paper_repro.pretrain``) a frame's features never change
 are computed once per demo file and stored beside it: the trunk's feature maps (``h x w x C``,
 21 x 21 x 32 for the default ``KeypointNet``). Both policies train on them through a
 ``encoders.KeypointHead`` (a learned spatial softmax per camera, the only trainable part of
-the image path) + proprioception, at about the cost of a low-dim step.
+the image path) + proprioception: no convolution runs in training.
 
 Why maps and not the pretrained keypoints (issue 14, ``pick_place_color``, 3,000 initial
 scenes at the full profile's knobs, block position RMSE x / y on 500 held-out scenes; the
@@ -37,9 +37,14 @@ is never used.
 cameras (``encoders.FrozenEncoder``: the trunk, then the policy's trained head): the same
 network, normalizer and cond, so evaluation and latency run the encoder on every chunk.
 
-Cost (dev machine, 1 torch thread): the features of the ``full`` demos, 34,887 frames x 2
-cameras of ``pick_place_color`` in 26-35 s, 39,815 x 3 of ``fabric_fold`` in 55 s. A
-training step on them (the ``full`` MLP, batch 256) ~49 ms: a 5,000-step run 220-244 s.
+Cost (1 torch thread, another job on the second core): the features of the ``full`` demos,
+34,887 frames x 2 cameras of ``pick_place_color``, in 26-35 s on an AMD EPYC and 83 s on an
+Intel Xeon at 2.0 GHz; 39,815 x 3 of ``fabric_fold`` in 55 s / 129 s (2.0 / 3.4 GB). A
+training step reads ``B x To x cameras`` maps of 14,112 values: the ``full`` MLP at batch
+256 took 0.12-0.23 s (EPYC) and 0.33-0.44 s (Xeon: a 10,000-step run ~1 h), at batch 64
+0.07-0.08 s (pick) and 0.09-0.12 s (fabric) on the Xeon. Of a batch-256 step (Xeon, three
+jobs on the two cores): the head's forward ~90 ms and backward most of the ~150 ms backward,
+the network's loss ~40 ms, float16 -> float32 ~26 ms, the window gather ~17 ms, AdamW ~30 ms.
 """
 
 from __future__ import annotations

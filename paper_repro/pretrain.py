@@ -40,7 +40,9 @@ weights: it keys the feature cache (``paper_repro.features``).
 Cost (dev machine: 2-core CPU shared with another training, 1 torch thread), the ``full``
 profile's config (12,500 scenes x 2 views, 4,000 steps of batch 64): ``pick_place_color``
 664 s (rendering 143 s, training 516 s), ``fabric_fold`` 572 s (114 s, 445 s); without the
-invariance term (one view) ``pick_place_color`` took 269 s on a quieter machine. Held-out
+invariance term (one view) ``pick_place_color`` took 269 s on a quieter machine. On an
+Intel Xeon at 2.0 GHz, the two tasks pretraining side by side: 1,295 s (333 s, 962 s) and
+1,273 s (274 s, 1,000 s). Held-out
 reconstruction MSE 0.0059 on both tasks against 0.028 / 0.037 for each camera's mean image.
 
 Variants measured on ``pick_place_color`` (issue 14, exploration; block probe RMSE x / y on the
