@@ -10,8 +10,9 @@ columns.
   rate under ``FLOOR`` (5%), or a stand-in (``SIM_TASKS`` and ``REAL_TASKS``: Table 1's
   rows name theirs through ``TABLE1_TASK``) whose latest ``calibration.csv`` row at its
   knobs (and at the training steps and batch size of its ``train_runs``, else of the rows'
-  own ``train_steps`` / ``batch_size``; a table without the batch size matches any) is not
-  ``in_range`` (or whose rows' own ``calibrated`` is false);
+  own ``train_steps`` / ``batch_size``; rows without a batch size were trained at their
+  profile's, a calibration row without one matches any) is not ``in_range`` (or whose
+  rows' own ``calibrated`` is false);
 - ``provenance_columns``: ``PROVENANCE`` of the rows behind a claim row: ``profile``,
   ``seeds``, ``n_episodes`` (per evaluation), ``train_git_sha`` (every distinct one:
   ``train_git_sha``, else the ``train_runs`` run of the task, objective and seed, else
@@ -124,6 +125,18 @@ def _budgets(df: pd.DataFrame, steps: str, unique: bool = True):
     return set(pairs) if unique else pairs
 
 
+def _profile_batch(rows: pd.DataFrame, task: str) -> int | None:
+    """The batch size of ``task``'s runs in the profile that ``rows`` name (rows from before
+    the batch size was recorded were trained at it); ``None`` if unknown."""
+    from paper_repro import config, profiles
+
+    names = set(rows["profile"]) if "profile" in rows else set()
+    if len(names) != 1 or (name := names.pop()) not in profiles.PROFILES:
+        return None
+    p = profiles.PROFILES[name]
+    return config.override(config.TRAIN[p.train_preset], p.train_overrides_of(task)).batch_size
+
+
 def _budget_text(budget: tuple) -> str:
     steps, batch = budget
     return f"{steps} steps" + ("" if batch is None else f" of batch {batch}")
@@ -144,6 +157,7 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
                and {"task", "steps"} <= set(runs) else set())
     if not budgets and "train_steps" in rows:  # Table 1's rows carry their own budget
         budgets = _budgets(rows, "train_steps")
+    budgets = {(s, _profile_batch(rows, task) if b is None else b) for s, b in budgets}
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["task"] == task]
         c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c

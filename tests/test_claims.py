@@ -7,7 +7,7 @@ import json
 import pandas as pd
 import pytest
 
-from paper_repro import claims, evidence, stats
+from paper_repro import claims, config, evidence, profiles, stats
 
 R, NR, INC, EXC = claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED
 
@@ -97,6 +97,15 @@ def test_a_calibration_speaks_only_for_its_training_budget(tmp_path):
             train_runs=runs.assign(steps=10000, batch_size=run_batch)))
             if r["ours"] != "not run")
         assert (note in row["note"]) if note else row["verdict"] == EXC, cal_batch
+    # runs that do not record their batch were trained at their profile's
+    full = profiles.PROFILES["full"]
+    batch = config.override(config.TRAIN[full.train_preset], full.train_overrides).batch_size
+    for cal_batch, verdict in ((batch, EXC), (batch // 4, INC)):
+        (row,) = (r for r in claims.gain_over_dp(_tables(
+            tmp_path, calibration=cal.assign(batch_size=cal_batch),
+            success_vs_steps=_hyb_vs_dp("lift", 90, 50, knobs="{}", profile="full"),
+            train_runs=runs.assign(steps=10000))) if r["ours"] != "not run")
+        assert row["verdict"] == verdict, cal_batch
 
 
 def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
