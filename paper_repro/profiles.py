@@ -250,12 +250,13 @@ PROFILES: dict[str, ReproProfile] = {
                "pick_place_color": {"binary_grip": True, "grip_steps": 8, "grasp_dwell": 0.4,
                                     "time_limit": 30.0, "xy_range": (0.07, 0.12),
                                     "min_separation": 0.12}},
-        # real-robot stand-ins: a frozen keypoint encoder pretrained per task (issue 14).
-        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes): fabric_fold 20% at
-        # 10,000 steps, 27% with a 25 mm attachment radius, 56% [46, 65] with robosuite's
-        # binary grip as well (kept above: in range); pick_place_color 3-5% at every setting
-        # tried, 2% at the knobs above, where the privileged low-dim state reaches 61%: the
-        # encoder's localisation of the block, not the task, keeps it uncalibrated
+        # real-robot stand-ins: a frozen encoder pretrained per task (issue 14).
+        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes), on the pretrained
+        # keypoints: fabric_fold 20% at 10,000 steps, 27% with a 25 mm attachment radius,
+        # 56% [46, 65] with robosuite's binary grip as well (kept above); pick_place_color
+        # 3-5% at every setting tried, 2% at the knobs above, where the privileged low-dim
+        # state reaches 61%. On the trunk's maps through a learnt head (5526cc8): at batch 64
+        # (a budget override, not kept) pick_place_color 0%, fabric_fold 12%
         real_encoder=PretrainConfig()),
 }
 
