@@ -256,7 +256,8 @@ PROFILES: dict[str, ReproProfile] = {
         # 56% [46, 65] with robosuite's binary grip as well (kept above); pick_place_color
         # 3-5% at every setting tried, 2% at the knobs above, where the privileged low-dim
         # state reaches 61%. On the trunk's maps through a learnt head (5526cc8): at batch 64
-        # (a budget override, not kept) pick_place_color 0%, fabric_fold 12%
+        # (a budget override, not kept) pick_place_color 0%, fabric_fold 12%; at batch 256
+        # pick_place_color 4%
         real_encoder=PretrainConfig()),
 }
 
