@@ -152,6 +152,9 @@ class TrainConfig:
         encoder_hidden: hidden widths of an MLP after the low-dim concatenation (``()``
             for the plain concatenation, Diffusion Policy's low-dim setting); low-dim
             datasets only (camera datasets get ``encoders.ImageEncoder``'s defaults).
+        feature_shift: datasets of cached feature maps only: the training-time random shift
+            of each frame's maps, in cells (``encoders.KeypointHeadConfig.shift``; 1 is about
+            Diffusion Policy's 76/84 random crop); 0 for none.
         train_split, val_split: ``mask/<split>`` names of the training and held-out demos.
         batch_size: global batch (split evenly across DDP processes).
         train_steps: optimiser steps.
@@ -179,6 +182,7 @@ class TrainConfig:
     n_action_steps: int = 8
     net: NetConfig = NetConfig()
     encoder_hidden: tuple[int, ...] = ()
+    feature_shift: int = 0
     train_split: str = "train"
     val_split: str = "valid"
     batch_size: int = 256
@@ -221,6 +225,7 @@ class TrainConfig:
             raise ValueError(f"chunk_horizon={self.chunk_horizon} must be divisible by "
                              f"{levels} for a {len(self.net.down_dims)}-level U-Net")
         _tuple(self, "encoder_hidden", int)
+        _int("feature_shift", self.feature_shift, 0)
         for name in ("train_split", "val_split"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ValueError(f"{name} must be a non-empty mask name")

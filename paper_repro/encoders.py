@@ -321,11 +321,17 @@ class KeypointHeadConfig:
             ``(D,)``.
         n_obs_steps: observation steps in the window.
         num_keypoints: ``K``, learned spatial-softmax keypoints per camera.
+        shift: in training mode, each frame's maps of each camera are translated by a
+            random ``(dy, dx)`` in ``[-shift, shift]^2`` cells with edge replication (the
+            random crop of Diffusion Policy's image encoder, on the cached maps: one cell
+            is 4 px of the 84 px image at the trunk's stride 4, so ``shift=1`` is about its
+            76/84 crop); evaluation mode never shifts. 0 disables it.
     """
 
     obs_shapes: dict
     n_obs_steps: int = 2
     num_keypoints: int = 16
+    shift: int = 0
 
     def __post_init__(self):
         object.__setattr__(self, "obs_shapes", _shapes(self.obs_shapes))
@@ -338,6 +344,24 @@ class KeypointHeadConfig:
                 raise ValueError(f"obs key {key!r} must have shape {want}, got {shape}")
         if min(self.n_obs_steps, self.num_keypoints) < 1:
             raise ValueError("n_obs_steps and num_keypoints must be >= 1")
+        if not isinstance(self.shift, int) or isinstance(self.shift, bool) or self.shift < 0:
+            raise ValueError(f"shift must be an int >= 0, got {self.shift!r}")
+
+
+def random_shift(maps: torch.Tensor, shift: int) -> torch.Tensor:
+    """``(N, h, w, C)`` -> ``(N, h, w, C)``: map ``n`` translated by its own random
+    ``(dy_n, dx_n)`` in ``[-shift, shift]^2`` (global torch RNG) with edge replication,
+    ``out[n, i, j] = maps[n, clamp(i + dy_n), clamp(j + dx_n)]``: a random crop of the
+    edge-padded map, as DrQ's and Diffusion Policy's random crops of the padded image."""
+    n, h, w, c = maps.shape
+    dev = maps.device
+    dy, dx = torch.randint(-shift, shift + 1, (2, n, 1), device=dev)
+    rows = (torch.arange(h, device=dev) + dy).clamp_(0, h - 1)  # (N, h)
+    cols = (torch.arange(w, device=dev) + dx).clamp_(0, w - 1)  # (N, w)
+    pixel = (torch.arange(n, device=dev)[:, None, None] * (h * w) + rows[:, :, None] * w
+             + cols[:, None, :])  # (N, h, w) row of each output pixel in the (N h w, C) maps
+    # one row gather of the channels-last maps: 3.5x faster than 3-tensor advanced indexing
+    return maps.reshape(-1, c).index_select(0, pixel.flatten()).view(n, h, w, c)
 
 
 class KeypointHead(nn.Module):
@@ -352,7 +376,8 @@ class KeypointHead(nn.Module):
     maps, which costs a third of the channels-first conv here). The policy learns *which*
     of the trunk's features to localise. The ``2 K`` keypoints per camera (``x_0, y_0, x_1,
     ...``) and the low-dim keys are concatenated in ``obs_shapes`` order and the window
-    flattened: ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``.
+    flattened: ``cond_dim = To * (n_cameras * 2 K + sum D_lowdim)``. In training mode each
+    frame's maps are first randomly shifted (``random_shift``, ``cfg.shift`` cells).
     """
 
     def __init__(self, cfg: KeypointHeadConfig):
@@ -377,7 +402,10 @@ class KeypointHead(nn.Module):
         return {"kind": "keypoint_head", **dataclasses.asdict(self.cfg)}
 
     def keypoints(self, key: str, maps: torch.Tensor) -> torch.Tensor:
-        """``(N, h, w, C)`` maps of camera ``key`` -> ``(N, 2 K)`` keypoints in ``[-1, 1]``."""
+        """``(N, h, w, C)`` maps of camera ``key`` -> ``(N, 2 K)`` keypoints in ``[-1, 1]``
+        (shifted first in training mode)."""
+        if self.training and self.cfg.shift:
+            maps = random_shift(maps, self.cfg.shift)
         logits = self.heatmaps[key](maps.flatten(1, 2))  # (N, h w, K)
         attn = logits.softmax(dim=1)
         return (attn.transpose(1, 2) @ getattr(self, f"_grid_{key}")).flatten(1)

@@ -23,7 +23,7 @@ is positions ``[s B, (s + 1) B)`` of an endless stream of per-epoch permutations
 training windows (epoch ``e`` permuted by a generator seeded with ``(seed, e)``). The loss's
 noise and times (``losses.OBJECTIVES[objective].draws``) are drawn for the whole global
 batch from a generator seeded with ``(seed, s)``; DDP rank ``r`` of ``W`` takes rows
-``[r B / W, (r + 1) B / W)`` of both. The global torch RNG (image random crops) is
+``[r B / W, (r + 1) B / W)`` of both. The global torch RNG (image random crops, feature-map shifts) is
 re-seeded with ``(seed, s, r)`` before each step. Hence a resumed run repeats the
 uninterrupted one bit for bit on the CPU, and ``W``-process DDP computes one process's
 gradient on the same global batch (up to float summation order).
@@ -60,6 +60,7 @@ from paper_repro import config as cfgs
 from paper_repro import losses, progress, provenance, rng
 from paper_repro.config import SamplingConfig, TrainConfig
 from paper_repro.data import SequenceDataset, gather_windows, load_splits, validation_batch
+from paper_repro.encoders import is_feature_map_key
 from paper_repro.io import atomic_write, sha256_file
 from paper_repro.policy import Policy
 
@@ -162,7 +163,13 @@ def _all_mean(values: list[float], world: int) -> list[float]:
 def build_policy(cfg: TrainConfig, episodes: list[dict], keys: list[str]) -> Policy:
     """The untrained policy of ``cfg`` (initialised from ``cfg.seed``)."""
     torch.manual_seed(cfg.seed)
-    encoder_kwargs = {"hidden_dims": cfg.encoder_hidden} if cfg.encoder_hidden else None
+    encoder_kwargs = {"hidden_dims": cfg.encoder_hidden} if cfg.encoder_hidden else {}
+    if cfg.feature_shift:
+        if not any(is_feature_map_key(k) for k in keys):
+            raise ValueError(f"feature_shift={cfg.feature_shift} needs a dataset of cached "
+                             f"feature maps ('*_featmap' keys); {cfg.dataset} has "
+                             f"{', '.join(keys)}")
+        encoder_kwargs["shift"] = cfg.feature_shift
     return Policy.from_dataset(
         episodes, keys, cfg.objective, chunk_horizon=cfg.chunk_horizon,
         n_obs_steps=cfg.n_obs_steps,

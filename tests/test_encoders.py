@@ -158,6 +158,51 @@ def test_keypoint_head_reads_each_camera_and_keeps_the_order():
         KeypointHeadConfig({"agentview_featmap": (8, 5)})
 
 
+def test_random_shift_is_a_crop_of_the_edge_padded_map():
+    import torch.nn.functional as F
+
+    from paper_repro.encoders import random_shift
+
+    maps = torch.rand(64, 5, 7, 3, generator=torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    out = random_shift(maps, 2)
+    padded = F.pad(maps.permute(0, 3, 1, 2), (2, 2, 2, 2), mode="replicate").permute(0, 2, 3, 1)
+    seen = set()
+    for n in range(len(maps)):  # each map is exactly one of the 25 crops of its padded map
+        hits = [(oy, ox) for oy in range(5) for ox in range(5)
+                if torch.equal(out[n], padded[n, oy:oy + 5, ox:ox + 7])]
+        assert len(hits) == 1
+        seen.add(hits[0])
+    assert len(seen) > 15  # the offsets vary over the batch
+    torch.manual_seed(0)
+    assert torch.equal(random_shift(maps, 2), out)  # the global torch RNG decides
+    assert torch.equal(random_shift(maps, 0), maps)
+
+
+def test_keypoint_head_shift_moves_keypoints_in_training_only():
+    from paper_repro.encoders import KeypointHead, KeypointHeadConfig
+
+    shapes = {"agentview_featmap": (9, 9, 1)}
+    head = KeypointHead(KeypointHeadConfig(shapes, n_obs_steps=1, num_keypoints=1, shift=1))
+    with torch.no_grad():  # a sharp read-out of the one channel: the keypoint is the hot cell
+        head.heatmaps["agentview_featmap"].weight.fill_(50.0)
+        head.heatmaps["agentview_featmap"].bias.zero_()
+    maps = torch.zeros(200, 1, 9, 9, 1)
+    maps[:, :, 4, 4] = 1.0  # the hot cell at the centre: keypoint (0, 0)
+    head.eval()
+    torch.testing.assert_close(head({"agentview_featmap": maps}), torch.zeros(200, 2),
+                               atol=1e-6, rtol=0)
+    head.train()
+    torch.manual_seed(1)
+    kp = head({"agentview_featmap": maps})  # out[i, j] = maps[i + dy, j + dx]: moves by -d
+    cell = 2.0 / 8  # grid spacing of linspace(-1, 1, 9)
+    steps = torch.round(kp / cell)
+    torch.testing.assert_close(kp, steps * cell, atol=1e-5, rtol=0)
+    assert set(steps.flatten().tolist()) == {-1.0, 0.0, 1.0}
+    with pytest.raises(ValueError, match="shift must be an int >= 0"):
+        KeypointHeadConfig(shapes, shift=-1)
+
+
 def test_frozen_encoder_is_the_head_on_the_trunk_maps():
     from paper_repro.data import feature_map_key
     from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig

@@ -2,6 +2,7 @@
 corrupt files are rebuilt, never used), the composed image policy and the linear probe."""
 
 import colorsys
+import dataclasses
 import json
 
 import h5py
@@ -153,6 +154,38 @@ def test_composed_policy_matches_the_feature_policy(encoder, demo_file, tmp_path
     again = Policy.load(tmp_path / "p")
     c = again.predict_action_chunk(obs_i, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(b, c)
+
+
+def test_feature_shift_reaches_the_head_and_needs_feature_maps(encoder, demo_file, tmp_path):
+    from paper_repro import train
+    from paper_repro.config import TrainConfig
+
+    path = features.ensure_features(demo_file, encoder, tmp_path / "f.hdf5")
+    feats = read_episodes(path)
+    keys = list(feats[0]["obs"])
+    cfg = TrainConfig(task="pick_place_color", dataset=str(path), objective="ddpm",
+                      chunk_horizon=8, n_action_steps=4, feature_shift=1)
+    policy = train.build_policy(cfg, feats, keys)
+    assert policy.encoder.cfg.shift == 1
+    policy.save(tmp_path / "p")
+    assert Policy.load(tmp_path / "p").encoder.cfg.shift == 1
+    window = {k: torch.from_numpy(feats[0]["obs"][k][:2])[None] for k in keys}
+    batch = {"obs": window, "action": torch.from_numpy(feats[0]["actions"][:8])[None]}
+    def loss():  # the same noise and times each call
+        return policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))[0]
+
+    policy.train()
+    torch.manual_seed(0)
+    shifted = loss()  # training mode: the maps move (seed 0 draws a non-zero shift)
+    policy.encoder.cfg = dataclasses.replace(policy.encoder.cfg, shift=0)
+    plain = loss()
+    assert not torch.equal(shifted, plain)
+    policy.eval()
+    policy.encoder.cfg = dataclasses.replace(policy.encoder.cfg, shift=1)
+    assert torch.equal(loss(), plain)  # evaluation mode never shifts
+    with pytest.raises(ValueError, match="feature_shift=1 needs a dataset of cached feature"):
+        train.build_policy(dataclasses.replace(cfg, dataset=str(demo_file)),
+                           read_episodes(demo_file, ["robot0_eef_pos"]), ["robot0_eef_pos"])
 
 
 def test_compose_policy_rejects_a_policy_without_features(demo_file, encoder):
