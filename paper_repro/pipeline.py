@@ -127,7 +127,8 @@ def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = Fal
 def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = False) -> dict:
     """Pretrain ``task``'s frozen encoder (``repro.ensure_encoder``), probe it
     (``repro.ensure_probe``) and append the probe's rows, with the pretraining record, to
-    ``results/encoder_probe.csv`` (one row per task, encoder, probe, condition and label)."""
+    ``results/encoder_probe.csv`` (one row per task, encoder, probe, condition and label),
+    each with the provenance of the code that computed the probe."""
     import colorsys
 
     from paper_repro import pretrain
@@ -145,9 +146,9 @@ def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = Fa
         "pink_hues_in_pretraining": cfg.hue_exclude is None or not (
             cfg.hue_exclude[0] <= colorsys.rgb_to_hsv(*COLORS["pink"])[0]
             <= cfg.hue_exclude[1])}
-    rows = probe.drop(columns=[c for c in probe if c in provenance.collect()]).assign(**info)
-    _append_rows(_table_name(profile, "encoder_probe"),
-                 rows.assign(**provenance.collect(profile=profile.name)),
+    # the probe CSV's own provenance stays: the code that computed it (a cached probe written
+    # again by later code is not restamped with that code's sha)
+    _append_rows(_table_name(profile, "encoder_probe"), probe.assign(**info),
                  ["task", "encoder_sha256", "probe", "condition", "label"])
     return info
 

@@ -368,6 +368,30 @@ def test_appended_rows_replace_their_key_and_keep_rows_of_an_older_schema(tmp_pa
     assert got == [("a", "", 1.0), ("a", "p", 4.0), ("b", "", 2.0), ("c", "p", 5.0)]
 
 
+def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path, monkeypatch):
+    """A cached probe written into results/ again by later code keeps its own git sha."""
+    from paper_repro import pretrain, provenance
+
+    enc = tmp_path / "encoder"
+    enc.mkdir()
+    (enc / pretrain.RECORD_FILE).write_text(json.dumps(
+        {"val_loss": 0.1, "val_loss_mean_image": 0.2, "val_invariance": 0.3, "render_s": 1.0,
+         "train_s": 2.0}))
+    old = {k: v for k, v in provenance.collect(profile="full").items()} | {
+        "git_sha": "a" * 40, "git_dirty": False, "date_utc": "2026-01-01T00:00:00Z"}
+    probe = tmp_path / "probe.csv"
+    pd.DataFrame([{"task": "fabric_fold", "probe": "ridge_keypoints", "condition": "default",
+                   "label": "cloth_x", "rmse_cm": 0.5, "encoder_sha256": "e" * 64} | old]
+                 ).to_csv(probe, index=False)
+    monkeypatch.setattr(repro, "ensure_encoder", lambda *a, **k: enc)
+    monkeypatch.setattr(repro, "ensure_probe", lambda *a, **k: probe)
+    pipeline.pretraining_row("full", "fabric_fold")
+    table = pd.read_csv(Path(os.environ["PAPER_REPRO_OUT"]) / "results" / "encoder_probe.csv")
+    assert table["git_sha"].tolist() == ["a" * 40]
+    assert table["date_utc"].tolist() == ["2026-01-01T00:00:00Z"]
+    assert table["val_loss"].tolist() == [0.1] and table["rmse_cm"].tolist() == [0.5]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_workers_end_with_a_killed_parent():
     """A stage killed mid-run (SIGKILL: no cleanup runs) leaves no worker behind."""
