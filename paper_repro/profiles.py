@@ -257,7 +257,8 @@ PROFILES: dict[str, ReproProfile] = {
         # 3-5% at every setting tried, 2% at the knobs above, where the privileged low-dim
         # state reaches 61%. On the trunk's maps through a learnt head (5526cc8): at batch 64
         # (a budget override, not kept) pick_place_color 0%, fabric_fold 12%; at batch 256
-        # pick_place_color 4%
+        # pick_place_color 4%; with a one-cell random shift of the maps (feature_shift=1, not
+        # kept) pick_place_color 5%, fabric_fold 30%
         real_encoder=PretrainConfig()),
 }
 
