@@ -125,16 +125,41 @@ def _budgets(df: pd.DataFrame, steps: str, unique: bool = True):
     return set(pairs) if unique else pairs
 
 
+def _profile_of(rows: pd.DataFrame):
+    """The ``profiles.ReproProfile`` that all ``rows`` name (``None`` if none or several)."""
+    from paper_repro import profiles
+
+    names = set(rows["profile"]) if "profile" in rows else set()
+    return profiles.PROFILES.get(names.pop()) if len(names) == 1 else None
+
+
 def _profile_batch(rows: pd.DataFrame, task: str) -> int | None:
     """The batch size of ``task``'s runs in the profile that ``rows`` name (rows from before
     the batch size was recorded were trained at it); ``None`` if unknown."""
-    from paper_repro import config, profiles
+    from paper_repro import config
 
-    names = set(rows["profile"]) if "profile" in rows else set()
-    if len(names) != 1 or (name := names.pop()) not in profiles.PROFILES:
+    if (p := _profile_of(rows)) is None:
         return None
-    p = profiles.PROFILES[name]
     return config.override(config.TRAIN[p.train_preset], p.train_overrides_of(task)).batch_size
+
+
+_BUDGET_FIELDS = ("train_steps", "batch_size")  # matched by the budget, not the design
+
+
+def _design(overrides) -> frozenset:
+    """The ``"field=value"`` training assignments of a calibration row (a JSON list, or the
+    profile's tuple) other than the budget's: the design it calibrated (e.g. feature_shift)."""
+    if not isinstance(overrides, list | tuple):
+        overrides = [] if pd.isna(overrides) or overrides == "" else json.loads(overrides)
+    return frozenset(a.replace(" ", "") for a in overrides
+                     if a.split("=", 1)[0].strip() not in _BUDGET_FIELDS)
+
+
+def _profile_design(rows: pd.DataFrame, task: str) -> frozenset | None:
+    """``_design`` of ``task``'s training in the profile that ``rows`` name (``None`` if
+    unknown)."""
+    p = _profile_of(rows)
+    return None if p is None else _design(p.train_overrides_of(task))
 
 
 def _budget_text(budget: tuple) -> str:
@@ -143,7 +168,11 @@ def _budget_text(budget: tuple) -> str:
 
 
 def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
-    """Why the task of ``rows`` counts as not calibrated ('' if it is, or is no stand-in)."""
+    """Why the task of ``rows`` counts as not calibrated ('' if it is, or is no stand-in).
+
+    The newest calibration row speaks, among those at the rows' knobs, at their training
+    budget (steps, batch) and of their profile's design (its training overrides other than
+    the budget: an attempt with e.g. ``feature_shift=1`` calibrates that design only)."""
     task = rows["task"].iloc[0] if "task" in rows and len(rows) else None
     if task not in SIM_TASKS + REAL_TASKS:
         return ""
@@ -161,6 +190,9 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["task"] == task]
         c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c
+        design = _profile_design(rows, task)
+        if design is not None and "train_overrides" in c:  # another design's attempt
+            c = c[c["train_overrides"].map(_design) == design]  # speaks for its design only
         if c.empty:
             return f"{task}: no calibration row{f' at knobs {knobs}' if knobs else ''}"
         if budgets and "train_steps" in c:  # a calibration speaks for its training budget

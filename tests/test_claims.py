@@ -108,6 +108,23 @@ def test_a_calibration_speaks_only_for_its_training_budget(tmp_path):
         assert row["verdict"] == verdict, cal_batch
 
 
+def test_a_calibration_of_another_design_does_not_speak_for_the_profiles(tmp_path):
+    """An attempt with a design override (feature_shift=1) at the same knobs and budget is not
+    a calibration of the profile's design (none), even when it is the newest row."""
+    full = profiles.PROFILES["full"]
+    own = json.dumps(list(full.train_overrides_of("lift")))
+    other = json.dumps([*full.train_overrides_of("lift"), "feature_shift=1"])
+    cal = _calibration(("lift", {}, True), ("lift", {}, False))
+    tables = dict(success_vs_steps=_hyb_vs_dp("lift", 90, 50, knobs="{}", profile="full"))
+    for overrides, verdict, note in (((own, other), EXC, ""),
+                                     ((other, own), INC, "failed calibration"),
+                                     ((other, other), INC, "no calibration row")):
+        c = cal.assign(train_overrides=list(overrides))
+        (row,) = (r for r in claims.gain_over_dp(_tables(tmp_path, **tables, calibration=c))
+                  if r["ours"] != "not run")
+        assert row["verdict"] == verdict and note in row["note"], overrides
+
+
 def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
     s = pd.concat([_hyb_vs_dp("lift", 90, 50, calibrated=True),
                    _hyb_vs_dp("can", 90, 50, calibrated=False)])
