@@ -23,8 +23,8 @@ is positions ``[s B, (s + 1) B)`` of an endless stream of per-epoch permutations
 training windows (epoch ``e`` permuted by a generator seeded with ``(seed, e)``). The loss's
 noise and times (``losses.OBJECTIVES[objective].draws``) are drawn for the whole global
 batch from a generator seeded with ``(seed, s)``; DDP rank ``r`` of ``W`` takes rows
-``[r B / W, (r + 1) B / W)`` of both. The global torch RNG (image random crops, feature-map shifts) is
-re-seeded with ``(seed, s, r)`` before each step. Hence a resumed run repeats the
+``[r B / W, (r + 1) B / W)`` of both. The global torch RNG (image random crops, feature-map
+shifts) is re-seeded with ``(seed, s, r)`` before each step. Hence a resumed run repeats the
 uninterrupted one bit for bit on the CPU, and ``W``-process DDP computes one process's
 gradient on the same global batch (up to float summation order).
 The shortcut loss (``own_generator``) draws its bootstrap rows itself, from a
