@@ -187,12 +187,12 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     if not budgets and "train_steps" in rows:  # Table 1's rows carry their own budget
         budgets = _budgets(rows, "train_steps")
     budgets = {(s, _profile_batch(rows, task) if b is None else b) for s, b in budgets}
+    cal = cal[cal["task"] == task]
+    design = _profile_design(rows, task)
+    if design is not None and "train_overrides" in cal:  # another design's attempt speaks
+        cal = cal[cal["train_overrides"].map(_design) == design]  # for that design only
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
-        c = cal[cal["task"] == task]
-        c = c[c["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in c else c
-        design = _profile_design(rows, task)
-        if design is not None and "train_overrides" in c:  # another design's attempt
-            c = c[c["train_overrides"].map(_design) == design]  # speaks for its design only
+        c = cal[cal["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in cal else cal
         if c.empty:
             return f"{task}: no calibration row{f' at knobs {knobs}' if knobs else ''}"
         if budgets and "train_steps" in c:  # a calibration speaks for its training budget
