@@ -144,6 +144,8 @@ class TrainConfig:
         objective: a key of ``losses.OBJECTIVES``.
         seed: seeds the initialisation, the data order and every random draw of the loss.
         obs_keys: observation keys to condition on; ``()`` takes every key of the dataset.
+        obs_exclude: keys left out when ``obs_keys`` is ``()`` (e.g. ``["agentview_image"]``
+            for a policy on the wrist cameras only); every one must be in the dataset.
         chunk_horizon: actions per predicted chunk ``H`` (not the episode length, which is
             the task's ``time_limit``).
         n_obs_steps: observation steps ``To`` the policy conditions on.
@@ -151,7 +153,10 @@ class TrainConfig:
         net: the generative network.
         encoder_hidden: hidden widths of an MLP after the low-dim concatenation (``()``
             for the plain concatenation, Diffusion Policy's low-dim setting); low-dim
-            datasets only (camera datasets get ``encoders.ImageEncoder``'s defaults).
+            datasets only.
+        image_encoder: camera datasets only: fields of ``encoders.ImageEncoderConfig`` (the
+            end-to-end CNN, e.g. ``{"channels": [8, 16, 32], "strides": [2, 2, 2]}``);
+            ``{}`` for its defaults.
         feature_shift: datasets of cached feature maps only: the training-time random shift
             of each frame's maps, in cells (``encoders.KeypointHeadConfig.shift``; 1 is about
             Diffusion Policy's 76/84 random crop); 0 for none.
@@ -177,11 +182,13 @@ class TrainConfig:
     objective: str = "meanflow"
     seed: int = 0
     obs_keys: tuple[str, ...] = ()
+    obs_exclude: tuple[str, ...] = ()
     chunk_horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8
     net: NetConfig = NetConfig()
     encoder_hidden: tuple[int, ...] = ()
+    image_encoder: dict = dataclasses.field(default_factory=dict)
     feature_shift: int = 0
     train_split: str = "train"
     val_split: str = "valid"
@@ -199,6 +206,9 @@ class TrainConfig:
     val_windows: int = 256
     ckpt_every: int = 500
 
+    def __hash__(self):  # image_encoder is a dict
+        return hash(json.dumps(to_dict(self), sort_keys=True))
+
     def __post_init__(self):
         _choice("task", self.task, _tasks())
         if not isinstance(self.dataset, str) or not self.dataset:
@@ -206,6 +216,10 @@ class TrainConfig:
         _choice("objective", self.objective, losses.OBJECTIVES)
         _int("seed", self.seed, 0)
         _tuple(self, "obs_keys", str)
+        _tuple(self, "obs_exclude", str)
+        if self.obs_keys and self.obs_exclude:
+            raise ValueError(f"give obs_keys or obs_exclude, not both: {self.obs_keys}, "
+                             f"{self.obs_exclude}")
         _int("chunk_horizon", self.chunk_horizon, 1)
         _int("n_obs_steps", self.n_obs_steps, 1)
         if self.n_obs_steps > self.chunk_horizon:
@@ -225,6 +239,17 @@ class TrainConfig:
             raise ValueError(f"chunk_horizon={self.chunk_horizon} must be divisible by "
                              f"{levels} for a {len(self.net.down_dims)}-level U-Net")
         _tuple(self, "encoder_hidden", int)
+        if not isinstance(self.image_encoder, Mapping):
+            raise TypeError(f"image_encoder must be a mapping of ImageEncoderConfig fields, "
+                            f"got {self.image_encoder!r}")
+        object.__setattr__(self, "image_encoder", dict(self.image_encoder))
+        from paper_repro.encoders import ImageEncoderConfig
+
+        known = {f.name for f in dataclasses.fields(ImageEncoderConfig)}
+        unknown = sorted(set(self.image_encoder) - (known - {"obs_shapes", "n_obs_steps"}))
+        if unknown:
+            raise ValueError(f"unknown image_encoder field(s) {unknown}; known: "
+                             f"{sorted(known - {'obs_shapes', 'n_obs_steps'})}")
         _int("feature_shift", self.feature_shift, 0)
         for name in ("train_split", "val_split"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):

@@ -386,11 +386,27 @@ def _limits(x: np.ndarray) -> dict[str, torch.Tensor]:
 # --------------------------------------------------------------------------- training data
 
 
+def _keys_without(path: str, exclude: Sequence[str]) -> list[str] | None:
+    """The observation keys of ``path``'s first demo, sorted, less ``exclude``."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"demonstration file not found: {path}")
+    with h5py.File(path, "r") as f:
+        names = sorted((n for n in f.get("data", {}) if n.startswith("demo_")), key=_demo_index)
+        if not names:
+            return None  # read_episodes says what is wrong with the file
+        available = sorted(f["data"][names[0]]["obs"])
+    missing = sorted(set(exclude) - set(available))
+    if missing:
+        raise KeyError(f"obs_exclude names key(s) {missing} not in {path}; available: "
+                       f"{available}")
+    return [k for k in available if k not in exclude]
+
+
 def load_splits(cfg) -> tuple[list[dict], list[dict], list[str]]:
     """Training and held-out episodes of ``cfg.dataset`` and the observation keys.
 
     ``cfg`` is a ``config.TrainConfig`` (fields ``dataset``, ``task``, ``obs_keys``,
-    ``train_split``, ``val_split``).
+    ``obs_exclude``, ``train_split``, ``val_split``).
 
     Raises:
         FileNotFoundError: no such file; ValueError: not a readable robomimic file, a split
@@ -398,7 +414,10 @@ def load_splits(cfg) -> tuple[list[dict], list[dict], list[str]]:
         ``cfg.task``; KeyError: unknown obs key or split.
     """
     try:
-        train_eps = read_episodes(cfg.dataset, cfg.obs_keys or None, split=cfg.train_split)
+        keys = list(cfg.obs_keys) or None
+        if cfg.obs_exclude:
+            keys = _keys_without(cfg.dataset, cfg.obs_exclude)
+        train_eps = read_episodes(cfg.dataset, keys, split=cfg.train_split)
         keys = list(train_eps[0]["obs"])
         valid_eps = read_episodes(cfg.dataset, keys, split=cfg.val_split)
     except (FileNotFoundError, KeyError, ValueError):

@@ -80,9 +80,13 @@ def cache_root(profile: str | ReproProfile) -> Path:
 
 def task_dir(profile: ReproProfile, task: str, budget: bool = True) -> str:
     """The task's cache name: ``task``, or ``task-<8 hex>`` (a hash of its non-default knobs
-    and, with ``budget``, of the profile's ``budget_overrides``); demos, features and the
-    encoder depend on the knobs only (``budget=False``)."""
-    kn, extra = profile.knobs_of(task), profile.budget_overrides if budget else ()
+    and, with ``budget``, of the profile's ``budget_overrides`` and, on a real-robot
+    stand-in, its ``real_train_overrides``: runs of another design never share a directory);
+    demos, features and the encoder depend on the knobs only (``budget=False``)."""
+    kn, extra = profile.knobs_of(task), ()
+    if budget:
+        real = profile.real_train_overrides if task in profile.real_tasks else ()
+        extra = real + profile.budget_overrides
     if not kn and not extra:
         return task
     key = {"knobs": kn, "train_overrides": list(extra)} if extra else kn

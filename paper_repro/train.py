@@ -60,7 +60,7 @@ from paper_repro import config as cfgs
 from paper_repro import losses, progress, provenance, rng
 from paper_repro.config import SamplingConfig, TrainConfig
 from paper_repro.data import SequenceDataset, gather_windows, load_splits, validation_batch
-from paper_repro.encoders import is_feature_map_key
+from paper_repro.encoders import is_feature_map_key, is_image_key
 from paper_repro.io import atomic_write, sha256_file
 from paper_repro.policy import Policy
 
@@ -170,6 +170,11 @@ def build_policy(cfg: TrainConfig, episodes: list[dict], keys: list[str]) -> Pol
                              f"feature maps ('*_featmap' keys); {cfg.dataset} has "
                              f"{', '.join(keys)}")
         encoder_kwargs["shift"] = cfg.feature_shift
+    if cfg.image_encoder:
+        if not any(is_image_key(k) for k in keys):
+            raise ValueError(f"image_encoder needs a dataset with cameras ('*_image' keys); "
+                             f"{cfg.dataset} has {', '.join(keys)}")
+        encoder_kwargs |= cfg.image_encoder
     return Policy.from_dataset(
         episodes, keys, cfg.objective, chunk_horizon=cfg.chunk_horizon,
         n_obs_steps=cfg.n_obs_steps,

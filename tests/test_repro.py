@@ -100,6 +100,12 @@ def test_real_train_overrides_reach_the_real_tasks_only():
     assert (real.batch_size, real.train_steps) == (48, 123)
     base = repro.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
     assert (sim.batch_size, sim.train_steps) == (base.batch_size, 123)
+    # another real-robot design trains into another directory; demos stay shared
+    other = dataclasses.replace(p, real_train_overrides=("batch_size=32",))
+    assert repro.run_dir(other, "fabric_fold", "ddpm", 0) != repro.run_dir(p, "fabric_fold",
+                                                                            "ddpm", 0)
+    assert repro.run_dir(other, "lift", "ddpm", 0) == repro.run_dir(p, "lift", "ddpm", 0)
+    assert repro.demos_path(other, "fabric_fold") == repro.demos_path(p, "fabric_fold")
 
 
 def test_check_task():
@@ -385,7 +391,8 @@ def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path,
                  ).to_csv(probe, index=False)
     monkeypatch.setattr(repro, "ensure_encoder", lambda *a, **k: enc)
     monkeypatch.setattr(repro, "ensure_probe", lambda *a, **k: probe)
-    pipeline.pretraining_row("full", "fabric_fold")
+    frozen = dataclasses.replace(profiles.PROFILES["full"], real_encoder=pretrain.PretrainConfig())
+    pipeline.pretraining_row(frozen, "fabric_fold")
     table = pd.read_csv(Path(os.environ["PAPER_REPRO_OUT"]) / "results" / "encoder_probe.csv")
     assert table["git_sha"].tolist() == ["a" * 40]
     assert table["date_utc"].tolist() == ["2026-01-01T00:00:00Z"]

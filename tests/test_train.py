@@ -315,6 +315,49 @@ def test_image_observations_train_the_encoder_too(tmp_path):
     assert enc and any(not torch.equal(enc[k], enc0[k]) for k in enc)
 
 
+def _two_camera_file(path):
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        for i in range(2):
+            g = f.create_group(f"data/demo_{i}")
+            g["actions"] = rng.uniform(-1, 1, (24, 5)).astype(np.float32)
+            g["obs/robot0_eef_pos"] = rng.normal(size=(24, 3)).astype(np.float32)
+            for cam in ("agentview_image", "robot0_eye_in_hand_image"):
+                g[f"obs/{cam}"] = rng.integers(0, 255, (24, 16, 16, 3), dtype=np.uint8)
+        f["mask/train"], f["mask/valid"] = np.array([b"demo_0"]), np.array([b"demo_1"])
+    return str(path)
+
+
+def test_obs_exclude_and_image_encoder_shape_the_end_to_end_policy(tmp_path, dataset):
+    cfg = TrainConfig(dataset=_two_camera_file(tmp_path / "img.hdf5"), objective="ddpm",
+                      net=TINY_NET, obs_exclude=("agentview_image",),
+                      image_encoder={"channels": [8, 16], "strides": [2, 2], "groups": 4,
+                                     "num_keypoints": 4, "feature_dim": 6})
+    train_eps, valid_eps, keys = data.load_splits(cfg)
+    assert keys == ["robot0_eef_pos", "robot0_eye_in_hand_image"]
+    assert list(valid_eps[0]["obs"]) == keys
+    policy = T.build_policy(cfg, train_eps, keys)
+    enc = policy.encoder
+    assert (enc.cfg.channels, enc.cfg.strides, enc.cfg.feature_dim) == ((8, 16), (2, 2), 6)
+    assert enc.image_keys == ["robot0_eye_in_hand_image"]
+    assert enc.cond_dim == 2 * (6 + 3)  # n_obs_steps * (one camera's features + proprio)
+    policy.save(tmp_path / "p")
+    assert Policy.load(tmp_path / "p").encoder.cfg == enc.cfg
+    with pytest.raises(KeyError, match=r"obs_exclude names key\(s\) \['wrist'\] not in"):
+        data.load_splits(dataclasses.replace(cfg, obs_exclude=("wrist",)))
+    low_dim = tiny(dataset, image_encoder={"channels": [8]})
+    with pytest.raises(ValueError, match="image_encoder needs a dataset with cameras"):
+        T.build_policy(low_dim, *data.load_splits(low_dim)[::2])
+    with pytest.raises(ValueError, match=r"unknown image_encoder field\(s\) \['width'\]"):
+        dataclasses.replace(cfg, image_encoder={"width": 3})
+    with pytest.raises(ValueError, match="give obs_keys or obs_exclude, not both"):
+        dataclasses.replace(cfg, obs_keys=("robot0_eef_pos",))
+    parsed = cfgs.override(TrainConfig(), ['image_encoder={"channels": [8, 16, 32]}',
+                                           'obs_exclude=["agentview_image"]'])
+    assert parsed.image_encoder == {"channels": [8, 16, 32]}
+    assert parsed.obs_exclude == ("agentview_image",)
+
+
 def test_finished_run_is_cached_and_a_different_config_refused(dataset, tmp_path):
     cfg = tiny(dataset, objective="flow_matching", train_steps=5, log_every=5, val_every=5)
     T.train(cfg, tmp_path)
