@@ -146,20 +146,30 @@ def _profile_batch(rows: pd.DataFrame, task: str) -> int | None:
 _BUDGET_FIELDS = ("train_steps", "batch_size")  # matched by the budget, not the design
 
 
-def _design(overrides) -> frozenset:
-    """The ``"field=value"`` training assignments of a calibration row (a JSON list, or the
-    profile's tuple) other than the budget's: the design it calibrated (e.g. feature_shift)."""
+def _design(overrides, preset: str) -> str:
+    """The design a calibration row's training overrides (a JSON list, or the profile's tuple)
+    set on the training ``preset``: the resolved ``TrainConfig`` less the budget and the run's
+    own fields (task, dataset, objective, seed), as canonical JSON. Two lists that resolve to
+    the same config are one design (a field set, then set back); ``feature_shift=1`` is
+    another. Overrides that today's config refuses (older fields) are a design of their own."""
+    from paper_repro import config
+
     if not isinstance(overrides, list | tuple):
         overrides = [] if pd.isna(overrides) or overrides == "" else json.loads(overrides)
-    return frozenset(a.replace(" ", "") for a in overrides
-                     if a.split("=", 1)[0].strip() not in _BUDGET_FIELDS)
+    try:
+        resolved = config.to_dict(config.override(config.TRAIN[preset], overrides))
+    except (KeyError, TypeError, ValueError):
+        return json.dumps(sorted(overrides))
+    for field in (*_BUDGET_FIELDS, "task", "dataset", "objective", "seed"):
+        resolved.pop(field)
+    return json.dumps(resolved, sort_keys=True)
 
 
-def _profile_design(rows: pd.DataFrame, task: str) -> frozenset | None:
+def _profile_design(rows: pd.DataFrame, task: str) -> str | None:
     """``_design`` of ``task``'s training in the profile that ``rows`` name (``None`` if
     unknown)."""
     p = _profile_of(rows)
-    return None if p is None else _design(p.train_overrides_of(task))
+    return None if p is None else _design(p.train_overrides_of(task), p.train_preset)
 
 
 def _budget_text(budget: tuple) -> str:
@@ -190,7 +200,10 @@ def uncalibrated(tables: dict, rows: pd.DataFrame) -> str:
     cal = cal[cal["task"] == task]
     design = _profile_design(rows, task)
     if design is not None and "train_overrides" in cal:  # another design's attempt speaks
-        cal = cal[cal["train_overrides"].map(_design) == design]  # for that design only
+        preset = _profile_of(rows).train_preset  # for that design only
+        presets = cal["train_preset"] if "train_preset" in cal else pd.Series(preset, cal.index)
+        cal = cal[[_design(o, preset if pd.isna(p) else p) == design
+                   for o, p in zip(cal["train_overrides"], presets, strict=True)]]
     for knobs in dict.fromkeys(rows["knobs"].map(canonical_knobs) if "knobs" in rows else [None]):
         c = cal[cal["knobs"].map(canonical_knobs) == knobs] if knobs and "knobs" in cal else cal
         if c.empty:

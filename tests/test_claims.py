@@ -114,9 +114,12 @@ def test_a_calibration_of_another_design_does_not_speak_for_the_profiles(tmp_pat
     full = profiles.PROFILES["full"]
     own = json.dumps(list(full.train_overrides_of("lift")))
     other = json.dumps([*full.train_overrides_of("lift"), "feature_shift=1"])
+    # the same config by another list: a field set and set back, a budget moved twice
+    same = json.dumps([*full.train_overrides_of("lift"), "feature_shift=2", "feature_shift=0",
+                       "train_steps=10", "train_steps=10000"])
     cal = _calibration(("lift", {}, True), ("lift", {}, False))
     tables = dict(success_vs_steps=_hyb_vs_dp("lift", 90, 50, knobs="{}", profile="full"))
-    for overrides, verdict, note in (((own, other), EXC, ""),
+    for overrides, verdict, note in (((own, other), EXC, ""), ((same, other), EXC, ""),
                                      ((other, own), INC, "failed calibration"),
                                      ((other, other), INC, "no calibration row")):
         c = cal.assign(train_overrides=list(overrides))
