@@ -12,12 +12,14 @@ Four interleaved comparisons, each at every requested torch thread count:
    ``Policy.from_dataset`` on a few scripted demonstrations (MeanFlow objective with
    HybridFlow vs DDPM objective with DDIM-16: the same encoder and network architecture);
 4. the whole policy at the ``full`` training preset's shape (issue 17), the residual MLP 256 x 4
-   (untrained): a low-dim lift policy, and the Table 1 image policy, a policy trained on
-   cached keypoint features (``paper_repro.features``) composed with a frozen
-   ``encoders.KeypointNet`` of the ``PretrainConfig()`` defaults (randomly initialised: the
-   latency does not depend on the weights), so the encoder runs inside the timed
-   ``predict_action_chunk``; "encoder only" is its cost per chunk (image normalisation
-   included) and "network call" one call of the MLP at batch 1.
+   (untrained): a low-dim lift policy; the Table 1 image policy of the ``full`` profile (its
+   ``obs_exclude`` cameras left out, its ``image_encoder`` CNN: ``repro.train_config`` of
+   ``pick_place_color``); and the frozen-encoder design, a policy trained on cached keypoint
+   features (``paper_repro.features``) composed with a frozen ``encoders.KeypointNet`` of the
+   ``PretrainConfig()`` defaults (randomly initialised: the latency does not depend on the
+   weights), so the encoder runs inside the timed ``predict_action_chunk``; "encoder only"
+   is its cost per chunk (image normalisation included) and "network call" one call of the
+   MLP at batch 1.
 
 Control rate = 1 / latency per chunk (one chunk per control step at batch 1). ``--compile``
 adds ``torch.compile``-d networks to comparison 1.
@@ -37,11 +39,12 @@ import time
 import torch
 from _timing import interleave, print_table, summarize, write_json
 
-from paper_repro import data, demos, features, nets, samplers
+from paper_repro import data, demos, features, nets, repro, samplers
 from paper_repro.config import TRAIN, SamplingConfig
 from paper_repro.encoders import KeypointNet
 from paper_repro.policy import Policy
 from paper_repro.pretrain import PretrainConfig
+from paper_repro.profiles import PROFILES
 
 DA, H, COND = 7, 16, 38
 LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]
@@ -121,6 +124,14 @@ def full_preset_variants(tmp: str) -> dict[str, tuple[dict, int]]:
     obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in LOWDIM_KEYS}
     groups["low_dim, full MLP"] = _objective_pair(episodes, LOWDIM_KEYS, make_net, obs)
 
+    table1 = repro.train_config(PROFILES["full"], "pick_place_color", "meanflow", 0)
+    keys = [k for k in IMAGE_KEYS if k not in table1.obs_exclude]
+    episodes = lift_episodes(tmp, "image", keys)
+    obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in keys}
+    cams = [k for k in keys if data.is_image_key(k)]
+    groups[f"image, Table 1 end-to-end CNN ({len(cams)} camera(s)) + full MLP"] = \
+        _objective_pair(episodes, keys, make_net, obs, encoder_kwargs=table1.image_encoder)
+
     pre = PretrainConfig()
     torch.manual_seed(pre.seed)
     keypoints = KeypointNet(pre.net).eval()
@@ -138,7 +149,8 @@ def full_preset_variants(tmp: str) -> dict[str, tuple[dict, int]]:
     return groups
 
 
-def _objective_pair(episodes, keys, make_net, obs, compose=None) -> tuple[dict, int]:
+def _objective_pair(episodes, keys, make_net, obs, compose=None,
+                    encoder_kwargs=None) -> tuple[dict, int]:
     """HybridFlow (MeanFlow objective) and DDIM-16 (DDPM objective) chunks of two policies
     with the same architecture, the encoder alone and one network call. Each chunk follows,
     in the rotated order, a variant that ran the other policy's modules, so both start from
@@ -147,7 +159,7 @@ def _objective_pair(episodes, keys, make_net, obs, compose=None) -> tuple[dict, 
     for objective in ("meanflow", "ddpm"):
         torch.manual_seed(0)
         policy = Policy.from_dataset(episodes, keys, objective, chunk_horizon=H, n_obs_steps=2,
-                                     make_net=make_net).eval()
+                                     make_net=make_net, encoder_kwargs=encoder_kwargs).eval()
         made[objective] = compose(policy) if compose else policy
     mean, ddpm = made["meanflow"], made["ddpm"]
     z, t = torch.randn(1, H, ddpm.action_dim), torch.ones(1)
