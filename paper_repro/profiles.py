@@ -250,21 +250,22 @@ PROFILES: dict[str, ReproProfile] = {
                "pick_place_color": {"binary_grip": True, "grip_steps": 8, "grasp_dwell": 0.4,
                                     "time_limit": 30.0, "xy_range": (0.07, 0.12),
                                     "min_separation": 0.12}},
-        # real-robot stand-ins (issue 14): both policies see the wrist camera(s) through a
-        # small end-to-end CNN (Diffusion Policy's random crop 84 -> 76, three stride-2 convs
-        # 8-16-32 wide, 16 spatial-softmax keypoints) + proprioception, at batch 64: ~0.15 s a
-        # step for one camera on this 2-core CPU. The frozen self-supervised encoder
-        # (``real_encoder=PretrainConfig()``, still built and tested) did not calibrate.
-        # Calibration (calibration seeds, DP DDIM-16 only, 100 episodes) on its pretrained
-        # keypoints: fabric_fold 20% at 10,000 steps, 27% with a 25 mm attachment radius,
-        # 56% [46, 65] with robosuite's binary grip as well (the knobs above);
-        # pick_place_color 3-5% at every setting tried, 2% at the knobs above, where the
-        # privileged low-dim state reaches 61%. On the trunk's maps through a learnt head
+        # real-robot stand-ins (issue 14): both policies see every camera through a small
+        # end-to-end CNN (Diffusion Policy's random crop 84 -> 76, three stride-2 convs 8-16-32
+        # wide, 16 spatial-softmax keypoints per camera) + proprioception, at batch 64: ~0.3 s
+        # a step for two cameras beside a second job on this 2-core CPU. Calibration
+        # (calibration seeds, DP DDIM-16 only, 100 episodes, 10,000 steps): pick_place_color
+        # 23% [16, 32] (19% [13, 28] on the wrist camera alone, fabric_fold 15% [9, 23] on
+        # its two wrist cameras). The frozen self-supervised encoder
+        # (``real_encoder=PretrainConfig()``, still built and tested) did not calibrate: on
+        # its pretrained keypoints fabric_fold 20% at 10,000 steps, 27% with a 25 mm
+        # attachment radius, 56% [46, 65] with robosuite's binary grip as well (the knobs
+        # above); pick_place_color 3-5% at every setting tried, 2% at the knobs above, where
+        # the privileged low-dim state reaches 61%. On the trunk's maps through a learnt head
         # (5526cc8): at batch 64 pick_place_color 0%, fabric_fold 12%; at batch 256
         # pick_place_color 4%; with a one-cell random shift of the maps (feature_shift=1)
         # pick_place_color 5%, fabric_fold 30%
         real_train_overrides=(
-            'obs_exclude=["agentview_image"]',
             'image_encoder={"channels": [8, 16, 32], "strides": [2, 2, 2], "num_keypoints": 16,'
             ' "feature_dim": 32}',
             "batch_size=64")),
