@@ -255,8 +255,8 @@ PROFILES: dict[str, ReproProfile] = {
         # wide, 16 spatial-softmax keypoints per camera) + proprioception, at batch 64: ~0.3 s
         # a step for two cameras beside a second job on this 2-core CPU. Calibration
         # (calibration seeds, DP DDIM-16 only, 100 episodes, 10,000 steps): pick_place_color
-        # 23% [16, 32] (19% [13, 28] on the wrist camera alone, fabric_fold 15% [9, 23] on
-        # its two wrist cameras). The frozen self-supervised encoder
+        # 23% [16, 32] (19% [13, 28] on the wrist camera alone), fabric_fold 43% [34, 53]
+        # (15% [9, 23] on its two wrist cameras). The frozen self-supervised encoder
         # (``real_encoder=PretrainConfig()``, still built and tested) did not calibrate: on
         # its pretrained keypoints fabric_fold 20% at 10,000 steps, 27% with a 25 mm
         # attachment radius, 56% [46, 65] with robosuite's binary grip as well (the knobs
