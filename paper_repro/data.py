@@ -330,10 +330,13 @@ class Normalizer(nn.Module):
     def normalize(self, key: str, x: torch.Tensor | np.ndarray) -> torch.Tensor:
         """``(..., D)`` raw -> ``(..., D)`` float32 normalised, on the normalizer's device."""
         f = self._field(key)
-        x = torch.as_tensor(x).to(device=f.scale.device, dtype=torch.float32)
+        raw = torch.as_tensor(x)
+        x = raw.to(device=f.scale.device, dtype=torch.float32)
         if is_feature_map_key(key):  # the identity: no pass over ~7M values a batch
             return x
-        return x * f.scale + f.offset
+        if x.data_ptr() == raw.data_ptr():  # the caller's memory: never written
+            return x * f.scale + f.offset
+        return x.mul_(f.scale).add_(f.offset)  # a fresh copy (uint8 images): no temporaries
 
     def unnormalize(self, key: str, y: torch.Tensor | np.ndarray) -> torch.Tensor:
         """Inverse of ``normalize``: ``(..., D)`` normalised -> raw units."""

@@ -206,6 +206,13 @@ def crop_images(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.T
     )
 
 
+def _to_nchw(images: torch.Tensor) -> torch.Tensor:
+    """``(N, h, w, C) -> (N, C, h, w)``, a contiguous copy (never the caller's memory): the
+    GroupNorm CNN runs ~2x slower on CPU on the permuted (channels-last) strides."""
+    x = images.permute(0, 3, 1, 2).contiguous()
+    return x.clone() if x.data_ptr() == images.data_ptr() else x
+
+
 class ImageEncoder(nn.Module):
     """Cameras + proprioception -> ``(B, cond_dim)``,
     ``cond_dim = To * (n_cameras * feature_dim + sum D_lowdim)``.
@@ -241,7 +248,7 @@ class ImageEncoder(nn.Module):
         for key in self.image_keys:
             images = obs[key].flatten(0, 1)
             images = crop_images(images, self.crop_sizes[key], random=self.training)
-            images = images.permute(0, 3, 1, 2) * 2.0 - 1.0
+            images = _to_nchw(images).mul_(2.0).sub_(1.0)
             features.append(self.cameras[key](images).view(batch, steps, -1))
         features += [obs[k] for k in self.lowdim_keys]
         return torch.cat(features, dim=-1).flatten(1)

@@ -151,3 +151,21 @@ def test_normalizer_images_and_state_dict(tmp_path):
     assert torch.equal(again.normalize("robot0_eef_pos", x), norm.normalize("robot0_eef_pos", x))
     with pytest.raises(ValueError, match="unexpected normalizer tensor"):
         Normalizer.from_state_dict({"bogus": torch.zeros(1)})
+
+
+def test_normalize_never_writes_the_callers_memory(tmp_path):
+    """The affine map runs in place only on its own float32 copy (uint8 images, numpy
+    float64): float32 input, tensor or numpy, comes back mapped and stays as it was."""
+    eps = read_episodes(write_robomimic(tmp_path / "image.hdf5", image=True), split="train")
+    norm = Normalizer.fit(eps, ["agentview_image", "robot0_eef_pos"])
+    f = norm.fields["robot0_eef_pos"]
+    for x in (torch.rand(4, 3), torch.rand(4, 3).numpy(), torch.rand(4, 3).double(),
+              torch.rand(4, 3).double().numpy()):
+        before = torch.as_tensor(x).clone()
+        y = norm.normalize("robot0_eef_pos", x)
+        assert torch.equal(torch.as_tensor(x), before)
+        assert torch.equal(y, before.float() * f.scale + f.offset)
+    img = torch.randint(0, 256, (2, 5, 5, 3), dtype=torch.uint8)
+    y = norm.normalize("agentview_image", img)
+    assert y.dtype == torch.float32
+    assert torch.equal(y, img.float() * norm.fields["agentview_image"].scale)

@@ -75,6 +75,27 @@ def test_image_encoder_random_in_train_deterministic_in_eval():
     assert torch.equal(enc(obs), enc(obs))
 
 
+@pytest.mark.parametrize("crop_fraction", [1.0, 0.9])
+def test_image_encoder_leaves_its_input_unchanged(crop_fraction):
+    """The CNN's input is standardised in place on the encoder's own NCHW copy, never on the
+    caller's (normalised) images, whatever the crop, in training and in eval."""
+    enc = ImageEncoder(ImageEncoderConfig(IMAGE_SHAPES, crop_fraction=crop_fraction,
+                                          **SMALL_CNN))
+    obs = image_obs(3)
+    before = {k: v.clone() for k, v in obs.items()}
+    for mode in (enc.train, enc.eval):
+        mode()
+        enc(obs)
+        assert all(torch.equal(obs[k], before[k]) for k in obs)
+    enc.eval()  # and the CNN sees (x * 2 - 1) of the centre crop, channels first
+    cam = enc.cameras["agentview_image"]
+    size = enc.crop_sizes["agentview_image"]
+    x = crop_images(obs["agentview_image"].flatten(0, 1), size, random=False)
+    want = cam(x.permute(0, 3, 1, 2) * 2.0 - 1.0).view(3, 2, -1)  # (B, To, feature_dim)
+    got = enc(obs).view(3, 2, -1)[:, :, : want.shape[-1]]  # per step: agentview first
+    assert torch.allclose(got, want, atol=1e-6)
+
+
 def test_default_encoder_and_validation():
     assert isinstance(default_encoder({"a": (2,)}), LowDimEncoder)
     assert isinstance(default_encoder(IMAGE_SHAPES, **SMALL_CNN), ImageEncoder)
