@@ -136,8 +136,13 @@ class ReproProfile:
         _check_tuple(self, "train_overrides")
         _check_tuple(self, "budget_overrides")
         _check_tuple(self, "real_train_overrides")
-        cfgs.override(cfgs.TRAIN[self.train_preset],  # validates them
-                      self.train_overrides + self.real_train_overrides + self.budget_overrides)
+        real = cfgs.override(cfgs.TRAIN[self.train_preset],  # validates them
+                             self.train_overrides + self.real_train_overrides
+                             + self.budget_overrides)
+        if self.real_encoder is not None and real.image_encoder:
+            raise ValueError("real_encoder (policies on the frozen encoder's features) and an "
+                             "image_encoder override (the end-to-end CNN) are two designs; "
+                             "pick one")
         _check_tuple(self, "step_counts", item_type=int)
         if not self.step_counts or min(self.step_counts) < 1:
             raise ValueError(f"step_counts must be integers >= 1, got {self.step_counts}")
@@ -202,6 +207,9 @@ class ReproProfile:
         return json.loads(json.dumps(d))
 
 
+# the Table 1 design of both profiles (issue 14): every camera through a small end-to-end CNN
+_TABLE1_CNN = ('image_encoder={"channels": [8, 16, 32], "strides": [2, 2, 2], '
+               '"num_keypoints": 16, "feature_dim": 32}',)
 _ALPHAS = (0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.18, 0.2, 0.22, 0.25, 0.3, 0.4, 0.5, 0.7)
 PROFILES: dict[str, ReproProfile] = {
     "smoke": ReproProfile(
@@ -211,7 +219,7 @@ PROFILES: dict[str, ReproProfile] = {
         train_overrides=("train_steps=100", "log_every=25", "val_every=50", "ckpt_every=50"),
         eval_episodes=2, eval_batch=2, step_counts=(1, 2, 16), alphas=(0.05, 0.15, 0.3, 0.7),
         success_alphas=(0.05, 0.15, 0.5), success_tasks=("lift", "square"),
-        real_encoder=PretrainConfig(scenes=48, val_scenes=16, steps=20, batch_size=16)),
+        real_train_overrides=_TABLE1_CNN),  # the full profile's design (its preset: batch 64)
     "full": ReproProfile(
         name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
         real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
@@ -257,18 +265,16 @@ PROFILES: dict[str, ReproProfile] = {
         # (calibration seeds, DP DDIM-16 only, 100 episodes, 10,000 steps): pick_place_color
         # 23% [16, 32] (19% [13, 28] on the wrist camera alone), fabric_fold 43% [34, 53]
         # (15% [9, 23] on its two wrist cameras). The frozen self-supervised encoder
-        # (``real_encoder=PretrainConfig()``, still built and tested) did not calibrate: on
-        # its pretrained keypoints fabric_fold 20% at 10,000 steps, 27% with a 25 mm
-        # attachment radius, 56% [46, 65] with robosuite's binary grip as well (the knobs
-        # above); pick_place_color 3-5% at every setting tried, 2% at the knobs above, where
+        # (``real_encoder=PretrainConfig()`` without the CNN override, still built and
+        # tested) did not calibrate: on its pretrained keypoints fabric_fold 20% at 10,000
+        # steps, 27% with a 25 mm attachment radius, 56% [46, 65] with robosuite's binary
+        # grip as well (the knobs above); pick_place_color 3-5% at every setting tried, 2%
+        # at the knobs above, where
         # the privileged low-dim state reaches 61%. On the trunk's maps through a learnt head
         # (5526cc8): at batch 64 pick_place_color 0%, fabric_fold 12%; at batch 256
         # pick_place_color 4%; with a one-cell random shift of the maps (feature_shift=1)
         # pick_place_color 5%, fabric_fold 30%
-        real_train_overrides=(
-            'image_encoder={"channels": [8, 16, 32], "strides": [2, 2, 2], "num_keypoints": 16,'
-            ' "feature_dim": 32}',
-            "batch_size=64")),
+        real_train_overrides=(*_TABLE1_CNN, "batch_size=64")),
 }
 
 

@@ -250,7 +250,8 @@ def test_encoder_dir_is_keyed_by_the_task_knobs():
     from paper_repro import repro
     from paper_repro.profiles import PROFILES
 
-    smoke = PROFILES["smoke"]
+    smoke = dataclasses.replace(PROFILES["smoke"], real_encoder=pretrain.PretrainConfig(),
+                                real_train_overrides=())
     cube = dataclasses.replace(smoke, knobs={"pick_place_color": {"block_half_height": 0.02}})
     assert (repro.encoder_dir(smoke, "pick_place_color")
             != repro.encoder_dir(cube, "pick_place_color"))

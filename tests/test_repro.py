@@ -391,12 +391,39 @@ def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path,
                  ).to_csv(probe, index=False)
     monkeypatch.setattr(repro, "ensure_encoder", lambda *a, **k: enc)
     monkeypatch.setattr(repro, "ensure_probe", lambda *a, **k: probe)
-    frozen = dataclasses.replace(profiles.PROFILES["full"], real_encoder=pretrain.PretrainConfig())
+    frozen = dataclasses.replace(profiles.PROFILES["full"], real_encoder=pretrain.PretrainConfig(),
+                                 real_train_overrides=())
     pipeline.pretraining_row(frozen, "fabric_fold")
     table = pd.read_csv(Path(os.environ["PAPER_REPRO_OUT"]) / "results" / "encoder_probe.csv")
     assert table["git_sha"].tolist() == ["a" * 40]
     assert table["date_utc"].tolist() == ["2026-01-01T00:00:00Z"]
     assert table["val_loss"].tolist() == [0.1] and table["rmse_cm"].tolist() == [0.5]
+
+
+def test_frozen_encoder_design_runs_every_stage():
+    """The frozen-encoder design of Table 1 (no profile uses it now, so no notebook runs it):
+    pretraining, cached features, training on them and evaluation through the composed
+    cameras-in policy, each stage reused from the cache the second time."""
+    from paper_repro import features, pretrain
+
+    small = pretrain.PretrainConfig(scenes=8, val_scenes=4, steps=2, batch_size=4)
+    with pytest.raises(ValueError, match="two designs"):  # the profiles' end-to-end CNN
+        tiny(real_tasks=("fabric_fold",), real_encoder=small)
+    p = tiny(real_tasks=("fabric_fold",), real_demos=2, real_obs="image", real_encoder=small,
+             real_train_overrides=())
+    assert p.uses_encoder("fabric_fold") and not p.uses_encoder("lift")
+    ev = repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2)
+    assert len(pd.read_csv(ev)) == p.eval_episodes
+    cfg = repro.train_config(p, "fabric_fold", "meanflow", 0)
+    assert cfg.dataset == str(repro.features_path(p, "fabric_fold"))
+    policy = repro.policy_dir(p, "fabric_fold", "meanflow", 0)
+    assert policy.name == "image_policy" and policy.is_relative_to(repro.run_dir(
+        p, "fabric_fold", "meanflow", 0))
+    with pytest.MonkeyPatch.context() as mp:
+        for module, name in ((pretrain, "pretrain"), (features, "write_features"),
+                             (train, "load_splits"), (evaluate, "rollout_batch")):
+            _forbid(mp, module, name)
+        assert repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2) == ev
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
