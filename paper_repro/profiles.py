@@ -269,11 +269,10 @@ PROFILES: dict[str, ReproProfile] = {
         # tested) did not calibrate: on its pretrained keypoints fabric_fold 20% at 10,000
         # steps, 27% with a 25 mm attachment radius, 56% [46, 65] with robosuite's binary
         # grip as well (the knobs above); pick_place_color 3-5% at every setting tried, 2%
-        # at the knobs above, where
-        # the privileged low-dim state reaches 61%. On the trunk's maps through a learnt head
-        # (5526cc8): at batch 64 pick_place_color 0%, fabric_fold 12%; at batch 256
-        # pick_place_color 4%; with a one-cell random shift of the maps (feature_shift=1)
-        # pick_place_color 5%, fabric_fold 30%
+        # at the knobs above, where the privileged low-dim state reaches 61%. On the trunk's
+        # maps through a learnt head (5526cc8): at batch 64 pick_place_color 0%, fabric_fold
+        # 12%; at batch 256 pick_place_color 4%; with a one-cell random shift of the maps
+        # (feature_shift=1) pick_place_color 5%, fabric_fold 30%
         real_train_overrides=(*_TABLE1_CNN, "batch_size=64")),
 }
 

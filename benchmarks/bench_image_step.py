@@ -1,0 +1,111 @@
+"""Cost of one training step of the Table 1 image policy (issue 14: <= 20 min a run), now
+against the previous image layout, interleaved.
+
+The ``full`` profile's real-robot design (``repro.train_config("full", "pick_place_color",
+...)``: both 84x84 cameras through the end-to-end CNN, batch 64, the ``full`` MLP), one
+``train.py`` step (``train._step_draws`` + ``train._optimizer_step``, as in
+``bench_train_overhead.py``) per objective, in two variants on the same policy and windows:
+
+- ``now``: ``data.Normalizer.normalize`` maps its own float32 copy of the uint8 frames in
+  place, and ``ImageEncoder`` standardises a contiguous NCHW copy in place;
+- ``before`` (2c864f6, reconstructed here by patching those two functions): the affine map
+  out of place (two more 11 MB tensors a camera per step) and the CNN on the permuted
+  (channels-last) strides, where CPU GroupNorm is 2-7x slower.
+
+The ratio ``before / now`` is the speedup of 2306a6d. Demos: 10 scripted episodes of
+``--task`` with cameras at the profile's knobs (a step's cost does not depend on their
+content); ``--task lift`` times the same design on image-based lift (what a Fig. 5 point on
+images would cost a step). One thread.
+
+    .venv/bin/python benchmarks/bench_image_step.py [--task fabric_fold] [--objectives ddpm]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import tempfile
+from unittest import mock
+
+import torch
+from _timing import interleave, print_table, summarize, write_json
+
+from paper_repro import config, data, demos, encoders, losses, repro, train
+from paper_repro.profiles import PROFILES
+
+
+def _before_normalize(self, key, x):
+    """``Normalizer.normalize`` of 2c864f6: the affine map out of place."""
+    f = self._field(key)
+    x = torch.as_tensor(x).to(device=f.scale.device, dtype=torch.float32)
+    if data.is_feature_map_key(key):
+        return x
+    return x * f.scale + f.offset
+
+
+@contextlib.contextmanager
+def _previous_layout():
+    with mock.patch.object(data.Normalizer, "normalize", _before_normalize), \
+            mock.patch.object(encoders, "_to_nchw",  # channels-last strides, as before
+                              lambda images: images.permute(0, 3, 1, 2).clone()):
+        yield
+
+
+def variants(task: str, objective: str, dataset: str) -> dict:
+    design = task if task in PROFILES["full"].real_tasks else "pick_place_color"
+    cfg = config.override(repro.train_config("full", design, objective, 0),
+                          [f'task="{task}"', f'dataset="{dataset}"'])
+    train_eps, _, keys = data.load_splits(cfg)
+    policy = train.build_policy(cfg, train_eps, keys).train()
+    ema = copy.deepcopy(policy).requires_grad_(False)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, betas=cfg.betas,
+                            weight_decay=cfg.weight_decay)
+    ds = data.SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
+                              cfg.n_action_steps)
+    spec = losses.OBJECTIVES[objective]
+    shape, shard = (cfg.chunk_horizon, policy.action_dim), slice(0, cfg.batch_size)
+    step = [0]
+
+    def now():
+        s = step[0] = step[0] + 1
+        idx = train.global_batch_indices(len(ds), cfg.batch_size, cfg.seed, s)
+        batch = data.gather_windows(ds, idx.numpy())
+        draws = train._step_draws(cfg, spec, s, shape, shard, 0)
+        train._optimizer_step(cfg, s, policy, ema, opt, batch, draws, policy.net,
+                              policy.encoder)
+
+    def before():
+        with _previous_layout():
+            now()
+
+    return {"now": now, "before": before}, cfg
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", default="pick_place_color",
+                    choices=["pick_place_color", "fabric_fold", "lift"])
+    ap.add_argument("--objectives", nargs="+", default=["ddpm", "meanflow"],
+                    choices=list(losses.OBJECTIVES))
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--json", help="also write the results (with provenance) to this file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = f"{tmp}/{args.task}.hdf5"
+        demos.collect(args.task, 10, path, obs="image", **PROFILES["full"].knobs_of(args.task))
+        for objective in args.objectives:
+            fns, cfg = variants(args.task, objective, path)
+            summary = summarize(interleave(fns, args.reps, warmup=3), "now")
+            print_table(f"{args.task}, {objective}: Table 1 image train.py step, batch "
+                        f"{cfg.batch_size}, 1 thread", summary, "now")
+            results.append({"task": args.task, "objective": objective, "reps": args.reps,
+                            "batch_size": cfg.batch_size, "summary": summary})
+    write_json(args.json, results, benchmark="bench_image_step")
+    return results
+
+
+if __name__ == "__main__":
+    main()
