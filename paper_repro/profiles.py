@@ -260,11 +260,14 @@ PROFILES: dict[str, ReproProfile] = {
                                     "min_separation": 0.12}},
         # real-robot stand-ins (issue 14): both policies see every camera through a small
         # end-to-end CNN (Diffusion Policy's random crop 84 -> 76, three stride-2 convs 8-16-32
-        # wide, 16 spatial-softmax keypoints per camera) + proprioception, at batch 64: ~0.3 s
-        # a step for two cameras beside a second job on this 2-core CPU. Calibration
-        # (calibration seeds, DP DDIM-16 only, 100 episodes, 10,000 steps): pick_place_color
-        # 23% [16, 32] (19% [13, 28] on the wrist camera alone), fabric_fold 43% [34, 53]
-        # (15% [9, 23] on its two wrist cameras). The frozen self-supervised encoder
+        # wide, 16 spatial-softmax keypoints per camera) + proprioception, at batch 64 for
+        # 20,000 steps (both methods alike): 0.15-0.25 s a step beside a second job on this
+        # 2-core CPU (an AMD EPYC; ~0.1 s idle for two cameras). Calibration (calibration
+        # seeds, DP DDIM-16 only, 100 episodes): at 10,000 steps pick_place_color 23%
+        # [16, 32] (19% [13, 28] on the wrist camera alone), fabric_fold 43% [34, 53] (15%
+        # [9, 23] on its two wrist cameras); at 20,000 steps fabric_fold 78% [69, 85], in the
+        # range, and pick_place_color 32% [24, 42], not yet (25 never grasped, 20 timed out
+        # holding the block, 20 on the plate but not placed). The frozen self-supervised encoder
         # (``real_encoder=PretrainConfig()`` without the CNN override, still built and
         # tested) did not calibrate: on its pretrained keypoints fabric_fold 20% at 10,000
         # steps, 27% with a 25 mm attachment radius, 56% [46, 65] with robosuite's binary
@@ -273,7 +276,7 @@ PROFILES: dict[str, ReproProfile] = {
         # maps through a learnt head (5526cc8): at batch 64 pick_place_color 0%, fabric_fold
         # 12%; at batch 256 pick_place_color 4%; with a one-cell random shift of the maps
         # (feature_shift=1) pick_place_color 5%, fabric_fold 30%
-        real_train_overrides=(*_TABLE1_CNN, "batch_size=64")),
+        real_train_overrides=(*_TABLE1_CNN, "batch_size=64", "train_steps=20000")),
 }
 
 
