@@ -29,6 +29,9 @@ forward takes ~4 ms at batch 1 and ~175 ms at batch 64 (256 images), a training
 forward + backward at batch 64 ~0.5 s. The plain ``LowDimEncoder`` has no parameters. The
 default ``FrozenEncoder`` (16,160 frozen parameters) takes ~1.4 ms at batch 1 for two 84x84
 cameras at ``n_obs_steps=2`` (~1.9 ms for three): ~12% of a DDIM-16 chunk of the full MLP.
+The ``full`` profile's Table 1 ``ImageEncoder`` (8-16-32 wide, 16 keypoints; AMD EPYC, idle,
+``benchmarks/README.md``): 2.0-2.7 ms per chunk at batch 1 for two cameras, and a whole
+training step of its policy at batch 64 0.10-0.15 s (0.20 s for three cameras).
 """
 
 from __future__ import annotations

@@ -55,7 +55,10 @@ continuous finger servo to open past ``GRIP_CLOSED_GAP``, and the cloth slid bac
 gripper knobs of the other tasks (``scene.GripperKnobs``) apply here too; with robosuite's
 binary grip (a command under 0.5 opens the fingers at once) and the 25 mm radius: 56/100
 [46, 65], in the target (timed out still holding 64 -> 38, no handover 3, dropped 2). The
-``full`` profile uses that setting; the expert stays at 300/300.
+``full`` profile uses that setting; the expert stays at 300/300. Through the end-to-end CNN on
+all three cameras (the ``full`` profile's Table 1 design, batch 64): 43/100 [34, 53] at
+10,000 steps (50 timed out), **78/100 [69, 85]** at 20,000, in the target (the profile's
+budget).
 """
 
 from __future__ import annotations

@@ -45,6 +45,9 @@ narrower workspace. The task is in range; the encoder is what fails: its linear 
 (``results/encoder_probe.csv``) puts the block at 2.6 / 3.1 cm in that workspace (the plate
 1.6 / 2.1 cm) on a 4 cm block, and neither a Gaussian-heatmap nor an MLP decoder nor a
 foreground-weighted loss localised it better in 600-step pretraining tests.
+Through the end-to-end CNN on both cameras (the ``full`` profile's Table 1 design, batch 64):
+23/100 [16, 32] at 10,000 steps, 32/100 [24, 42] at 20,000 (25 never grasped the block, 20
+timed out holding it, 20 left it on the plate but not placed), not yet in the target.
 """
 
 from __future__ import annotations
