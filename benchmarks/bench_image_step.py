@@ -3,8 +3,8 @@ against the previous image layout, interleaved.
 
 The ``full`` profile's real-robot design (``repro.train_config("full", "pick_place_color",
 ...)``: both 84x84 cameras through the end-to-end CNN, batch 64, the ``full`` MLP), one
-``train.py`` step (``train._step_draws`` + ``train._optimizer_step``, as in
-``bench_train_overhead.py``) per objective, in two variants on the same policy and windows:
+``train.py`` step (``bench_train_overhead.train_step``: ``train._step_draws`` +
+``train._optimizer_step``) per objective, in two variants on the same policy and windows:
 
 - ``now``: ``data.Normalizer.normalize`` maps its own float32 copy of the uint8 frames in
   place, and ``ImageEncoder`` standardises a contiguous NCHW copy in place;
@@ -24,14 +24,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import tempfile
 from unittest import mock
 
 import torch
 from _timing import interleave, print_table, summarize, write_json
+from bench_train_overhead import train_step
 
-from paper_repro import config, data, demos, encoders, losses, repro, train
+from paper_repro import config, data, demos, encoders, losses, repro
 from paper_repro.profiles import PROFILES
 
 
@@ -56,24 +56,7 @@ def variants(task: str, objective: str, dataset: str) -> dict:
     design = task if task in PROFILES["full"].real_tasks else "pick_place_color"
     cfg = config.override(repro.train_config("full", design, objective, 0),
                           [f'task="{task}"', f'dataset="{dataset}"'])
-    train_eps, _, keys = data.load_splits(cfg)
-    policy = train.build_policy(cfg, train_eps, keys).train()
-    ema = copy.deepcopy(policy).requires_grad_(False)
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, betas=cfg.betas,
-                            weight_decay=cfg.weight_decay)
-    ds = data.SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
-                              cfg.n_action_steps)
-    spec = losses.OBJECTIVES[objective]
-    shape, shard = (cfg.chunk_horizon, policy.action_dim), slice(0, cfg.batch_size)
-    step = [0]
-
-    def now():
-        s = step[0] = step[0] + 1
-        idx = train.global_batch_indices(len(ds), cfg.batch_size, cfg.seed, s)
-        batch = data.gather_windows(ds, idx.numpy())
-        draws = train._step_draws(cfg, spec, s, shape, shard, 0)
-        train._optimizer_step(cfg, s, policy, ema, opt, batch, draws, policy.net,
-                              policy.encoder)
+    now = train_step(cfg)[0]
 
     def before():
         with _previous_layout():

@@ -30,9 +30,10 @@ from _timing import interleave, print_table, summarize, write_json
 from paper_repro import config, data, demos, losses, rng, train
 
 
-def variants(objective: str, dataset: str) -> dict:
-    cfg = config.override(config.TRAIN["full"], [f'dataset="{dataset}"',
-                                                 f'objective="{objective}"'])
+def train_step(cfg: config.TrainConfig):
+    """A fresh policy of ``cfg``, its AdamW and its windows, and ``step()``: one step of what
+    ``train.train`` does (batch indices, window gather, loss draws, ``_optimizer_step``).
+    Returns ``(step, policy, optimizer, dataset)``."""
     train_eps, _, keys = data.load_splits(cfg)
     policy = train.build_policy(cfg, train_eps, keys).train()
     ema = copy.deepcopy(policy).requires_grad_(False)
@@ -40,18 +41,27 @@ def variants(objective: str, dataset: str) -> dict:
                             weight_decay=cfg.weight_decay)
     ds = data.SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                               cfg.n_action_steps)
-    spec = losses.OBJECTIVES[objective]
+    spec = losses.OBJECTIVES[cfg.objective]
     shape, shard = (cfg.chunk_horizon, policy.action_dim), slice(0, cfg.batch_size)
-    step = [0]
+    done = [0]
 
-    def full():
-        s = step[0] = step[0] + 1
+    def step():
+        s = done[0] = done[0] + 1
         idx = train.global_batch_indices(len(ds), cfg.batch_size, cfg.seed, s)
         batch = data.gather_windows(ds, idx.numpy())
         draws = train._step_draws(cfg, spec, s, shape, shard, 0)
         train._optimizer_step(cfg, s, policy, ema, opt, batch, draws, policy.net,
                               policy.encoder)
 
+    return step, policy, opt, ds
+
+
+def variants(objective: str, dataset: str) -> dict:
+    cfg = config.override(config.TRAIN["full"], [f'dataset="{dataset}"',
+                                                 f'objective="{objective}"'])
+    full, policy, opt, ds = train_step(cfg)
+    spec = losses.OBJECTIVES[objective]
+    shape = (cfg.chunk_horizon, policy.action_dim)
     batch = data.gather_windows(ds, train.global_batch_indices(len(ds), cfg.batch_size, 0, 0))
     x = policy.normalizer.normalize("action", batch["action"])
     with torch.no_grad():
