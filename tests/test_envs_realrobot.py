@@ -124,6 +124,28 @@ def test_pink_expert_and_phases():
         assert seen[-1] == "place" and seen[:3] == ["initial", "grasp", "transport"]
 
 
+def test_pick_place_clearance_none_drops_only_the_withdrawal_test():
+    """``clearance=None``: the episode succeeds once the block rests released on the plate,
+    with the grasp point still below the withdrawal height; the default waits for it."""
+    ends = {}
+    for clearance in (None, pick_place_color.CLEARANCE):
+        env = envs.make("pick_place_color", clearance=clearance)
+        ts, steps = env.reset(seed=3), 0
+        expert = envs.scripted_expert(env, seed=[3, 1])
+        while not ts.last():
+            assert not env.is_success()
+            ts, steps = env.step(expert(ts)), steps + 1
+        assert env.is_success()
+        block = env.block_pose()
+        above_top = env.grippers[0].eef_pos(env.data)[2] - block[2] - env.knobs.block_half_height
+        ends[clearance] = steps, above_top
+        assert env.grippers[0].touching(env.data, env.geom_ids("block")) == 0
+    (short, low), (full, high) = ends[None], ends[pick_place_color.CLEARANCE]
+    assert short < full and low < pick_place_color.CLEARANCE < high
+    with pytest.raises(ValueError, match="clearance"):
+        envs.make("pick_place_color", clearance=-0.01)
+
+
 def test_pick_place_expert_is_multimodal():
     """The expert closes across either face axis: wrist-vs-block yaw (mod pi) takes 2 values."""
     from paper_repro.envs import geometry

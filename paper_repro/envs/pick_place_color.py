@@ -5,7 +5,8 @@ trained on black and orange objects, tested on an unseen pink one. A block with 
 cross-section and a round plate lie at random spots on the table, at least ``MIN_SEPARATION``
 apart. Success: the block rests upright on the plate, its centre within ``PLACE_TOL`` of the
 plate centre, nearly still, released (no pad touches it) and the gripper withdrawn (grasp point
-``CLEARANCE`` above the block top). The block is held by contact and friction only.
+``CLEARANCE`` above the block top; knob ``clearance``, ``None`` drops this test). The block is
+held by contact and friction only.
 
 Colour: ``color`` is one of :data:`COLORS` (``black``, ``orange``: training; ``pink``:
 out-of-distribution) or ``"train"`` (default), which draws black or orange per episode. The
@@ -79,6 +80,7 @@ PLACE_TOL = 0.03  # m, block centre to plate centre (xy) for success
 LIFT_CLEARANCE = 0.03  # m, a held block this far above its resting height is in transport
 REST_SPEED = 0.05  # m/s
 CLEARANCE = 0.04  # m, the grasp point must be this far above the block top after placing
+# (``clearance=None``: no withdrawal test; released suffices, as in ``can``'s bin test)
 FISHEYE_FOVY = 100.0  # deg, vertical field of view of the wrist camera
 WRIST_POS = (-0.04, 0.0, 0.015)  # m, wrist camera position in the gripper frame (behind the pads)
 WRIST_TARGET = (0.08, 0.0, -0.1)  # m, its look-at point in the gripper frame
@@ -104,8 +106,11 @@ class PickPlaceColorKnobs(scene.GripperKnobs):
     time_limit: float = TIME_LIMIT
     grasp_dwell: float = GRASP_DWELL
     block_half_height: float = BLOCK_HALF[2]
+    clearance: float | None = CLEARANCE
 
     def __post_init__(self):
+        if self.clearance is not None and not self.clearance >= 0:
+            raise ValueError(f"clearance must be >= 0 m or None, got {self.clearance}")
         if not 0.01 <= self.block_half_height <= 0.06:
             raise ValueError(f"block_half_height must be in [0.01, 0.06] m, got "
                              f"{self.block_half_height}")
@@ -290,7 +295,8 @@ class PickPlaceColor(base.ManipulationEnv):
         on_plate = np.linalg.norm(p[:2] - self.plate_xy()) < self.knobs.place_tol
         hz = self.knobs.block_half_height
         resting = abs(p[2] - 2 * PLATE_HALF_HEIGHT - hz) < 0.005  # upright on it
-        clear = self.grippers[0].eef_pos(self.data)[2] > p[2] + hz + CLEARANCE
+        clearance = self.knobs.clearance
+        clear = clearance is None or self.grippers[0].eef_pos(self.data)[2] > p[2] + hz + clearance
         return bool(on_plate and resting and clear and self.body_speed("block") < REST_SPEED
                     and self.grippers[0].touching(self.data, self.geom_ids("block")) == 0)
 
