@@ -48,7 +48,11 @@ narrower workspace. The task is in range; the encoder is what fails: its linear 
 foreground-weighted loss localised it better in 600-step pretraining tests.
 Through the end-to-end CNN on both cameras (the ``full`` profile's Table 1 design, batch 64):
 23/100 [16, 32] at 10,000 steps, 32/100 [24, 42] at 20,000 (25 never grasped the block, 20
-timed out holding it, 20 left it on the plate but not placed), not yet in the target.
+timed out holding it, 20 left it on the plate but not placed); with a (0.05, 0.09) m workspace
+and a 4 cm cube as well, 35/100 [26, 45] (3 never grasped, 40 timed out holding the block, 17
+left it on the plate but not placed, 5 dropped). Those failures had mostly placed and released
+the block, then hovered over it or grasped it again instead of withdrawing: the same policy
+evaluated without the withdrawal test (``clearance=None``, diagnosis) reached 74/100.
 """
 
 from __future__ import annotations
