@@ -249,15 +249,19 @@ PROFILES: dict[str, ReproProfile] = {
                           "binary_grip": True, "grip_steps": 8},
                "transport": {"bar_half": (0.09, 0.02, 0.02), "time_limit": 30.0,
                              "grasp_dwell": 0.4, "binary_grip": True, "grip_steps": 8},
-               # calibrated (issue 14): 56% [46, 65] (20% at the defaults, 27% at 25 mm alone)
+               # calibrated (issue 14, Diffusion Policy DDIM-16 on the end-to-end CNN, 20,000
+               # steps, calibration seeds): 78% [69, 85] (43% at 10,000 steps; on the earlier
+               # frozen keypoints 56%, 20% at the defaults, 27% at 25 mm alone)
                "fabric_fold": {"attach_radius": 0.025, "binary_grip": True},
-               # issue 14, chosen on Diffusion Policy's privileged low-dim state (diagnosis:
-               # 300 demos, 10,000 steps, calibration seeds): 30% at the defaults, 32% with the
-               # simulated tasks' gripper recipe, 34% with a 4 cm cube as well, 61% [51, 70]
-               # with the recipe and a narrower workspace (the knobs below)
+               # calibrated (issue 14, as fabric_fold): 74% [65, 82] with the simulated tasks'
+               # gripper recipe, a (0.05, 0.09) m workspace, a 4 cm cube and the place judged
+               # once the block rests released on the plate (clearance=None); 32% with the
+               # withdrawal test and a (0.07, 0.12) m workspace, 35% with the workspace and
+               # cube below, whose failures had mostly released the block and then hovered
                "pick_place_color": {"binary_grip": True, "grip_steps": 8, "grasp_dwell": 0.4,
-                                    "time_limit": 30.0, "xy_range": (0.07, 0.12),
-                                    "min_separation": 0.12}},
+                                    "time_limit": 30.0, "xy_range": (0.05, 0.09),
+                                    "min_separation": 0.12, "block_half_height": 0.02,
+                                    "clearance": None}},
         # real-robot stand-ins (issue 14): both policies see every camera through a small
         # end-to-end CNN (Diffusion Policy's random crop 84 -> 76, three stride-2 convs 8-16-32
         # wide, 16 spatial-softmax keypoints per camera) + proprioception, at batch 64 for
