@@ -61,10 +61,10 @@ CAVEATS = (
     "experiments.",
     "The simulated stand-ins (lift, can, square, transport) give the policies low-dim state; "
     "the paper's simulated runs saw three 84x84 cameras through a ViT encoder.",
-    "Table 1's stand-ins see two cameras through a frozen encoder pretrained here, "
-    "self-supervised, on renders of the stand-in scenes under random appearance (no demo "
-    "actions, no task labels; its hues cover the colour wheel, pink included, as DINOv3's "
-    "data does), in place of DINOv3.",
+    "Table 1's stand-ins see their cameras (two for pick-and-place, three for the fold) "
+    "through a small CNN trained end to end with each policy from scratch, in place of the "
+    "paper's frozen DINOv3 encoder: no pretraining, so nothing either policy sees was ever "
+    "pink.",
     "Every run trains on a 2-core CPU at a budget sized to fit it; latencies are this CPU's "
     "at batch 1, not the paper's Jetson AGX Thor GPU.",
 )
