@@ -27,10 +27,15 @@ lint: install
 test: lint
 	$(BIN)/python -m pytest -q
 
-# Execute the notebooks in order (PROFILE=smoke|full); then the claims table. Only the full
-# profile writes figures/, results/ and README's claims block; any other writes under the
-# git-ignored out/<profile>/ (notebooks/run.py, paper-repro claims --profile).
+# The eval stage first (every run trained, evaluated and validated, WORKERS at a time, one
+# torch thread each; COMMIT=1 commits each finished run's raw files, as the release run
+# does), then the notebooks in order (PROFILE=smoke|full), then the claims table. Only the
+# full profile writes figures/, results/ and README's claims block; any other writes under
+# the git-ignored out/<profile>/ (notebooks/run.py, paper-repro claims --profile).
+WORKERS ?= $(shell nproc 2>/dev/null || echo 1)
 repro: install
+	$(BIN)/paper-repro repro --profile $(PROFILE) --stage eval --workers $(WORKERS) \
+		$(if $(COMMIT),--commit)
 	$(BIN)/python notebooks/run.py --profile $(PROFILE)
 	$(BIN)/paper-repro repro --profile $(PROFILE) --stage export
 	$(BIN)/paper-repro claims --profile $(PROFILE) $(if $(filter full,$(PROFILE)),--readme)

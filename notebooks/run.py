@@ -184,13 +184,27 @@ def main(argv=None) -> int:
         print(f"[{args.profile}] {path.name} ...", flush=True)
         own = {k: v for k, v in params.items() if k in _defined(path) or k in (
             "PROFILE", "RECOMPUTE", "OUT_ROOT", "CACHE_ROOT")}
+        started, t0, ok = time.time(), time.perf_counter(), False
         try:
             dt = run(path, own, out, args.timeout)
+            ok = True
         except Exception as err:  # nbclient's CellExecutionError carries the traceback
             print(f"FAILED {path.name}: {err}", file=sys.stderr)
             return 1
+        finally:  # its wall time, finished or not, in <out>/results/stage_times*.csv
+            _record(args.profile, out, path.stem, ok, started, time.perf_counter() - t0)
         print(f"[{args.profile}] {path.name} done in {dt:.0f} s", flush=True)
     return 0
+
+
+def _record(profile: str, out: Path, name: str, ok: bool, started: float,
+            seconds: float) -> None:
+    """One ``pipeline.record_phase`` row for a notebook run (stage ``notebooks``)."""
+    from paper_repro import io, pipeline, profiles
+
+    with io.roots(profile, out):
+        pipeline.record_phase(profiles.get_profile(profile), "notebooks", name, 1, int(ok), 1,
+                              started, seconds)
 
 
 def _defined(path: Path) -> set[str]:

@@ -54,6 +54,10 @@ GATE = ("; inconclusive if HybridFlow or the baseline is under 5%, or the task f
 ABLATION_GATE = "; inconclusive if both rates are under 5%, or the task failed its calibration"
 README_BEGIN, README_END = "<!-- claims:begin -->", "<!-- claims:end -->"
 SUMMARY_BEGIN, SUMMARY_END = "<!-- reproduced:begin -->", "<!-- reproduced:end -->"
+TABLE1_BEGIN, TABLE1_END = "<!-- table1:begin -->", "<!-- table1:end -->"
+TABLE1_COLUMNS = ("task", "condition", "trials", "HybridFlow", "Diffusion Policy", "improvement",
+                  "per seed (pp)", "paper HybridFlow", "paper Diffusion Policy",
+                  "paper improvement")
 VERDICTS = (REPRODUCED, EXCEEDED, NOT_REPRODUCED, INCONCLUSIVE)
 CAVEATS = (
     "The tasks are MuJoCo stand-ins with scripted experts, not robomimic's or the paper's "
@@ -431,6 +435,21 @@ def summary(table: pd.DataFrame, code_sha: str) -> str:
             + f"\n\n{made}\n")
 
 
+def table1_block(results: Path) -> str | None:
+    """README's Table 1 block: ``results/table1_real_robot.csv`` (notebook 05) as Markdown
+    with the commit, seeds and date that made it; ``None`` when there is no such table."""
+    path = Path(results) / "table1_real_robot.csv"
+    if not path.is_file():
+        return None
+    t = pd.read_csv(path, dtype=str).fillna("")
+    cols = [c for c in TABLE1_COLUMNS if c in t]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(r) + " |" for r in t[cols].itertuples(index=False)]
+    r = t.iloc[0]
+    return ("\n".join(lines) + f"\n\nFrom `results/table1_real_robot.csv` (notebook 05 at "
+            f"{r['git_sha'][:10]}, training seeds {r['seeds']}, {r['date_utc']}).\n")
+
+
 def update_readme(text: str, table_md: str, begin: str = README_BEGIN,
                   end: str = README_END) -> str:
     """``text`` with the block between the markers ``begin`` ... ``end`` replaced by
@@ -444,7 +463,8 @@ def update_readme(text: str, table_md: str, begin: str = README_BEGIN,
 
 def write(readme: Path | None = None) -> pd.DataFrame:
     """Write ``results/claims.csv`` (with provenance) and ``results/claims.md``; with
-    ``readme``, rewrite its claims block too. Returns the table."""
+    ``readme``, rewrite its claims, "What reproduced" and Table 1 blocks too. Returns the
+    table."""
     table = build()
     meta = provenance.collect()
     io.save_table(table, "claims", meta)
@@ -455,6 +475,8 @@ def write(readme: Path | None = None) -> pd.DataFrame:
         text = update_readme(readme.read_text(), md)
         text = update_readme(text, summary(table, meta["git_sha"]), SUMMARY_BEGIN,
                              SUMMARY_END)
+        if (block := table1_block(io.out_root() / "results")) is not None:
+            text = update_readme(text, block, TABLE1_BEGIN, TABLE1_END)
         io.atomic_write(readme, text.encode())
     return table
 

@@ -8,31 +8,34 @@ Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the calibration seeds: 
 ``results/calibration.csv``), ``demos``, ``pretrain`` (the real-robot stand-ins' frozen
 camera encoders, ``repro.ensure_encoder``, and their linear probes: appends to
 ``results/encoder_probe.csv``), ``features`` (each demo file's cached features,
-``repro.ensure_features``), ``train``, ``eval`` (then aggregates
+``repro.ensure_features``), ``train``, ``eval`` (one job per run, ``complete_run``: train,
+roll out every point and named condition of it, validate; then aggregates
 ``results/success_rates.csv`` and ``results/train_runs.csv``), ``export`` (every run's raw
-files from the cache, ``raw.export_profile``: ``make repro`` runs it after the notebooks,
-which add Table 1's conditions), ``all``. Results tables of a
+files from the cache, ``raw.export_profile``: ``make repro`` runs it after the notebooks),
+``all``. Results tables of a
 profile other than ``full`` get the suffix ``_<profile>``. Each stage asks ``repro`` for its
 artefacts, so a killed stage resumes where it stopped.
 
 Committed evidence (``raw``): the ``train`` and ``eval`` stages first put the profile's raw
 files back into the cache (``raw.restore``); a run whose raw evaluations are committed is not
 trained (``raw.is_done``), nor one whose eval points the raw files answer
-(``repro.eval_from_raw``), unless ``--recompute``; once all of a run's eval points of the
-stage are done, this process writes the run's raw files (``raw.export_run``) under
-``<out_root>/results/raw/`` (``full``: the repository's, to commit).
+(``repro.eval_from_raw``), unless ``--recompute``; once a run's job is done, this process
+writes the run's raw files (``raw.export_run``) under ``<out_root>/results/raw/`` (``full``:
+the repository's, to commit; ``--commit`` commits them then, results-only, so a run killed
+on one machine loses no finished run: the release run's mode).
 
 Scheduling (``--workers N``, default the machine's cores): a stage is a sequence of phases of
-independent jobs (demos, then trainings, then evaluations; calibration: demos, then one
+independent jobs (demos, then one job per run, seed by seed; calibration: demos, then one
 train-and-evaluate job per task), each phase run on N spawned processes of one torch thread
-each (never more threads than cores), one progress line per finished job on stderr.
+each (never more threads than cores), one progress line per finished job on stderr, and one
+row per phase in ``results/stage_times.csv`` (its jobs, workers and wall time).
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import dataclasses
+import datetime as _dt
 import fcntl
 import json
 import multiprocessing
@@ -239,19 +242,15 @@ def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...],
     if stage in ("features", "calibrate"):
         return inputs(tasks) + ([("calibrate", [(t,) for t in tasks])] if stage == "calibrate"
                                 else [])
-    runs = [(t, o, s) for t in tasks for o in profile.objectives_of(t) for s in profile.seeds]
-    points = repro.eval_points(profile, tasks) if stage == "eval" else []
+    # seed by seed: an interrupted run of the profile leaves whole seeds done
+    runs = [(t, o, s) for s in profile.seeds for t in tasks for o in profile.objectives_of(t)]
     if stage == "train":
         runs = [r for r in runs if recompute or not raw.is_done(profile, *r)]
-    else:
-        needed = {(p[0], p[1], p[6]) for p in points
-                  if recompute or not repro.eval_from_raw(profile, *p)}
-        runs = [r for r in runs if r in needed]
-    phases = [*inputs(tuple(t for t in tasks if any(r[0] == t for r in runs))), ("run", runs)]
-    if stage != "eval":
-        return phases
-    evaluated = list(dict.fromkeys((p[0], p[1], p[6]) for p in points))  # every run, once
-    return [*phases, ("eval", points), ("validation", evaluated)]
+    else:  # one job per run with an evaluation the committed raw files do not answer
+        runs = [r for r in runs if recompute or not all(
+            repro.eval_from_raw(profile, *p, **kw) for p, kw in repro.run_requests(profile, *r))]
+    used = tuple(t for t in tasks if any(r[0] == t for r in runs))
+    return [*inputs(used), ("run" if stage == "train" else "complete", runs)]
 
 
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
@@ -264,11 +263,11 @@ def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
         return [repro.features_path(profile, args[0])]
     if kind == "run":
         return [repro.run_dir(profile, *args)]
-    if kind == "eval":
-        return [repro.eval_path(profile, *args)]
-    if kind == "validation":
+    if kind == "complete":
         task, objective, seed = args
-        return [repro.validation_path(profile, *args)] + [
+        evals = [repro.eval_path(profile, *p, kw.get("condition"))
+                 for p, kw in repro.run_requests(profile, *args)]
+        return [repro.run_dir(profile, *args), *evals, repro.validation_path(profile, *args)] + [
             repro.validation_path(profile, task, objective, seed, r)
             for r in _alpha_sweeps(profile, task, objective)]
     objective, sampler, steps = CALIBRATION
@@ -294,13 +293,22 @@ def _do_job(profile: ReproProfile | dict, kind: str, args: tuple,
         repro.ensure_features(profile, *args, recompute=recompute)
     elif kind == "run":
         repro.ensure_run(profile, *args, recompute=recompute)
-    elif kind == "eval":
-        repro.ensure_eval(profile, *args, recompute=recompute)
-    elif kind == "validation":
-        validate_run(profile, *args, recompute=recompute)
+    elif kind == "complete":
+        complete_run(profile, *args, recompute=recompute)
     else:
         calibrate_task(profile, *args, recompute=recompute)
     return time.perf_counter() - t0
+
+
+def complete_run(profile: ReproProfile, task: str, objective: str, seed: int,
+                 recompute: bool = False) -> None:
+    """One run of the eval stage, whole: train it (``repro.ensure_run``), roll out every
+    evaluation of it (``repro.run_requests``: its points and named conditions) and validate
+    it (``validate_run``), so that once it returns the run's raw files can be written."""
+    repro.ensure_run(profile, task, objective, seed, recompute=recompute)
+    for point, keywords in repro.run_requests(profile, task, objective, seed):
+        repro.ensure_eval(profile, *point, recompute=recompute, **keywords)
+    validate_run(profile, task, objective, seed, recompute=recompute)
 
 
 def validate_run(profile: ReproProfile, task: str, objective: str, seed: int,
@@ -371,25 +379,44 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
             raise
 
 
-def _exporter(profile: ReproProfile, jobs: list[tuple]):
-    """``on_done`` of the eval and validation jobs (``(task, objective, ..., seed)``):
-    ``raw.export_run`` of a run once its last job is done (in this process)."""
-    left = collections.Counter((j[0], j[1], j[-1]) for j in jobs)
+def _exporter(profile: ReproProfile, commit: bool):
+    """``on_done`` of a ``complete`` job (in this process): ``raw.export_run`` of its run
+    and, with ``commit``, a results-only git commit of the run's raw files."""
 
-    def finished(job: tuple) -> None:
-        run = (job[0], job[1], job[-1])
-        left[run] -= 1
-        if not left[run]:
-            raw.export_run(profile, *run)
+    def finished(run: tuple) -> None:
+        files = raw.export_run(profile, *run)
+        if commit:
+            task, objective, seed = run
+            provenance.commit_outputs(files, f"results/raw: {task} {objective} seed {seed} "
+                                             f"(profile {profile.name}, code "
+                                             f"{provenance.CODE_SHA[:10]})")
     return finished
 
 
+def record_phase(profile: ReproProfile, stage: str, kind: str, jobs: int, finished: int,
+                  workers: int, started: float, seconds: float) -> Path:
+    """Append one row to ``results/stage_times.csv``: a phase's jobs, how many finished, its
+    workers and wall time (an interrupted phase too: resumed, it adds a row, and the stage's
+    time is the sum of its rows); ``notebooks/run.py`` adds one per notebook. ``started``:
+    a ``time.time()``."""
+    when = _dt.datetime.fromtimestamp(started, _dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    row = {"stage": stage, "phase": kind, "jobs": jobs, "finished": finished,
+           "workers": workers, "wall_s": round(seconds, 1), "started_utc": when}
+    _append_rows(_table_name(profile, "stage_times"),
+                 pd.DataFrame([row | provenance.collect(profile=profile.name)]),
+                 ["stage", "phase", "started_utc"])
+    return out_root() / "results" / f"{_table_name(profile, 'stage_times')}.csv"
+
+
 def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: bool = True,
-              workers: int = 1, recompute: bool = False) -> dict:
+              workers: int = 1, recompute: bool = False, commit: bool = False) -> dict:
     """Run one stage (``STAGES``) of the profile, optionally on some ``tasks`` only, its
-    independent jobs on ``workers`` processes (``run_jobs``).
+    independent jobs on ``workers`` processes (``run_jobs``); each phase that ran jobs adds
+    its wall time to ``results/stage_times.csv``.
 
     ``recompute``: rebuild every artefact the stage needs, once (``repro``'s ``recompute``).
+    ``commit``: commit each finished run's raw files, and the stage's times, to git
+    (results-only commits, ``provenance.commit_outputs``: the release run's).
     Returns ``{stage: wall seconds}`` for the stages run."""
     profile = get_profile(profile)
     if stage not in STAGES:
@@ -399,8 +426,8 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
     for task in tasks or ():
         profile.check_task(task)
     if stage == "all":
-        return {k: v for s in STAGES[:-1] for k, v in run_stage(profile, s, tasks, progress,
-                                                                 workers, recompute).items()}
+        return {k: v for s in STAGES[:-1] for k, v in run_stage(
+            profile, s, tasks, progress, workers, recompute, commit).items()}
     tasks = tuple(tasks or profile.tasks)
     if stage == "calibrate":
         tasks = _calibration_tasks(profile, tasks)
@@ -412,12 +439,28 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
         return {stage: round(time.perf_counter() - t0, 1)}
     if stage in ("train", "eval"):
         raw.restore(profile)
-    phases = _phases(profile, stage, tasks, recompute)
-    exported = ("eval", "validation")
-    export = _exporter(profile, [j for kind, jobs in phases if kind in exported for j in jobs])
-    for kind, jobs in phases:
-        run_jobs(profile, kind, jobs, workers, progress, recompute,
-                 export if kind in exported else None)
+    tables = []
+    for kind, jobs in _phases(profile, stage, tasks, recompute):
+        if not jobs:
+            continue
+        started, t1, finished = time.time(), time.perf_counter(), []
+        export = _exporter(profile, commit) if kind == "complete" else None
+
+        def on_done(job, export=export, finished=finished):
+            finished.append(job)
+            if export is not None:
+                export(job)
+        try:
+            run_jobs(profile, kind, jobs, workers, progress, recompute, on_done)
+        finally:  # also when interrupted (Ctrl-C): the time of the jobs it finished
+            tables = [record_phase(profile, stage, kind, len(jobs), len(finished),
+                                    min(workers, len(jobs)), started, time.perf_counter() - t1)]
+            if commit and len(finished) < len(jobs):
+                provenance.commit_outputs(tables, f"results: {stage} stage interrupted after "
+                                                  f"{len(finished)}/{len(jobs)} {kind} jobs")
+    if commit and tables:  # not the aggregates: the claims table, rebuilt later, reads them
+        provenance.commit_outputs(tables, f"results: {stage} stage times (profile "
+                                          f"{profile.name}, code {provenance.CODE_SHA[:10]})")
     if stage == "eval":
         aggregate(profile)
     return {stage: round(time.perf_counter() - t0, 1)}
@@ -464,6 +507,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--recompute", action="store_true",
                    help="delete and rebuild every cached artefact the stage needs (once per "
                         "run): demos re-collected, runs retrained, evaluations rolled out")
+    p.add_argument("--commit", action="store_true",
+                   help="git-commit each finished run's raw files and the stage's times "
+                        "(results-only commits, as the release run does)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=main)
     return p
@@ -479,7 +525,7 @@ def main(args: argparse.Namespace) -> int:
     profile = with_train_overrides(with_knobs(get_profile(args.profile), args.knob), args.train)
     with io.roots(profile.name) as (out, _):  # only full writes results/ of the repository
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
-                          workers=args.workers, recompute=args.recompute)
+                          workers=args.workers, recompute=args.recompute, commit=args.commit)
         print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
               + f"; results {out / 'results'}; cache {repro.cache_root(profile)}")
     return 0

@@ -214,7 +214,7 @@ _ALPHAS = (0.02, 0.05, 0.08, 0.1, 0.12, 0.15, 0.18, 0.2, 0.22, 0.25, 0.3, 0.4, 0
 PROFILES: dict[str, ReproProfile] = {
     "smoke": ReproProfile(
         name="smoke", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
-        real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=4, real_demos=3,
+        real_objectives=("meanflow", "ddpm"), seeds=(0, 1), sim_demos=4, real_demos=3,
         real_obs="image", train_preset="smoke",
         train_overrides=("train_steps=100", "log_every=25", "val_every=50", "ckpt_every=50"),
         eval_episodes=2, eval_batch=2, step_counts=(1, 2, 16), alphas=(0.05, 0.15, 0.3, 0.7),
@@ -222,7 +222,9 @@ PROFILES: dict[str, ReproProfile] = {
         real_train_overrides=_TABLE1_CNN),  # the full profile's design (its preset: batch 64)
     "full": ReproProfile(
         name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
-        real_objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=200, real_demos=300,
+        # three training seeds for every method and task (issue 18: the release run), the
+        # same seeds for all; smoke's two prove the across-seed paths in CI
+        real_objectives=("meanflow", "ddpm"), seeds=(0, 1, 2), sim_demos=200, real_demos=300,
         real_obs="image", train_preset="full",
         # the budget moved for every method and task (issue 13 item 5, chosen on Diffusion
         # Policy's calibration runs only): at 5,000 steps its DDIM-16 validation loss was still

@@ -1,7 +1,8 @@
 """How a result was made: one flat dict every results CSV and figure records.
 
 ``collect(**extra)`` returns the git sha, and whether tracked files had uncommitted changes,
-of the code this process runs (``results/`` and ``figures/`` are outputs, not code: see
+of the code this process runs (``results/``, ``figures/`` and ``README.md``, whose claims
+and Table 1 blocks ``paper-repro claims --readme`` writes, are outputs, not code: see
 ``git_sha`` / ``git_dirty``): both are taken when this module is first imported (every
 module that writes results imports it as it loads), so a job that runs for hours records
 the code it started with even if the checkout moves on meanwhile; ``git_sha_at_write`` is
@@ -30,7 +31,8 @@ def _git(*args: str) -> str:
         return ""
 
 
-OUTPUTS = ("results", "figures")  # what the code writes: not code, for the two checks below
+# what the code writes (README.md: its generated blocks): not code, for the two checks below
+OUTPUTS = ("results", "figures", "README.md")
 _CODE = (".", *(f":(exclude){d}" for d in OUTPUTS))  # git pathspec: the tree less OUTPUTS
 
 
@@ -46,6 +48,33 @@ def git_dirty() -> bool:
     """Whether tracked files outside ``OUTPUTS`` differ from the commit (untracked files
     are ignored; rows appended to ``results/`` do not make the code dirty)."""
     return bool(_git("status", "--porcelain", "--untracked-files=no", "--", *_CODE))
+
+
+def commit_outputs(paths, message: str, root: Path = _ROOT) -> bool:
+    """``git add`` and commit ``paths`` alone (each under ``OUTPUTS`` of the checkout
+    ``root``, default this one: a results-only commit, so ``git_sha`` keeps naming the code);
+    returns whether a commit was made (``False``: the files are as committed). ``ValueError``
+    for a path outside ``OUTPUTS``, ``subprocess.CalledProcessError`` if git fails."""
+    root, rel = Path(root).resolve(), []
+    for path in paths:
+        full = (root / path).resolve()
+        r = full.relative_to(root) if full.is_relative_to(root) else Path("..")
+        if not r.parts or r.parts[0] not in OUTPUTS:
+            raise ValueError(f"{path}: only {', '.join(OUTPUTS)} of {root} are "
+                             "committed by a run")
+        rel.append(r.as_posix())
+    if not rel:
+        return False
+
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              timeout=60)
+
+    git("add", "--", *rel).check_returncode()
+    if git("diff", "--cached", "--quiet", "--", *rel).returncode == 0:
+        return False  # the files are as committed
+    git("commit", "-q", "-m", message, "--", *rel).check_returncode()
+    return True
 
 
 def cpu_model() -> str:

@@ -51,9 +51,11 @@ def read(results: Path) -> dict | None:
 
 
 def _tables(results: Path):
-    """``(name, frame)`` of every CSV under ``results`` (``raw/`` included) but ``HISTORY``."""
-    for path in sorted(Path(results).rglob("*.csv")):
-        if path.stem not in HISTORY:
+    """``(name, frame)`` of every CSV under ``results`` (``raw/``'s gzipped ones included)
+    but ``HISTORY``."""
+    paths = [p for pattern in ("*.csv", "*.csv.gz") for p in Path(results).rglob(pattern)]
+    for path in sorted(paths):
+        if path.name.split(".")[0] not in HISTORY:
             yield path.relative_to(results).as_posix(), pd.read_csv(path, dtype=str)
 
 
@@ -79,14 +81,22 @@ def stray_rows(results: Path, sha: str) -> pd.DataFrame:
 
 def start(results: Path) -> dict:
     """Write ``RELEASE.json`` naming the code commit this process runs (refuses a dirty tree
-    or an unknown sha)."""
+    or an unknown sha) and delete the raw files under ``results/raw/`` that other code made
+    (``raw.is_done`` would count their runs as done; git keeps them): the record, with
+    ``removed``, the files deleted."""
     if provenance.CODE_DIRTY or provenance.CODE_SHA == "unknown":
         raise ValueError("a release starts from a clean commit: commit or stash the code first "
                          f"(sha {provenance.CODE_SHA}, dirty {provenance.CODE_DIRTY})")
     record = {"sha": provenance.CODE_SHA, "status": "running", "started_utc": _now(),
               "finished_utc": None}
+    stray = stray_rows(results, record["sha"])
+    removed = sorted({t for t in stray["table"] if t.startswith("raw/")})
+    for name in removed:
+        run = Path(results) / name  # <task_dir>/<objective>/seed<k>.evals.csv.gz: every file
+        for path in run.parent.glob(run.name.split(".")[0] + ".*"):  # of that run
+            path.unlink()
     io.atomic_write(Path(results) / RELEASE_FILE, (json.dumps(record, indent=1) + "\n").encode())
-    return record
+    return record | {"removed": removed}
 
 
 def finish(results: Path) -> dict:

@@ -186,6 +186,19 @@ def ensure_run(profile: str | ReproProfile, task: str, objective: str, seed: int
     return out
 
 
+def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int) -> dict:
+    """The finished run's ``run.json`` record: the committed raw one (``raw.run_record``)
+    while the run is not in the cache, so it is not retrained for its record; else
+    ``ensure_run``'s (trained now if need be)."""
+    from paper_repro import raw
+
+    committed = raw.run_record(profile, task, objective, seed)
+    cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
+    path = (committed if committed is not None and not cached.is_file()
+            else ensure_run(profile, task, objective, seed) / checkpoint.RUN_FILE)
+    return checkpoint.migrate_key(json.loads(path.read_text()))
+
+
 def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
     """The directory of the policy evaluation loads: the run's ``policy/``, or for a task on
     the frozen encoder ``image_policy/`` (``features.ensure_image_policy``: cameras in)."""
@@ -486,6 +499,21 @@ def _weights_sha(run: Path) -> str:
 
 
 # --------------------------------------------------------------------------- plans
+
+
+# named test conditions of a task, rolled out at each of its runs' eval points (Table 1's OOD
+# row: the pink block on the in-distribution scenes), ``{task: {condition: extra knobs}}``;
+# the eval stage makes them with the run, so the run's raw files hold them
+CONDITIONS = {"pick_place_color": {"ood_pink": {"color": "pink"}}}
+
+
+def run_requests(profile: str | ReproProfile, task: str, objective: str,
+                 seed: int) -> list[tuple[tuple, dict]]:
+    """Every ``ensure_eval`` request of one run, ``(point, keywords)``: its ``eval_points``
+    (keywords ``{}``) and, at each, the task's ``CONDITIONS`` (``condition``, ``knobs``)."""
+    points = [p for p in eval_points(profile, (task,)) if p[1] == objective and p[6] == seed]
+    return [(p, kw) for p in points for kw in (
+        {}, *({"condition": c, "knobs": k} for c, k in CONDITIONS.get(task, {}).items()))]
 
 
 def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:

@@ -421,6 +421,30 @@ def test_readme_summary_is_generated_from_the_committed_claims_table():
     assert block == "\n" + claims.summary(table, table["git_sha"].iloc[0])
 
 
+def test_readme_table1_is_generated_from_the_committed_table():
+    """README's Table 1 block is `claims.table1_block` of results/table1_real_robot.csv."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    block = (root / "README.md").read_text().split(claims.TABLE1_BEGIN)[1].split(
+        claims.TABLE1_END)[0]
+    assert block == "\n" + claims.table1_block(root / "results")
+
+
+def test_table1_block_renders_every_row_and_names_its_commit(tmp_path):
+    pd.DataFrame({"task": ["Pick", "Fold"], "condition": ["ID", "Success"],
+                  "HybridFlow": ["5/10", "6/10"], "Diffusion Policy": ["4/10", "7/10"],
+                  "git_sha": ["c" * 40] * 2, "seeds": ["[0, 1, 2]"] * 2,
+                  "date_utc": ["2026-12-18T00:00:00Z"] * 2}
+                 ).to_csv(tmp_path / "table1_real_robot.csv", index=False)
+    block = claims.table1_block(tmp_path).splitlines()
+    assert block[:4] == ["| task | condition | HybridFlow | Diffusion Policy |",
+                         "|---|---|---|---|", "| Pick | ID | 5/10 | 4/10 |",
+                         "| Fold | Success | 6/10 | 7/10 |"]
+    assert "notebook 05 at cccccccccc, training seeds [0, 1, 2]" in block[-1]
+    assert claims.table1_block(tmp_path / "nowhere") is None
+
+
 def test_committed_claims_table_is_the_rebuild_of_the_committed_results():
     """results/claims.csv is what `paper-repro claims` makes of the committed results/ today:
     no verdict or interval in it was edited by hand or left behind by older rules."""

@@ -80,3 +80,9 @@ def test_notebook_runs_in_smoke_profile(nb, tmp_path):
     injected = [c for c in executed.cells if "injected-parameters" in c.metadata.get("tags", [])]
     assert len(injected) == 1 and "PROFILE = 'smoke'" in injected[0].source
     assert f"[smoke {nb.stem}] cell" in proc.stdout  # per-cell progress
+    import pandas as pd  # its wall time, as a stage_times row
+
+    times = pd.read_csv(tmp_path / "results" / "stage_times_smoke.csv")
+    row = times[(times["stage"] == "notebooks") & (times["phase"] == nb.stem)]
+    assert len(row) == 1 and row["finished"].item() == 1 and row["wall_s"].item() > 0
+    assert abs(row["wall_s"].item() - record["duration_s"]) < 30

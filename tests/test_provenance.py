@@ -43,3 +43,33 @@ def test_results_are_outputs_not_code(tmp_path, monkeypatch):
     assert provenance.git_dirty()
     git("commit", "-qam", "code again")
     assert provenance.git_sha() == git("rev-parse", "HEAD")
+
+
+def test_commit_outputs_commits_only_the_named_result_files(tmp_path):
+    import subprocess
+
+    import pytest
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True,
+                              text=True).stdout.strip()
+
+    git("init", "-q")
+    git("config", "user.email", "t@t"), git("config", "user.name", "t")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", "."), git("commit", "-q", "-m", "code")
+    (tmp_path / "results" / "raw").mkdir(parents=True)
+    (tmp_path / "results" / "raw" / "a.csv").write_text("a\n1\n")
+    (tmp_path / "results" / "b.csv").write_text("b\n2\n")
+    (tmp_path / "code.py").write_text("x = 2\n")  # an edit of the code: never swept in
+    assert provenance.commit_outputs([tmp_path / "results" / "raw" / "a.csv"], "run a",
+                                     root=tmp_path)
+    assert git("log", "-1", "--format=%s") == "run a"
+    assert git("show", "--name-only", "--format=", "HEAD") == "results/raw/a.csv"
+    assert not provenance.commit_outputs(["results/raw/a.csv"], "again", root=tmp_path)
+    assert git("rev-list", "--count", "HEAD") == "2"
+    for bad in ("code.py", tmp_path.parent / "elsewhere.csv", "results/../code.py"):
+        with pytest.raises(ValueError, match="only results, figures, README.md of"):
+            provenance.commit_outputs([bad], "no", root=tmp_path)
+    assert git("diff", "--name-only") == "code.py"  # still uncommitted, as is results/b.csv
+    assert git("ls-files", "--others") == "results/b.csv"

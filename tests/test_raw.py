@@ -211,8 +211,10 @@ def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch
     # the eval stage also made what notebooks 02 and 03 read: the validation files are raw
     val = {(o, r): pd.read_csv(repro.validation_path(p, "lift", o, 0, r))
            for o, r in (("ddpm", None), ("meanflow", None), ("meanflow", "printed"))}
+    record = repro.run_record(p, "lift", "ddpm", 0)
     _wipe(p)
     _forbid_training(monkeypatch)
+    assert repro.run_record(p, "lift", "ddpm", 0) == record  # the raw run.json, not retrained
     for (o, r), frame in val.items():
         path = (repro.ensure_final_validation(p, "lift", o, 0) if r is None
                 else repro.ensure_alpha_validation(p, "lift", 0, r))

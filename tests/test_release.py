@@ -55,7 +55,17 @@ def test_start_finish_and_check(tmp_path, monkeypatch, capsys):
     with pytest.raises(ValueError, match="clean commit"):
         release.start(results)
     monkeypatch.setattr(provenance, "CODE_DIRTY", False)
-    assert release.start(results)["status"] == "running"
+    old_run = results / "raw" / "lift" / "ddpm"  # a run made by other code: start deletes it
+    old_run.mkdir()
+    pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [False]}
+                 ).to_csv(old_run / "seed0.evals.csv.gz", index=False)
+    (old_run / "seed0.run.json").write_text("{}")
+    (old_run / "seed1.run.json").write_text("{}")  # another run's: kept
+    record = release.start(results)
+    assert record["status"] == "running"
+    assert record["removed"] == ["raw/lift/ddpm/seed0.evals.csv.gz"]
+    assert sorted(p.name for p in old_run.iterdir()) == ["seed1.run.json"]
+    assert (results / "raw" / "lift" / "eval.csv").is_file()  # the release's own
     assert release.read(results)["sha"] == SHA
     monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
     assert cli.main(["release", "check"]) == 0
@@ -75,9 +85,12 @@ def test_a_malformed_release_file_is_refused(tmp_path):
 
 
 def test_the_committed_results_come_from_the_release():
-    """Once the release is complete, every committed row names its sha and a clean tree."""
+    """While the release runs, every committed raw file (the runs it finished) names its sha
+    and a clean tree; once it is complete, every committed row does."""
     record = release.read(RESULTS)
-    if record is None or record["status"] != "complete":
-        pytest.skip("no complete release in results/RELEASE.json yet")
+    if record is None:
+        pytest.skip("no release in results/RELEASE.json yet")
     stray = release.stray_rows(RESULTS, record["sha"])
+    if record["status"] == "running":
+        stray = stray[stray["table"].str.startswith("raw/")]
     assert stray.empty, stray.groupby("table").size().to_string()

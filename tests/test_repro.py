@@ -18,6 +18,8 @@ from paper_repro import (
     losses,
     pipeline,
     profiles,
+    provenance,
+    raw,
     repro,
     samplers,
     train,
@@ -304,21 +306,79 @@ def test_run_stage_rejects_unknown_stages_and_tasks():
 
 
 def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
-    """``--workers 2``: the eval stage (demos, then runs, then points) on two spawned
-    processes gives the artefacts a single process gives, one progress line per job."""
-    p = tiny(objectives=("ddpm",), step_counts=(1, 4), alphas=(0.15,))
+    """``--workers 2``: the eval stage (demos, then one job per run: train, roll out, validate)
+    on two spawned processes gives the artefacts a single process gives, one progress line
+    per run, seed by seed; the phases' wall times go to results/stage_times."""
+    p = tiny(objectives=("ddpm",), seeds=(0, 1), step_counts=(1, 4), alphas=(0.15,))
     pipeline.run_stage(p, "eval", workers=2)
     err = capsys.readouterr().err
+    assert err.count("[complete ") == 2 and "[eval " not in err
+    assert "lift/ddpm/0" in err and "lift/ddpm/1" in err
     points = repro.eval_points(p)
-    assert err.count("[eval ") == len(points) and "[run 1/1] lift/ddpm/0" in err
     paths = [repro.eval_path(p, *pt) for pt in points]
     parallel = [pd.read_csv(path)["success"].tolist() for path in paths]
     for path in paths:  # the same points again, in this process
         path.unlink()
     pipeline.run_stage(p, "eval", workers=1, progress=False)
     assert [pd.read_csv(path)["success"].tolist() for path in paths] == parallel
-    assert (repro.cache_root(p).parent.parent / "out" / "results"
-            / "success_rates_tiny.csv").is_file()
+    out = repro.cache_root(p).parent.parent / "out" / "results"
+    assert (out / "success_rates_tiny.csv").is_file()
+    times = pd.read_csv(out / "stage_times_tiny.csv")
+    assert list(times["phase"]) == ["demos", "complete"] * 2  # the rerun: a row per phase
+    assert list(times["jobs"]) == [1, 2, 1, 2] and list(times["workers"]) == [1, 2, 1, 1]
+    assert list(times["finished"]) == list(times["jobs"])
+    assert (times["wall_s"] >= 0).all() and times["wall_s"].iloc[1] > 0 and "git_sha" in times
+
+
+def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch):
+    calls = []
+    monkeypatch.setattr(provenance, "commit_outputs",
+                        lambda paths, message: calls.append(([Path(x) for x in paths], message)))
+    p = tiny(objectives=("ddpm",), seeds=(0, 1), step_counts=(1,), alphas=(0.15,))
+    pipeline.run_stage(p, "eval", progress=False, commit=True)
+    assert [m.split(" (")[0] for _, m in calls] == [
+        "results/raw: lift ddpm seed 0", "results/raw: lift ddpm seed 1",
+        "results: eval stage times"]
+    assert {f.name for f in calls[0][0]} >= {"seed0.evals.csv.gz", "seed0.val.csv.gz"}
+    assert [f.name for f in calls[-1][0]] == ["stage_times_tiny.csv"]
+    calls.clear()
+    pipeline.run_stage(p, "eval", progress=False)  # without commit: nothing committed
+    assert calls == []
+
+
+def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypatch):
+    """Ctrl-C during the second run: the first run's raw files are committed, the phase's
+    row (1 of 2 runs finished) is written and committed, and the interrupt propagates."""
+    calls = []
+    monkeypatch.setattr(provenance, "commit_outputs",
+                        lambda paths, message: calls.append(([Path(x) for x in paths], message)))
+    p = tiny(objectives=("ddpm",), seeds=(0, 1), step_counts=(1,), alphas=(0.15,))
+    real = repro.ensure_run
+
+    def ensure_run(profile, task, objective, seed, *args, **kwargs):
+        if seed == 1:
+            raise KeyboardInterrupt
+        return real(profile, task, objective, seed, *args, **kwargs)
+    monkeypatch.setattr(repro, "ensure_run", ensure_run)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_stage(p, "eval", progress=False, commit=True)
+    assert [m for _, m in calls][0].startswith("results/raw: lift ddpm seed 0")
+    assert calls[-1][1] == "results: eval stage interrupted after 1/2 complete jobs"
+    times = pd.read_csv(calls[-1][0][0])
+    assert times.iloc[-1][["phase", "jobs", "finished"]].tolist() == ["complete", 2, 1]
+    assert raw.is_done(p, "lift", "ddpm", 0) and not raw.is_done(p, "lift", "ddpm", 1)
+
+
+def test_run_requests_add_the_named_conditions_of_the_task():
+    p = profiles.PROFILES["smoke"]
+    pick = repro.run_requests(p, "pick_place_color", "ddpm", 0)
+    assert pick == [(("pick_place_color", "ddpm", "ddim", 16, 0.15, "reflow", 0), {}),
+                    (("pick_place_color", "ddpm", "ddim", 16, 0.15, "reflow", 0),
+                     {"condition": "ood_pink", "knobs": {"color": "pink"}})]
+    lift = repro.run_requests(p, "lift", "meanflow", 0)
+    assert all(kw == {} for _, kw in lift) and len(lift) == len(p.step_counts) + 1 + len(
+        p.success_alphas) - 1 + 2  # K-step MeanFlow, HybridFlow, its alphas, refine modes
+    assert {pt[1] for pt, _ in lift} == {"meanflow"}
 
 
 def test_workers_must_be_positive():
