@@ -9,7 +9,7 @@ Stages: ``calibrate`` (Diffusion Policy DDIM-16 only, on the calibration seeds: 
 camera encoders, ``repro.ensure_encoder``, and their linear probes: appends to
 ``results/encoder_probe.csv``), ``features`` (each demo file's cached features,
 ``repro.ensure_features``), ``train``, ``eval`` (one job per run, ``complete_run``: train,
-roll out every point and named condition of it, validate; then aggregates
+roll out every point and named condition of it, validate, film (``films``); then aggregates
 ``results/success_rates.csv`` and ``results/train_runs.csv``), ``export`` (every run's raw
 files from the cache, ``raw.export_profile``: ``make repro`` runs it after the notebooks),
 ``all``. Results tables of a
@@ -18,8 +18,9 @@ artefacts, so a killed stage resumes where it stopped.
 
 Committed evidence (``raw``): the ``train`` and ``eval`` stages first put the profile's raw
 files back into the cache (``raw.restore``); a run whose raw evaluations are committed is not
-trained (``raw.is_done``), nor one whose eval points the raw files answer
-(``repro.eval_from_raw``), unless ``--recompute``; once a run's job is done, this process
+trained (``raw.is_done``), nor one whose raw files answer its eval points
+(``repro.eval_from_raw``) and hold its training log and films, unless ``--recompute``, so
+the notebooks need no weights on a new machine; once a run's job is done, this process
 writes the run's raw files (``raw.export_run``) under ``<out_root>/results/raw/`` (``full``:
 the repository's, to commit; ``--commit`` commits them then, results-only, so a run killed
 on one machine loses no finished run: the release run's mode).
@@ -28,18 +29,21 @@ Scheduling (``--workers N``, default the machine's cores): a stage is a sequence
 independent jobs (demos, then one job per run, seed by seed; calibration: demos, then one
 train-and-evaluate job per task), each phase run on N spawned processes of one torch thread
 each (never more threads than cores), one progress line per finished job on stderr, and one
-row per phase in ``results/stage_times.csv`` (its jobs, workers and wall time).
+row per phase in ``results/stage_times.csv`` (its jobs, workers and wall time; a stage
+stopped by Ctrl-C or ``SIGTERM`` records its phase too, ``sigterm_as_interrupt``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime as _dt
 import fcntl
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -48,7 +52,17 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from paper_repro import calibration, checkpoint, evaluate, io, provenance, raw, repro, samplers
+from paper_repro import (
+    calibration,
+    checkpoint,
+    evaluate,
+    films,
+    io,
+    provenance,
+    raw,
+    repro,
+    samplers,
+)
 from paper_repro.io import out_root, save_table
 from paper_repro.profiles import (
     CALIBRATION,
@@ -246,11 +260,18 @@ def _phases(profile: ReproProfile, stage: str, tasks: tuple[str, ...],
     runs = [(t, o, s) for s in profile.seeds for t in tasks for o in profile.objectives_of(t)]
     if stage == "train":
         runs = [r for r in runs if recompute or not raw.is_done(profile, *r)]
-    else:  # one job per run with an evaluation the committed raw files do not answer
-        runs = [r for r in runs if recompute or not all(
-            repro.eval_from_raw(profile, *p, **kw) for p, kw in repro.run_requests(profile, *r))]
+    else:  # one job per run whose committed raw files lack something the notebooks read
+        runs = [r for r in runs if recompute or not _committed(profile, r)]
     used = tuple(t for t in tasks if any(r[0] == t for r in runs))
     return [*inputs(used), ("run" if stage == "train" else "complete", runs)]
+
+
+def _committed(profile: ReproProfile, run: tuple) -> bool:
+    """Whether the run's committed raw files answer every evaluation of it and hold its
+    training log and its films (``raw``: while its weights are not cached)."""
+    return (all(repro.eval_from_raw(profile, *p, **kw) for p, kw in repro.run_requests(
+        profile, *run)) and raw.run_record(profile, *run, raw.METRICS) is not None
+            and all(raw.film_source(profile, *run, f) for f in films.requests(profile, *run)))
 
 
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
@@ -269,7 +290,8 @@ def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
                  for p, kw in repro.run_requests(profile, *args)]
         return [repro.run_dir(profile, *args), *evals, repro.validation_path(profile, *args)] + [
             repro.validation_path(profile, task, objective, seed, r)
-            for r in _alpha_sweeps(profile, task, objective)]
+            for r in _alpha_sweeps(profile, task, objective)] + [
+            films.film_dir(profile, *args, f.name) for f in films.requests(profile, *args)]
     objective, sampler, steps = CALIBRATION
     seed = profile.seeds[0]
     return [repro.run_dir(profile, args[0], objective, seed),
@@ -303,12 +325,15 @@ def _do_job(profile: ReproProfile | dict, kind: str, args: tuple,
 def complete_run(profile: ReproProfile, task: str, objective: str, seed: int,
                  recompute: bool = False) -> None:
     """One run of the eval stage, whole: train it (``repro.ensure_run``), roll out every
-    evaluation of it (``repro.run_requests``: its points and named conditions) and validate
-    it (``validate_run``), so that once it returns the run's raw files can be written."""
+    evaluation of it (``repro.run_requests``: its points and named conditions), validate it
+    (``validate_run``) and film it (``films.requests``), so that once it returns the run's
+    raw files hold everything the notebooks read of it."""
     repro.ensure_run(profile, task, objective, seed, recompute=recompute)
     for point, keywords in repro.run_requests(profile, task, objective, seed):
         repro.ensure_eval(profile, *point, recompute=recompute, **keywords)
     validate_run(profile, task, objective, seed, recompute=recompute)
+    for film in films.requests(profile, task, objective, seed):
+        films.ensure_film(profile, task, objective, seed, film.name, recompute=recompute)
 
 
 def validate_run(profile: ReproProfile, task: str, objective: str, seed: int,
@@ -335,7 +360,6 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
     if sys.platform.startswith("linux"):
         import ctypes
-        import signal
 
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
         if os.getppid() == 1:  # the parent died before prctl took effect
@@ -347,7 +371,9 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
     """Run independent ``repro`` jobs of one ``kind`` on ``workers`` processes (spawned, one
     torch thread each; ``workers = 1``: in this process). Prints one line per finished job
     to stderr (headless-safe), then calls ``on_done(job)`` in this process; the first
-    failure cancels the jobs not started and raises."""
+    failure cancels the jobs not started and raises (after the running jobs end; an
+    interrupt, Ctrl-C or ``SIGTERM`` under ``sigterm_as_interrupt``, stops them at once:
+    what they finished stays cached, a training resumes from its last checkpoint)."""
     if not jobs:
         return
     t0 = time.perf_counter()
@@ -374,7 +400,10 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
         try:
             for i, future in enumerate(as_completed(futures), 1):
                 done(i, futures[future], future.result())
-        except BaseException:
+        except BaseException as err:
+            if not isinstance(err, Exception):  # interrupted: do not wait for a training
+                for proc in list(pool._processes.values()):
+                    proc.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
             raise
 
@@ -515,6 +544,22 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within it, ``SIGTERM`` (``kill``, a scheduler's stop) raises ``KeyboardInterrupt`` as
+    Ctrl-C does, so an interrupted stage still records its phase's time and commits
+    (``run_stage``'s ``finally``) before it ends."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(args: argparse.Namespace) -> int:
     """Run ``paper-repro repro``."""
     if args.threads < 1:
@@ -523,7 +568,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     torch.set_num_threads(args.threads)
     profile = with_train_overrides(with_knobs(get_profile(args.profile), args.knob), args.train)
-    with io.roots(profile.name) as (out, _):  # only full writes results/ of the repository
+    with io.roots(profile.name) as (out, _), sigterm_as_interrupt():  # only full writes results/
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
                           workers=args.workers, recompute=args.recompute, commit=args.commit)
         print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())

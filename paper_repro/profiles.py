@@ -81,6 +81,8 @@ class ReproProfile:
         budget_overrides: training overrides of a calibration attempt at another budget
             (``with_train_overrides``), applied after ``train_overrides`` and hashed into the
             cache names (``repro.task_dir``), so its runs never mix with the profile's.
+        film_time_limit: episode time limit (s) of the real-robot films (``films``; smoke:
+            short, for CI); ``None``: the task's.
     """
 
     name: str
@@ -105,6 +107,7 @@ class ReproProfile:
     real_encoder: PretrainConfig | None = None
     budget_overrides: tuple[str, ...] = ()
     real_train_overrides: tuple[str, ...] = ()
+    film_time_limit: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -163,6 +166,11 @@ class ReproProfile:
             envs.make(task, **kn).close()  # unknown knob names raise here
         object.__setattr__(self, "knobs", MappingProxyType(
             {t: MappingProxyType(dict(k)) for t, k in self.knobs.items() if k}))
+        if self.film_time_limit is not None and (
+                isinstance(self.film_time_limit, bool)
+                or not isinstance(self.film_time_limit, int | float) or self.film_time_limit <= 0):
+            raise ValueError(f"film_time_limit must be a positive number of seconds or None, "
+                             f"got {self.film_time_limit!r}")
         low, high = self.calibration_range
         if not 0 <= low < high <= 1:
             raise ValueError(f"calibration_range must be 0 <= low < high <= 1, got "
@@ -179,6 +187,11 @@ class ReproProfile:
         """The ``config.override`` assignments of ``task``'s runs, in the order applied."""
         real = self.real_train_overrides if task in self.real_tasks else ()
         return self.train_overrides + real + self.budget_overrides
+
+    @property
+    def film_knobs(self) -> dict:
+        """Task knobs of the films on top of the task's (``films``)."""
+        return {} if self.film_time_limit is None else {"time_limit": self.film_time_limit}
 
     def demos_of(self, task: str) -> int:
         return self.real_demos if task in self.real_tasks else self.sim_demos
@@ -219,7 +232,8 @@ PROFILES: dict[str, ReproProfile] = {
         train_overrides=("train_steps=100", "log_every=25", "val_every=50", "ckpt_every=50"),
         eval_episodes=2, eval_batch=2, step_counts=(1, 2, 16), alphas=(0.05, 0.15, 0.3, 0.7),
         success_alphas=(0.05, 0.15, 0.5), success_tasks=("lift", "square"),
-        real_train_overrides=_TABLE1_CNN),  # the full profile's design (its preset: batch 64)
+        real_train_overrides=_TABLE1_CNN,  # the full profile's design (its preset: batch 64)
+        film_time_limit=4.0),
     "full": ReproProfile(
         name="full", sim_tasks=SIM_TASKS, real_tasks=REAL_TASKS, objectives=OBJECTIVES,
         # three training seeds for every method and task (issue 18: the release run), the

@@ -10,6 +10,10 @@ results tables are computed from are committed instead, under ``<out_root>/resul
                                                   meanflow its val-alpha-*-seed<k>.csv)
     <task_dir>/<objective>/seed<k>.run.json       its run.json (``pipeline.aggregate``'s
                                                   results/train_runs.csv), when it was cached
+    <task_dir>/<objective>/seed<k>.metrics.csv.gz its training log metrics.csv (Fig. 1's
+                                                  curves), with the run.json
+    <task_dir>/<objective>/seed<k>.films/<name>/  its films (``films``: Figs. 5-7's rollouts),
+                                                  each made with the cached weights
 
 A row is a row of one cached CSV, its own columns as written (text, so the values and the
 dtypes pandas reads come back exactly), plus ``cache_path`` (the CSV's path under
@@ -50,6 +54,7 @@ from paper_repro.io import atomic_write, out_root
 from paper_repro.profiles import ReproProfile, get_profile
 
 EVALS, VAL, RUN = "evals.csv.gz", "val.csv.gz", "run.json"  # the suffixes of a run's files
+METRICS, FILMS = "metrics.csv.gz", "films"
 EXTRA = ("cache_path", "cache_columns", "train_key")  # the columns added to the cached ones
 
 
@@ -60,7 +65,8 @@ def raw_root() -> Path:
 
 def raw_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
              kind: str = EVALS) -> Path:
-    """``<raw_root>/<task_dir>/<objective>/seed<k>.<kind>`` (``EVALS``, ``VAL`` or ``RUN``)."""
+    """``<raw_root>/<task_dir>/<objective>/seed<k>.<kind>`` (``EVALS``, ``VAL``, ``RUN``,
+    ``METRICS`` or ``FILMS``)."""
     profile = get_profile(profile)
     return raw_root() / repro.task_dir(profile, task) / objective / f"seed{seed}.{kind}"
 
@@ -200,10 +206,34 @@ def export_run(profile: str | ReproProfile, task: str, objective: str,
     for kind, entries in tables.items():
         out.append(raw_path(profile, task, objective, seed, kind))
         _write_if_changed(out[-1], _table(entries, key))
-    record = repro.run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
-    if local and record.is_file():
+    run = repro.run_dir(profile, task, objective, seed)
+    if local and (run / checkpoint.RUN_FILE).is_file():
         out.append(raw_path(profile, task, objective, seed, RUN))
-        _write_if_changed(out[-1], record.read_bytes())
+        _write_if_changed(out[-1], (run / checkpoint.RUN_FILE).read_bytes())
+        out.append(raw_path(profile, task, objective, seed, METRICS))
+        _write_if_changed(out[-1], gzip.compress((run / "metrics.csv").read_bytes(), mtime=0))
+    return out + _export_films(profile, task, objective, seed, local)
+
+
+def _export_films(profile: ReproProfile, task: str, objective: str, seed: int,
+                  local: set[str]) -> list[Path]:
+    """Copy the run's complete cached films made with its cached weights into
+    ``seed<k>.films/`` (a film of other weights is left out, reported on stderr)."""
+    from paper_repro import films
+
+    out = []
+    for film in films.requests(profile, task, objective, seed) if local else ():
+        source = films.film_dir(profile, task, objective, seed, film.name)
+        if not films.is_complete(source, film):
+            continue
+        if films.weights_of(source) not in local:
+            print(f"raw.export_run: left out {source}: filmed with other weights than the "
+                  "cached run's", file=sys.stderr)
+            continue
+        target = raw_path(profile, task, objective, seed, FILMS) / film.name
+        for path in sorted(p for p in source.iterdir() if p.is_file()):
+            out.append(target / path.name)
+            _write_if_changed(out[-1], path.read_bytes())
     return out
 
 
@@ -334,8 +364,23 @@ def is_done(profile: str | ReproProfile, task: str, objective: str, seed: int) -
             and loaded[0] == train_key(profile, task, objective, seed))
 
 
-def run_record(profile: str | ReproProfile, task: str, objective: str,
-               seed: int) -> Path | None:
-    """The raw ``run.json`` of a run that ``is_done``, else ``None``."""
-    path = raw_path(profile, task, objective, seed, RUN)
+def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int,
+               kind: str = RUN) -> Path | None:
+    """The raw ``run.json`` (``kind=METRICS``: ``metrics.csv.gz``) of a run that ``is_done``,
+    else ``None``."""
+    path = raw_path(profile, task, objective, seed, kind)
     return path if path.is_file() and is_done(profile, task, objective, seed) else None
+
+
+def film_source(profile: str | ReproProfile, task: str, objective: str, seed: int,
+                film) -> Path | None:
+    """The raw directory of the run's ``films.Film`` while the run's weights are not in the
+    cache and the run ``is_done`` with the film whole in its raw files; else ``None``."""
+    from paper_repro import films
+
+    profile = get_profile(profile)
+    if _has_weights(profile, task, objective, seed):
+        return None
+    path = raw_path(profile, task, objective, seed, FILMS) / film.name
+    return (path if films.is_complete(path, film) and is_done(profile, task, objective, seed)
+            else None)

@@ -34,6 +34,8 @@ from the run's raw files under ``results/raw/`` when its rows fit the request (t
 config columns, episode count and seed block as ``evaluate``'s cache check, with the raw
 file's one ``policy_sha256`` for the weights; the same alphas), without training; a request
 they do not cover trains the run as before, and from then on the cached weights decide.
+``run_record`` and ``run_metrics`` read the run's committed ``run.json`` and training log the
+same way, and ``films.ensure_film`` its committed films.
 
 ``recompute=True`` (a keyword of every ``ensure_*``, passed on to the ``ensure_*`` calls it
 makes; the notebooks' ``RECOMPUTE`` parameter, ``paper-repro repro --recompute``): every
@@ -197,6 +199,21 @@ def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int
     path = (committed if committed is not None and not cached.is_file()
             else ensure_run(profile, task, objective, seed) / checkpoint.RUN_FILE)
     return checkpoint.migrate_key(json.loads(path.read_text()))
+
+
+def run_metrics(profile: str | ReproProfile, task: str, objective: str, seed: int, *,
+                recompute: bool = False) -> Path:
+    """The finished run's training log (``metrics.csv``: one row per logged step, Fig. 1's
+    curves), as ``run_record``: the committed raw ``metrics.csv.gz`` while the run is not
+    in the cache (unless ``recompute``), else the cached run's (trained now if need be).
+    Either reads with ``pandas.read_csv``."""
+    from paper_repro import raw
+
+    committed = raw.run_record(profile, task, objective, seed, raw.METRICS)
+    cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
+    if committed is not None and not cached.is_file() and not recompute:
+        return committed
+    return ensure_run(profile, task, objective, seed, recompute=recompute) / "metrics.csv"
 
 
 def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:

@@ -62,7 +62,7 @@ def test_export_wipe_restore_and_resume_without_training(monkeypatch):
     files = raw.export_run(p, "lift", "meanflow", 0)
     root = raw.raw_root() / "lift" / "meanflow"
     assert files == [root / "seed0.evals.csv.gz", root / "seed0.val.csv.gz",
-                     root / "seed0.run.json"]
+                     root / "seed0.run.json", root / "seed0.metrics.csv.gz"]
     evals = _raw_frame(files[0])
     assert sorted(set(evals["cache_path"])) == [
         "lift/meanflow/hybridflow-2-a0.15-reflow-seed0.csv",
