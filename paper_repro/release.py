@@ -10,7 +10,10 @@ then: ``provenance.git_sha`` keeps naming the code commit) and ``"complete"`` on
 comes from it. A row comes from the release when every provenance sha column it has
 (``git_sha``, ``train_git_sha``, ``eval_git_sha``, ``git_sha_at_write``; a ``;``-joined list
 in the claims table) names the release sha and every ``*git_dirty`` column is false; a
-table with no sha column cannot be traced and fails as a whole. The calibration logs
+table with no sha column cannot be traced and fails as a whole. The JSON records under
+``raw/`` (a run's ``run.json``, its films' ``film.json`` and ``videos.json``) are checked by
+their provenance the same way, and a run's training log (``seed<k>.metrics.csv.gz``, which
+has no sha column) by its ``run.json``, which must be there. The calibration logs
 (``HISTORY``) keep every attempt at the commit that made it, so they are not checked: they
 record how the knobs were chosen, before the release.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -50,13 +54,28 @@ def read(results: Path) -> dict | None:
     return record
 
 
+LOG_SUFFIX = ".metrics.csv.gz"  # a run's training log (raw.METRICS): traced by its run.json
+
+
 def _tables(results: Path):
     """``(name, frame)`` of every CSV under ``results`` (``raw/``'s gzipped ones included)
-    but ``HISTORY``."""
+    but ``HISTORY`` and the runs' training logs."""
     paths = [p for pattern in ("*.csv", "*.csv.gz") for p in Path(results).rglob(pattern)]
     for path in sorted(paths):
-        if path.name.split(".")[0] not in HISTORY:
+        if path.name.split(".")[0] not in HISTORY and not path.name.endswith(LOG_SUFFIX):
             yield path.relative_to(results).as_posix(), pd.read_csv(path, dtype=str)
+
+
+def _records(results: Path):
+    """``(name, provenance)`` of every JSON record under ``results/raw/`` and, as
+    ``(name, None)``, every training log without its run's ``run.json``."""
+    raw = Path(results) / "raw"
+    for path in sorted(raw.rglob("*.json")):
+        record = json.loads(path.read_text())
+        yield path.relative_to(results).as_posix(), record.get("provenance", record)
+    for path in sorted(raw.rglob("*" + LOG_SUFFIX)):
+        if not path.with_name(path.name.removesuffix(LOG_SUFFIX) + ".run.json").is_file():
+            yield path.relative_to(results).as_posix(), None
 
 
 def stray_rows(results: Path, sha: str) -> pd.DataFrame:
@@ -76,6 +95,14 @@ def stray_rows(results: Path, sha: str) -> pd.DataFrame:
         for col in (c for c in df if c.endswith("git_dirty")):
             bad = df[col].fillna("True").str.lower() != "false"
             found += [(name, i, col, df.at[i, col]) for i in df.index[bad]]
+    for name, prov in _records(results):
+        if prov is None:
+            found.append((name, -1, "git_sha", "no run.json beside it"))
+            continue
+        if prov.get("git_sha") != sha:
+            found.append((name, -1, "git_sha", prov.get("git_sha", "no sha")))
+        if prov.get("git_dirty") is not False:
+            found.append((name, -1, "git_dirty", prov.get("git_dirty")))
     return pd.DataFrame(found, columns=["table", "row", "column", "value"])
 
 
@@ -91,10 +118,10 @@ def start(results: Path) -> dict:
               "finished_utc": None}
     stray = stray_rows(results, record["sha"])
     removed = sorted({t for t in stray["table"] if t.startswith("raw/")})
-    for name in removed:
-        run = Path(results) / name  # <task_dir>/<objective>/seed<k>.evals.csv.gz: every file
-        for path in run.parent.glob(run.name.split(".")[0] + ".*"):  # of that run
-            path.unlink()
+    for name in removed:  # raw/<task_dir>/<objective>/seed<k>.<kind>[/...]: all of that run
+        folder, run = Path(results).joinpath(*name.split("/")[:3]), name.split("/")[3]
+        for path in folder.glob(run.split(".")[0] + ".*"):
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     io.atomic_write(Path(results) / RELEASE_FILE, (json.dumps(record, indent=1) + "\n").encode())
     return record | {"removed": removed}
 

@@ -48,6 +48,26 @@ def test_another_sha_a_dirty_tree_a_moved_head_and_no_sha_are_each_found(tmp_pat
                    ("raw/lift/untraced.csv", -1, "git_sha")}
 
 
+def test_json_records_and_training_logs_of_raw_runs_are_checked(tmp_path):
+    results = _results(tmp_path)
+    run = results / "raw" / "lift" / "meanflow"
+    (run / "seed0.films" / "video").mkdir(parents=True)
+    good = {"git_sha": SHA, "git_dirty": False}
+    (run / "seed0.run.json").write_text(json.dumps({"provenance": good}))
+    (run / "seed0.films" / "video" / "film.json").write_text(json.dumps(good))
+    (run / "seed0.metrics.csv.gz").write_bytes(b"")  # traced by its run.json, not read
+    assert release.stray_rows(results, SHA).empty
+    (run / "seed0.films" / "video" / "videos.json").write_text(json.dumps(
+        {"provenance": good | {"git_dirty": True}}))
+    (run / "seed1.run.json").write_text(json.dumps({"provenance": good | {"git_sha": OTHER}}))
+    (run / "seed2.metrics.csv.gz").write_bytes(b"")  # no seed2.run.json
+    stray = release.stray_rows(results, SHA)
+    assert set(stray[["table", "column"]].itertuples(index=False, name=None)) == {
+        ("raw/lift/meanflow/seed0.films/video/videos.json", "git_dirty"),
+        ("raw/lift/meanflow/seed1.run.json", "git_sha"),
+        ("raw/lift/meanflow/seed2.metrics.csv.gz", "git_sha")}
+
+
 def test_start_finish_and_check(tmp_path, monkeypatch, capsys):
     results = _results(tmp_path)
     monkeypatch.setattr(provenance, "CODE_SHA", SHA)
@@ -60,10 +80,16 @@ def test_start_finish_and_check(tmp_path, monkeypatch, capsys):
     pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [False]}
                  ).to_csv(old_run / "seed0.evals.csv.gz", index=False)
     (old_run / "seed0.run.json").write_text("{}")
-    (old_run / "seed1.run.json").write_text("{}")  # another run's: kept
+    (old_run / "seed0.films" / "video").mkdir(parents=True)
+    (old_run / "seed0.films" / "video" / "film.json").write_text(json.dumps(
+        {"git_sha": OTHER, "git_dirty": False}))
+    (old_run / "seed1.run.json").write_text(json.dumps(  # another run's, of the release: kept
+        {"provenance": {"git_sha": SHA, "git_dirty": False}}))
     record = release.start(results)
     assert record["status"] == "running"
-    assert record["removed"] == ["raw/lift/ddpm/seed0.evals.csv.gz"]
+    assert record["removed"] == ["raw/lift/ddpm/seed0.evals.csv.gz",
+                                 "raw/lift/ddpm/seed0.films/video/film.json",
+                                 "raw/lift/ddpm/seed0.run.json"]
     assert sorted(p.name for p in old_run.iterdir()) == ["seed1.run.json"]
     assert (results / "raw" / "lift" / "eval.csv").is_file()  # the release's own
     assert release.read(results)["sha"] == SHA
