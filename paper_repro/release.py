@@ -11,7 +11,8 @@ comes from it. A row comes from the release when every provenance sha column it 
 (``git_sha``, ``train_git_sha``, ``eval_git_sha``, ``git_sha_at_write``; a ``;``-joined list
 in the claims table) names the release sha and every ``*git_dirty`` column is false; a
 table with no sha column cannot be traced and fails as a whole. The JSON records under
-``raw/`` (a run's ``run.json``, its films' ``film.json`` and ``videos.json``) are checked by
+``raw/`` (a run's ``run.json``, its films' ``film.json`` and ``videos.json``; a film's data
+without provenance, a filmstrip's ``shot.json``, by its ``film.json``) are checked by
 their provenance the same way, and a run's training log (``seed<k>.metrics.csv.gz``, which
 has no sha column) by its ``run.json``, which must be there. The calibration logs
 (``HISTORY``) keep every attempt at the commit that made it, so they are not checked: they
@@ -72,6 +73,9 @@ def _records(results: Path):
     raw = Path(results) / "raw"
     for path in sorted(raw.rglob("*.json")):
         record = json.loads(path.read_text())
+        if "git_sha" not in record.get("provenance", record) and (
+                path.with_name("film.json").is_file()):
+            continue  # a film's data (a filmstrip's shot.json): traced by its film.json
         yield path.relative_to(results).as_posix(), record.get("provenance", record)
     for path in sorted(raw.rglob("*" + LOG_SUFFIX)):
         if not path.with_name(path.name.removesuffix(LOG_SUFFIX) + ".run.json").is_file():

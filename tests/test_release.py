@@ -56,7 +56,13 @@ def test_json_records_and_training_logs_of_raw_runs_are_checked(tmp_path):
     (run / "seed0.run.json").write_text(json.dumps({"provenance": good}))
     (run / "seed0.films" / "video" / "film.json").write_text(json.dumps(good))
     (run / "seed0.metrics.csv.gz").write_bytes(b"")  # traced by its run.json, not read
+    (run / "seed0.films" / "video" / "shot.json").write_text("{}")  # traced by film.json
     assert release.stray_rows(results, SHA).empty
+    (run / "seed0.films" / "strip").mkdir()
+    (run / "seed0.films" / "strip" / "shot.json").write_text("{}")  # no film.json beside it
+    assert set(release.stray_rows(results, SHA)["table"]) == {
+        "raw/lift/meanflow/seed0.films/strip/shot.json"}
+    (run / "seed0.films" / "strip" / "shot.json").unlink()
     (run / "seed0.films" / "video" / "videos.json").write_text(json.dumps(
         {"provenance": good | {"git_dirty": True}}))
     (run / "seed1.run.json").write_text(json.dumps({"provenance": good | {"git_sha": OTHER}}))
