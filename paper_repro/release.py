@@ -14,9 +14,10 @@ table with no sha column cannot be traced and fails as a whole. The JSON records
 ``raw/`` (a run's ``run.json``, its films' ``film.json`` and ``videos.json``; a film's data
 without provenance, a filmstrip's ``shot.json``, by its ``film.json``) are checked by
 their provenance the same way, and a run's training log (``seed<k>.metrics.csv.gz``, which
-has no sha column) by its ``run.json``, which must be there. The calibration logs
-(``HISTORY``) keep every attempt at the commit that made it, so they are not checked: they
-record how the knobs were chosen, before the release.
+has no sha column) by its ``run.json``, which must be there. The design logs (``HISTORY``:
+the calibration attempts, and the probe of the pretrained encoder that Table 1 tried before
+its end-to-end CNN) keep every row at the commit that made it, so they are not checked: they
+record how the knobs and the design were chosen, before the release.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from paper_repro import io, provenance
 
 RELEASE_FILE = "RELEASE.json"
 STATUSES = ("running", "complete")
-HISTORY = ("calibration", "calibration_failures", "calibration_privileged")
+HISTORY = ("calibration", "calibration_failures", "calibration_privileged", "encoder_probe")
 SHA_COLUMNS = ("git_sha", "train_git_sha", "eval_git_sha", "git_sha_at_write")
 
 

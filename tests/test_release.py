@@ -20,8 +20,9 @@ def _results(tmp_path: Path) -> Path:
                  ).to_csv(results / "success_rates.csv", index=False)
     pd.DataFrame({"x": [1], "git_sha": [SHA], "git_dirty": [False]}
                  ).to_csv(results / "raw" / "lift" / "eval.csv", index=False)
-    pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [True]}  # history: not checked
-                 ).to_csv(results / "calibration.csv", index=False)
+    for name in release.HISTORY:  # design history: not checked
+        pd.DataFrame({"x": [1], "git_sha": [OTHER], "git_dirty": [True]}
+                     ).to_csv(results / f"{name}.csv", index=False)
     return results
 
 
