@@ -174,7 +174,11 @@ def _virtual_next_obs(g: h5py.Group, key: str, final: np.ndarray) -> None:
     obs = g[f"obs/{key}"]
     last = g.create_dataset(f"next_obs_final/{key}", data=final)
     n = obs.shape[0]
-    layout = h5py.VirtualLayout(shape=obs.shape, dtype=obs.dtype)
+    layout = h5py.VirtualLayout(shape=obs.shape, dtype=obs.dtype, filename=g.file.filename)
+    # HDF5 stamps a virtual dataset with the wall-clock second it was made unless told not
+    # to (h5py turns the stamp off for plain datasets only): without this, every collection
+    # gave other bytes, and the file's sha256 (``run.json``'s ``dataset_sha256``) changed
+    layout.dcpl.set_obj_track_times(False)
     if n > 1:
         layout[: n - 1] = h5py.VirtualSource(obs)[1:n]
     layout[n - 1: n] = h5py.VirtualSource(last)

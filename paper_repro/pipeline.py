@@ -63,7 +63,7 @@ from paper_repro import (
     repro,
     samplers,
 )
-from paper_repro.io import out_root, save_table
+from paper_repro.io import out_root, save_table, sha256_file
 from paper_repro.profiles import (
     CALIBRATION,
     PROFILES,
@@ -274,6 +274,35 @@ def _committed(profile: ReproProfile, run: tuple) -> bool:
             and all(raw.film_source(profile, *run, f) for f in films.requests(profile, *run)))
 
 
+def _check_datasets(profile: ReproProfile, runs: list[tuple]) -> None:
+    """Refuse (``ValueError``), before any training, runs that would read other data than
+    their task's committed runs did: for each task of ``runs`` (``(task, objective, seed)``),
+    the sha256 of the file the runs train on (``TrainConfig.dataset``) must be the one
+    ``dataset_sha256`` that every committed ``run.json`` of the task records. Table 1 and the
+    verdicts compare methods and seeds on one set of demonstrations; a mismatch found after
+    the trainings would cost them all."""
+    for task in dict.fromkeys(t for t, _, _ in runs):
+        recorded: dict[str, list[str]] = {}
+        for seed in profile.seeds:
+            for objective in profile.objectives_of(task):
+                path = raw.run_record(profile, task, objective, seed)
+                if path is not None:
+                    sha = json.loads(path.read_text())["dataset_sha256"]
+                    recorded.setdefault(sha, []).append(f"{objective} seed {seed}")
+        if not recorded:
+            continue
+        objective, seed = next((o, s) for t, o, s in runs if t == task)
+        dataset = repro.train_config(profile, task, objective, seed).dataset
+        local = sha256_file(dataset)
+        if set(recorded) != {local}:
+            had = "; ".join(f"{sha[:10]} ({', '.join(who)})" for sha, who in recorded.items())
+            raise ValueError(
+                f"{task}: its committed runs trained on data with sha256 {had}, but "
+                f"{dataset} has {local[:10]}: the new runs would not see the same "
+                "demonstrations. Collect the file with the code of the committed runs, or "
+                "retrain them all (--recompute)")
+
+
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
     """The cache paths a job builds (deleted once up front with ``recompute``)."""
     if kind == "demos":
@@ -472,6 +501,8 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
     for kind, jobs in _phases(profile, stage, tasks, recompute):
         if not jobs:
             continue
+        if kind in ("run", "complete") and not recompute:
+            _check_datasets(profile, jobs)
         started, t1, finished = time.time(), time.perf_counter(), []
         export = _exporter(profile, commit) if kind == "complete" else None
 

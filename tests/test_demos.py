@@ -1,6 +1,7 @@
 """Demonstration files: robomimic layout, determinism, atomic writes, CLI errors."""
 
 import json
+import time
 
 import h5py
 import numpy as np
@@ -64,10 +65,15 @@ def test_round_trip_with_reader(demo_file):
         np.testing.assert_array_equal(episodes[1]["actions"], f["data/demo_1/actions"][()])
 
 
-def test_deterministic_bytes(tmp_path):
+@pytest.mark.parametrize("obs", ["low_dim", "image"])
+def test_deterministic_bytes(obs, tmp_path):
+    # over a second apart: HDF5 can stamp objects with the wall-clock second (the image
+    # files' virtual next_obs datasets did), which would make the bytes, and the sha256 a
+    # run records of its data, depend on when the file was written
     a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
-    demos.collect("lift", 2, a, seed=1)
-    demos.collect("lift", 2, b, seed=1)
+    demos.collect("lift", 1, a, seed=1, obs=obs)
+    time.sleep(1.1)
+    demos.collect("lift", 1, b, seed=1, obs=obs)
     assert a.read_bytes() == b.read_bytes()
 
 

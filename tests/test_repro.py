@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+import h5py
 import pandas as pd
 import pytest
 
@@ -367,6 +368,19 @@ def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypa
     times = pd.read_csv(calls[-1][0][0])
     assert times.iloc[-1][["phase", "jobs", "finished"]].tolist() == ["complete", 2, 1]
     assert raw.is_done(p, "lift", "ddpm", 0) and not raw.is_done(p, "lift", "ddpm", 1)
+
+
+def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs():
+    p = tiny(objectives=("ddpm",), seeds=(0,), step_counts=(1,), alphas=(0.15,))
+    pipeline.run_stage(p, "eval", progress=False)
+    with h5py.File(repro.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
+        f.attrs["touched"] = 1
+    with pytest.raises(ValueError, match=r"lift: its committed runs trained on data with "
+                                         r"sha256 [0-9a-f]{10} \(ddpm seed 0\), but .*lift"):
+        pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "eval", progress=False)
+    assert not repro.run_dir(p, "lift", "ddpm", 1).exists()  # refused before training
+    pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "train", progress=False,
+                       recompute=True)  # retraining them all reads the one file: allowed
 
 
 def test_run_requests_add_the_named_conditions_of_the_task():
