@@ -108,6 +108,9 @@ def collect(**extra) -> dict:
         "mujoco": mujoco_version,
         "torch_threads": torch.get_num_threads(),
         "cpu": cpu_model(),
+        # the vectorised kernels ATen dispatches to (e.g. AVX2, AVX512): conv trainings
+        # differ in their last bits between two; ATEN_CPU_CAPABILITY=avx2 forces the AVX2 ones
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "cores": os.cpu_count(),
         "platform": platform.platform(),
         "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),

@@ -23,7 +23,7 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("metrics", "val", "evals")
 IGNORED = {"git_sha", "git_dirty", "package_version", "python", "torch", "mujoco",
-           "torch_threads", "cpu", "cores", "platform", "date_utc", "wall_time_s",
+           "torch_threads", "cpu", "cpu_capability", "cores", "platform", "date_utc", "wall_time_s",
            "step_time_s", "policy_ms_per_call"}
 
 
@@ -53,11 +53,11 @@ def compare(ref: str, tasks: list[str] | None = None) -> list[tuple[str, str]]:
             if old is None:
                 missing.append(kind)
                 continue
-            if list(old.columns) != list(new.columns) or len(old) != len(new):
+            kept = [c for c in new.columns if c not in IGNORED]
+            if kept != [c for c in old.columns if c not in IGNORED] or len(old) != len(new):
                 differ.append(f"{kind}: columns or length")
                 continue
-            cols = [c for c in new.columns if c not in IGNORED
-                    and not old[c].fillna("").equals(new[c].fillna(""))]
+            cols = [c for c in kept if not old[c].fillna("").equals(new[c].fillna(""))]
             differ += [f"{kind}.{c}" for c in cols]
         verdict = ("missing at REF: " + ", ".join(missing) if missing else
                    "differ: " + ", ".join(differ) if differ else "same")

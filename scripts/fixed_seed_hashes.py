@@ -24,8 +24,8 @@ EVALS = (("meanflow", []), ("meanflow", ["--alpha", "0.3", "--refine", "printed"
          ("flow_matching", []), ("shortcut", ["--steps", "2"]))
 # provenance and timing columns: they differ between two runs of the same code
 VOLATILE = {"git_sha", "git_dirty", "git_sha_at_write", "date_utc", "python", "torch",
-            "mujoco", "package_version", "platform", "cpu", "cores", "torch_threads",
-            "wall_time_s", "policy_ms_per_call"}
+            "mujoco", "package_version", "platform", "cpu", "cpu_capability", "cores",
+            "torch_threads", "wall_time_s", "policy_ms_per_call"}
 
 
 def run(*args: str) -> None:

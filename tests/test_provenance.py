@@ -10,6 +10,19 @@ def test_collect_has_the_basics_and_the_extras():
     assert "git_sha_at_write" not in meta  # HEAD has not moved during the test
 
 
+def test_cpu_capability_is_the_kernels_aten_runs_not_the_cpus_flags():
+    """Conv trainings differ in their last bits between AVX2 and AVX-512 kernels; the row
+    must say which ran, also when ``ATEN_CPU_CAPABILITY`` forced a lower one."""
+    import os
+    import subprocess
+    import sys
+
+    code = "from paper_repro import provenance; print(provenance.collect()['cpu_capability'])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=os.environ | {"ATEN_CPU_CAPABILITY": "default"})
+    assert out.stdout.strip() == "DEFAULT"
+
+
 def test_a_moved_head_keeps_the_import_time_sha(monkeypatch):
     monkeypatch.setattr(provenance, "git_sha", lambda: "f" * 40)
     meta = provenance.collect()
