@@ -87,6 +87,12 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# columns that differ between two runs of the same code: collect()'s provenance and the timings
+VOLATILE = frozenset({"git_sha", "git_dirty", "git_sha_at_write", "package_version", "python",
+                      "torch", "mujoco", "torch_threads", "cpu", "cpu_capability", "cores",
+                      "platform", "date_utc", "wall_time_s", "step_time_s", "policy_ms_per_call"})
+
+
 def collect(**extra) -> dict:
     """Provenance dict; keyword arguments are added (and win over the defaults)."""
     import torch

@@ -20,11 +20,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from paper_repro.provenance import VOLATILE
+
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("metrics", "val", "evals")
-IGNORED = {"git_sha", "git_dirty", "package_version", "python", "torch", "mujoco",
-           "torch_threads", "cpu", "cpu_capability", "cores", "platform", "date_utc", "wall_time_s",
-           "step_time_s", "policy_ms_per_call"}
 
 
 def _at(ref: str, path: Path) -> pd.DataFrame | None:
@@ -53,8 +52,8 @@ def compare(ref: str, tasks: list[str] | None = None) -> list[tuple[str, str]]:
             if old is None:
                 missing.append(kind)
                 continue
-            kept = [c for c in new.columns if c not in IGNORED]
-            if kept != [c for c in old.columns if c not in IGNORED] or len(old) != len(new):
+            kept = [c for c in new.columns if c not in VOLATILE]
+            if kept != [c for c in old.columns if c not in VOLATILE] or len(old) != len(new):
                 differ.append(f"{kind}: columns or length")
                 continue
             cols = [c for c in kept if not old[c].fillna("").equals(new[c].fillna(""))]
