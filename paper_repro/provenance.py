@@ -87,6 +87,12 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# columns that differ between two runs of the same code: collect()'s provenance and the timings
+VOLATILE = frozenset({"git_sha", "git_dirty", "git_sha_at_write", "package_version", "python",
+                      "torch", "mujoco", "torch_threads", "cpu", "cpu_capability", "cores",
+                      "platform", "date_utc", "wall_time_s", "step_time_s", "policy_ms_per_call"})
+
+
 def collect(**extra) -> dict:
     """Provenance dict; keyword arguments are added (and win over the defaults)."""
     import torch
@@ -108,6 +114,9 @@ def collect(**extra) -> dict:
         "mujoco": mujoco_version,
         "torch_threads": torch.get_num_threads(),
         "cpu": cpu_model(),
+        # the vectorised kernels ATen dispatches to (e.g. AVX2, AVX512): conv trainings
+        # differ in their last bits between two; ATEN_CPU_CAPABILITY=avx2 forces the AVX2 ones
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "cores": os.cpu_count(),
         "platform": platform.platform(),
         "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
