@@ -5,12 +5,13 @@ verdict that follows from the interval by a rule written next to it.
     paper-repro claims --readme   # also rewrite the README's claims block
 
 Reads only the committed ``results/*.csv`` (a fresh clone suffices); missing evidence is
-``inconclusive`` with ``ours = "not run"``. Verdicts: ``reproduced``, ``not reproduced``,
-``inconclusive``, ``exceeded`` (above the claimed range); two conditions at once give
-``inconclusive``. Intervals (``paper_repro.stats``): success differences, Newcombe with one
-training seed, the hierarchical bootstrap with several (per-seed values in ``per_seed``);
-per-seed losses, ``hierarchical_mean``; loss ratios, notebook 02's bootstrap; latency,
-min..max over runs. Rules (reproduced if / not reproduced if; otherwise inconclusive):
+``inconclusive`` with ``ours = NOT_RUN`` ("not run"). Verdicts: ``reproduced``,
+``not reproduced``, ``inconclusive``, ``exceeded`` (above the claimed range); two conditions at
+once give ``inconclusive``. Intervals (``paper_repro.stats``): success differences, Newcombe
+with one training seed, the hierarchical bootstrap with several (per-seed values in
+``per_seed``); per-seed losses, ``hierarchical_mean``; loss ratios, notebook 02's bootstrap;
+latency, min..max over runs. Rules (reproduced if / not reproduced if; otherwise
+inconclusive):
 
 1. 8x speed-up: min >= 6.4x / max < 6.4x over >= 3 benchmark runs (fewer: inconclusive).
 2. matches 16-step baselines: low >= -10 pts / high < 0.
@@ -43,6 +44,8 @@ import pandas as pd
 
 from paper_repro import evidence as ev
 from paper_repro import io, provenance, stats
+
+NOT_RUN = "not run"  # ``ours`` of a row that no result stands behind
 
 REPRODUCED, NOT_REPRODUCED, INCONCLUSIVE = "reproduced", "not reproduced", "inconclusive"
 EXCEEDED = "exceeded"
@@ -89,7 +92,7 @@ def _row(claim, setting, paper, ours, low, high, verdict, rule, evidence, *, src
 
 
 def _missing(claim: str, paper: str, rule: str, table: str, setting: str = "-") -> dict:
-    return _row(claim, setting, paper, "not run", None, None, INCONCLUSIVE, rule,
+    return _row(claim, setting, paper, NOT_RUN, None, None, INCONCLUSIVE, rule,
                 f"results/{table}.csv missing")
 
 
@@ -279,7 +282,7 @@ def _multistep_success(tables: dict, claim: str, paper: str, s: pd.DataFrame) ->
                              one if len(one) else ev.select(printed, task=task, steps=1),
                              (f"MeanFlow-{k}", "MeanFlow-1"), either=False)
     if printed.empty:
-        rows.append(_row(claim, "success, the paper's printed update", paper, "not run", None,
+        rows.append(_row(claim, "success, the paper's printed update", paper, NOT_RUN, None,
                          None, INCONCLUSIVE, rule, "no meanflow rows with update=printed (or "
                          "sampler meanflow_printed) in results/success_vs_steps.csv"))
     return rows
@@ -393,7 +396,7 @@ def markdown(table: pd.DataFrame) -> str:
     in the last column; rules listed once per claim below)."""
     def interval(r):
         if pd.isna(r.ci_low):
-            return "-" if r.ours == "not run" else "point estimate"
+            return "-" if r.ours == NOT_RUN else "point estimate"
         return (f"[{100 * r.ci_low:+.0f}, {100 * r.ci_high:+.0f}]" if r.ours.endswith("pts")
                 else f"[{r.ci_low:.3g}, {r.ci_high:.3g}]")
 

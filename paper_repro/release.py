@@ -9,7 +9,9 @@
 then: ``provenance.git_sha`` keeps naming the code commit) and ``"complete"`` once every row
 comes from it. A row comes from the release when every provenance sha column it has
 (``git_sha``, ``train_git_sha``, ``eval_git_sha``, ``git_sha_at_write``; a ``;``-joined list
-in the claims table) names the release sha and every ``*git_dirty`` column is false; a
+in the claims table) names the release sha and every ``*git_dirty`` column is false (a
+claims row that reports no result, ``ours == claims.NOT_RUN``, has no training or
+evaluation to name: its empty ``train_git_sha`` / ``eval_git_sha`` is not at fault); a
 table with no sha column cannot be traced and fails as a whole. The JSON records under
 ``raw/`` (a run's ``run.json``, its films' ``film.json`` and ``videos.json``; a film's data
 without provenance, a filmstrip's ``shot.json``, by its ``film.json``) are checked by
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from paper_repro import io, provenance
+from paper_repro import claims, io, provenance
 
 RELEASE_FILE = "RELEASE.json"
 STATUSES = ("running", "complete")
@@ -92,10 +94,13 @@ def stray_rows(results: Path, sha: str) -> pd.DataFrame:
         if not shas:
             found.append((name, -1, "git_sha", "no sha column"))
             continue
+        no_result = df["ours"].eq(claims.NOT_RUN) if "ours" in df else pd.Series(False, df.index)
         for col in shas:
             # git_sha_at_write is only there when the code moved during the run
             ok = df[col].isna() if col == "git_sha_at_write" else df[col].map(
                 lambda v: isinstance(v, str) and set(v.split(";")) == {sha})
+            if col in ("train_git_sha", "eval_git_sha"):
+                ok |= no_result & df[col].isna()
             found += [(name, i, col, df.at[i, col]) for i in df.index[~ok]]
         for col in (c for c in df if c.endswith("git_dirty")):
             bad = df[col].fillna("True").str.lower() != "false"

@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from paper_repro import cli, provenance, release
+from paper_repro import claims, cli, provenance, release
 
 SHA, OTHER = "a" * 40, "b" * 40
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -37,8 +37,10 @@ def test_another_sha_a_dirty_tree_a_moved_head_and_no_sha_are_each_found(tmp_pat
     rates.loc[0, "train_git_dirty"] = True  # trained on a dirty tree
     rates["git_sha_at_write"] = [None, OTHER]  # the code moved during the run
     rates.to_csv(results / "success_rates.csv", index=False)
-    pd.DataFrame({"claim": ["c"], "train_git_sha": [f"{SHA};{OTHER}"], "git_sha": [SHA],
-                  "git_dirty": [False]}).to_csv(results / "claims.csv", index=False)
+    # a claims row with a result must name its training; one without ("not run") cannot
+    pd.DataFrame({"claim": ["c", "d", "e"], "ours": ["+3 pts", "+1 pts", claims.NOT_RUN],
+                  "train_git_sha": [f"{SHA};{OTHER}", None, None], "git_sha": [SHA] * 3,
+                  "git_dirty": [False] * 3}).to_csv(results / "claims.csv", index=False)
     pd.DataFrame({"x": [1]}).to_csv(results / "raw" / "lift" / "untraced.csv", index=False)
     stray = release.stray_rows(results, SHA)
     got = set(stray[["table", "row", "column"]].itertuples(index=False, name=None))
@@ -46,6 +48,7 @@ def test_another_sha_a_dirty_tree_a_moved_head_and_no_sha_are_each_found(tmp_pat
                    ("success_rates.csv", 0, "train_git_dirty"),
                    ("success_rates.csv", 1, "git_sha_at_write"),
                    ("claims.csv", 0, "train_git_sha"),
+                   ("claims.csv", 1, "train_git_sha"),
                    ("raw/lift/untraced.csv", -1, "git_sha")}
 
 
