@@ -333,6 +333,18 @@ def test_erratum_success_and_validation_rules(tmp_path, printed, correct, val, v
     assert [r["verdict"] for r in rows if r["ours"] != "not run"] == [verdict, verdict]
 
 
+
+def test_erratum_validation_without_a_standard_error_is_a_point_estimate(tmp_path):
+    """One held-out episode (the smoke profile) leaves val_loss_se NaN: no interval, so the
+    row is the per-seed mean log ratio, inconclusive, with a note (not a crash)."""
+    loss = pd.DataFrame([dict(task="t", alpha=0.15, refine=r, seed=s, val_loss=v * (1 + s),
+                              val_loss_se=float("nan"))
+                         for s in (0, 1) for r, v in (("printed", 2.0), ("reflow", 1.0))])
+    (row,) = claims.erratum(_tables(tmp_path, alpha_ablation_val=loss))[-1:]
+    assert (row["setting"], row["ours"], row["verdict"]) == (
+        "t: validation loss at alpha 0.15", "2.00x", INC)
+    assert row["ci_low"] is None and "standard error" in row["note"]
+
 def test_provenance_columns(tmp_path):
     s = pd.concat([_hyb_vs_dp("a", 300, 300, n=400), _hyb_vs_dp("b", 300, 300, n=400)])
     s = s.assign(profile="full", git_sha="notebook", git_dirty=False)

@@ -1,9 +1,10 @@
 """Every notebook runs top to bottom in the smoke profile and writes its outputs.
 
-Outputs go to a temporary directory (``--out``), never over the committed full-profile
-figures and results: the run leaves every tracked file unchanged (and the default output
-root of the smoke profile is the git-ignored ``out/smoke/``, ``tests/test_cli.py``). The
-executed copies record the parameters they ran with.
+Outputs go to one temporary directory (``--out``), shared as ``make repro PROFILE=smoke``
+shares ``out/smoke/``, never over the committed full-profile figures and results: the run
+leaves every tracked file unchanged (and the default output root of the smoke profile is
+the git-ignored ``out/smoke/``, ``tests/test_cli.py``). The executed copies record the
+parameters they ran with, and the claims table builds from what they wrote.
 """
 
 import hashlib
@@ -60,29 +61,46 @@ def _tracked_files_unchanged():
     assert not changed, f"a smoke notebook run changed tracked files: {changed}"
 
 
+@pytest.fixture(scope="module")
+def out(tmp_path_factory) -> Path:
+    """The output root every notebook of this module writes to."""
+    return tmp_path_factory.mktemp("smoke")
+
+
 @pytest.mark.parametrize("nb", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_in_smoke_profile(nb, tmp_path):
+def test_notebook_runs_in_smoke_profile(nb, out):
     proc = subprocess.run(
         [sys.executable, str(ROOT / "notebooks" / "run.py"), "--profile", "smoke",
-         "--only", nb.name[:2], "--out", str(tmp_path)],
+         "--only", nb.name[:2], "--out", str(out)],
         capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for rel in EXPECTED.get(nb.name[:2], []):
-        assert (tmp_path / rel).exists(), f"{nb.name} did not write {rel}"
-    for png in (tmp_path / "figures").glob("*.png"):
+        assert (out / rel).exists(), f"{nb.name} did not write {rel}"
+    for png in (out / "figures").glob("*.png"):
         meta = json.loads(png.with_suffix(".json").read_text())
         assert meta["profile"] == "smoke" and meta["git_sha"]
-    executed = nbformat.read(tmp_path / "runs" / "notebooks" / nb.name, as_version=4)
+    executed = nbformat.read(out / "runs" / "notebooks" / nb.name, as_version=4)
     record = executed.metadata["paper_repro"]
     assert record["parameters"] == {"PROFILE": "smoke", "RECOMPUTE": False,
-                                    "OUT_ROOT": str(tmp_path.resolve()), "CACHE_ROOT": None}
+                                    "OUT_ROOT": str(out.resolve()), "CACHE_ROOT": None}
     assert record["git_sha"] and record["cells"] and record["duration_s"] > 0
     injected = [c for c in executed.cells if "injected-parameters" in c.metadata.get("tags", [])]
     assert len(injected) == 1 and "PROFILE = 'smoke'" in injected[0].source
     assert f"[smoke {nb.stem}] cell" in proc.stdout  # per-cell progress
     import pandas as pd  # its wall time, as a stage_times row
 
-    times = pd.read_csv(tmp_path / "results" / "stage_times_smoke.csv")
+    times = pd.read_csv(out / "results" / "stage_times_smoke.csv")
     row = times[(times["stage"] == "notebooks") & (times["phase"] == nb.stem)]
     assert len(row) == 1 and row["finished"].item() == 1 and row["wall_s"].item() > 0
     assert abs(row["wall_s"].item() - record["duration_s"]) < 30
+
+
+def test_claims_build_from_the_smoke_outputs(out):
+    """``make repro``'s last step, ``paper-repro claims``, on the notebooks' smoke outputs
+    (one held-out episode, two seeds: degenerate intervals must not crash it)."""
+    from paper_repro import claims
+
+    table = claims.build(out / "results")
+    assert len(table) and set(table["verdict"]) <= {
+        claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED}
+    assert claims.markdown(table).startswith("|")
