@@ -338,18 +338,18 @@ def _erratum_val(claim, paper, val: pd.DataFrame) -> list[dict]:
         p, c = (d[d["refine"] == r].groupby("seed")[["val_loss", "val_loss_se"]].mean()
                 for r in ("printed", "reflow"))
         log = np.log(p["val_loss"] / c["val_loss"]).dropna()
-        rel = np.hypot(p["val_loss_se"] / p["val_loss"], c["val_loss_se"] / c["val_loss"])
         if log.empty:
             continue
+        se = np.hypot(p["val_loss_se"] / p["val_loss"], c["val_loss_se"] / c["val_loss"])[log.index]
         per_seed = ev.per_seed(log.items(), lambda x: f"{math.exp(x):.2f}x")
         evidence, setting = "results/alpha_ablation_val.csv (notebook 03)", (
             f"{task}: validation loss at alpha 0.15")
-        if rel[log.index].isna().any():  # a single held-out episode has no standard error
+        if se.isna().any():  # a single held-out episode has no standard error
             rows.append(_row(claim, setting, paper, f"{math.exp(log.mean()):.2f}x", None, None,
                              INCONCLUSIVE, rule, evidence, src=d, per_seed=per_seed,
                              note="no standard error (one held-out episode): no interval"))
             continue
-        m, lo, hi = (math.exp(x) for x in stats.hierarchical_mean(log, rel[log.index]))
+        m, lo, hi = (math.exp(x) for x in stats.hierarchical_mean(log, se))
         rows.append(_row(claim, setting, paper, f"{m:.2f}x", lo, hi, _decide(lo > 1, hi < 1),
                          rule, evidence, src=d, per_seed=per_seed))
     return rows
