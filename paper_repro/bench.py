@@ -54,14 +54,14 @@ def example_obs(policy: Policy, batch_size: int) -> dict[str, torch.Tensor]:
 
 
 def cases(policies: list[Policy], step_counts: tuple[int, ...]) -> list[tuple[Policy, str, int]]:
-    """Every ``(policy, sampler, steps)`` to time: each non-ablation sampler of the policy's
-    objective at every step count its ``SamplerSpec`` allows (a sampler without steps once,
-    at its default)."""
+    """Every ``(policy, sampler, steps)`` to time: each sampler of the policy's objective
+    (less ablations and same-cost variants) at every step count its ``SamplerSpec`` allows
+    (a sampler without steps once, at its default)."""
     out = []
     for policy in policies:
         for name in losses.OBJECTIVES[policy.objective].samplers:
             spec = samplers.spec(name)
-            if spec.ablation:
+            if spec.ablation or spec.variant_of:
                 continue
             counts = step_counts if spec.takes_steps else (spec.default_steps,)
             out += [(policy, name, k) for k in counts if spec.allows(k)]

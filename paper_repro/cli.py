@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "repro": ("pipeline", "run the reproduction stage by stage (cached)"),
     "claims": ("claims", "build the claims table from results/"),
     "release": ("release", "start, check or finish the release run (results/RELEASE.json)"),
+    "study": ("study", "the training study: budget curves and equal tuning trials (issue 39)"),
     "config": ("cli", "list the config fields that --set accepts (type, default, doc)"),
     "gallery": ("viz.video", "film one scripted-expert episode per task (GIF + JSON provenance)"),
     "viz-rollout": ("viz.rerun", "record one policy rollout to a .rrd file"),

@@ -66,6 +66,9 @@ def _tuple(cfg, name: str, item_type: type) -> None:
     object.__setattr__(cfg, name, tuple(item_type(v) for v in value))
 
 
+LR_SCHEDULES = ("cosine", "constant")
+
+
 def _tasks() -> tuple[str, ...]:
     from paper_repro import envs  # imports MuJoCo; only when a config is validated
 
@@ -89,6 +92,8 @@ class NetConfig:
         kernel_size: U-Net convolution kernel.
         n_groups: U-Net GroupNorm groups (must divide every entry of ``down_dims``).
         time_dim: width of each sinusoidal time embedding (even).
+        time_scale: the embeddings see ``time_scale * t``: ``nets.TIME_SCALE`` (100, Diffusion
+            Policy's integer steps) or MP1's raw ``t`` (1).
     """
 
     kind: str = "mlp"
@@ -98,6 +103,7 @@ class NetConfig:
     kernel_size: int = 5
     n_groups: int = 8
     time_dim: int = 64
+    time_scale: float = nets.TIME_SCALE
 
     def __post_init__(self):
         _choice("net.kind", self.kind, ("mlp", "unet1d"))
@@ -114,15 +120,17 @@ class NetConfig:
         _int("net.time_dim", self.time_dim, 2)
         if self.time_dim % 2:
             raise ValueError(f"net.time_dim must be even, got {self.time_dim}")
+        _float("net.time_scale", self.time_scale, 0.0, 1e4, low_open=True)
 
     def build(self, action_dim: int, horizon: int, cond_dim: int):
         """The network for ``(B, horizon, action_dim)`` chunks and ``(B, cond_dim)`` cond."""
         if self.kind == "mlp":
             return nets.ResidualMLP([horizon, action_dim], cond_dim, width=self.width,
-                                    depth=self.depth, time_dim=self.time_dim)
+                                    depth=self.depth, time_dim=self.time_dim,
+                                    time_scale=self.time_scale)
         return nets.ConditionalUnet1D(action_dim, cond_dim, down_dims=self.down_dims,
                                       time_dim=self.time_dim, kernel_size=self.kernel_size,
-                                      n_groups=self.n_groups)
+                                      n_groups=self.n_groups, time_scale=self.time_scale)
 
 
 # --------------------------------------------------------------------------- training
@@ -135,13 +143,18 @@ class TrainConfig:
     Optimiser and EMA defaults are Diffusion Policy's (AdamW lr 1e-4, betas (0.95, 0.999),
     weight decay 1e-6, cosine schedule with 500 warmup steps, EMA power 0.75 capped at
     0.9999); the warmup actually used is ``min(warmup_steps, steps // 10)`` so short runs do
-    not spend most of their steps warming up.
+    not spend most of their steps warming up. ``lr_schedule="constant"`` (the reference
+    MeanFlow's) holds the peak after the warmup, so the EMA weights saved along one run
+    (``policy_snapshots``) are each a valid run of a shorter budget.
 
     Attributes:
         task: the environment the data comes from (a name of ``envs.TASKS``); recorded in
             ``run.json`` so evaluation knows where to roll the policy out.
         dataset: robomimic-layout HDF5 file (``paper-repro demos``).
         objective: a key of ``losses.OBJECTIVES``.
+        loss: fields of the objective's recipe, ``losses.OBJECTIVES[objective].options``
+            (e.g. ``{"ratio_r_neq_t": 0.5, "adaptive_p": 0.5}`` for MeanFlow); ``{}`` for its
+            defaults.
         seed: seeds the initialisation, the data order and every random draw of the loss.
         obs_keys: observation keys to condition on; ``()`` takes every key of the dataset.
         obs_exclude: keys left out when ``obs_keys`` is ``()`` (e.g. ``["agentview_image"]``
@@ -164,6 +177,8 @@ class TrainConfig:
         batch_size: global batch (split evenly across DDP processes).
         train_steps: optimiser steps.
         lr: peak learning rate.
+        lr_schedule: ``"cosine"`` (warmup, then half a cosine to 0 at ``train_steps``) or
+            ``"constant"`` (warmup, then ``lr``).
         betas: AdamW betas.
         weight_decay: AdamW (decoupled) weight decay.
         warmup_steps: linear warmup before the cosine decay (see above).
@@ -175,11 +190,14 @@ class TrainConfig:
             step is always validated).
         val_windows: held-out windows used for the validation loss (evenly spaced).
         ckpt_every: steps between resumable checkpoints.
+        policy_snapshots: steps (below ``train_steps``) at which the EMA policy is also saved,
+            as ``snapshots/step<k>/`` (``Policy.save``): the budget points of one run.
     """
 
     task: str = "lift"
     dataset: str = "data/lift.hdf5"
     objective: str = "meanflow"
+    loss: dict = dataclasses.field(default_factory=dict)
     seed: int = 0
     obs_keys: tuple[str, ...] = ()
     obs_exclude: tuple[str, ...] = ()
@@ -195,6 +213,7 @@ class TrainConfig:
     batch_size: int = 256
     train_steps: int = 5000
     lr: float = 1e-4
+    lr_schedule: str = "cosine"
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     warmup_steps: int = 500
@@ -205,8 +224,9 @@ class TrainConfig:
     val_every: int = 500
     val_windows: int = 256
     ckpt_every: int = 500
+    policy_snapshots: tuple[int, ...] = ()
 
-    def __hash__(self):  # image_encoder is a dict
+    def __hash__(self):  # image_encoder and loss are dicts
         return hash(json.dumps(to_dict(self), sort_keys=True))
 
     def __post_init__(self):
@@ -214,6 +234,11 @@ class TrainConfig:
         if not isinstance(self.dataset, str) or not self.dataset:
             raise ValueError(f"dataset must be a file path, got {self.dataset!r}")
         _choice("objective", self.objective, losses.OBJECTIVES)
+        if not isinstance(self.loss, Mapping):
+            raise TypeError(f"loss must be a mapping of {self.objective}'s recipe fields, "
+                            f"got {self.loss!r}")
+        object.__setattr__(self, "loss", dict(self.loss))
+        losses.objective_options(self.objective, self.loss)  # validates every field
         _int("seed", self.seed, 0)
         _tuple(self, "obs_keys", str)
         _tuple(self, "obs_exclude", str)
@@ -257,6 +282,7 @@ class TrainConfig:
         _int("batch_size", self.batch_size, 1)
         _int("train_steps", self.train_steps, 1)
         _float("lr", self.lr, 0.0, 1.0, low_open=True)
+        _choice("lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _tuple(self, "betas", float)
         if len(self.betas) != 2:
             raise ValueError(f"betas must be two numbers, got {self.betas}")
@@ -274,6 +300,16 @@ class TrainConfig:
                              f"log_every={self.log_every}")
         _int("val_windows", self.val_windows, 1)
         _int("ckpt_every", self.ckpt_every, 1)
+        _tuple(self, "policy_snapshots", int)
+        snaps = self.policy_snapshots
+        if list(snaps) != sorted(set(snaps)) or any(not 1 <= k < self.train_steps for k in snaps):
+            raise ValueError(f"policy_snapshots must be increasing steps in [1, train_steps="
+                             f"{self.train_steps}), got {list(snaps)}")
+
+    @property
+    def options(self):
+        """The objective's validated recipe (``losses.OBJECTIVES[objective].options``)."""
+        return losses.objective_options(self.objective, self.loss)
 
     @property
     def warmup(self) -> int:
@@ -438,6 +474,24 @@ BENCH: dict[str, BenchConfig] = {
 def to_dict(cfg) -> dict[str, Any]:
     """JSON-able dict of a config (nested configs as dicts, tuples as lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+# Training fields added after the first release (e7a352a) with the values that reproduce it. A
+# config at these values is keyed (run.json's ``config``, ``raw.train_key``) without them, so
+# the committed runs of that release stay the runs of today's defaults.
+LATER_TRAIN_FIELDS = {"loss": {}, "lr_schedule": "cosine", "policy_snapshots": []}
+LATER_NET_FIELDS = {"time_scale": nets.TIME_SCALE}
+
+
+def key_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """``to_dict(cfg)`` less the ``LATER_*_FIELDS`` that hold their release-1 value: the
+    dict a run is keyed and recorded under."""
+    data = to_dict(cfg)
+    for fields, target in ((LATER_TRAIN_FIELDS, data), (LATER_NET_FIELDS, data["net"])):
+        for name, value in fields.items():
+            if target.get(name) == value:
+                target.pop(name)
+    return data
 
 
 def from_dict(cls, data: Mapping[str, Any]):

@@ -11,7 +11,8 @@ Shapes (``B`` batch, ``H`` horizon, ``Da`` action dimension, ``Dc`` condition di
 
 Both networks embed ``t`` and the interval ``t - r`` separately with sinusoidal features of
 ``TIME_SCALE * t`` and condition every block by FiLM on ``[emb(t), emb(t - r), cond]``.
-``TIME_SCALE = 100`` makes ``emb(k / 100)`` exactly Diffusion Policy's embedding of the
+``TIME_SCALE = 100`` (the default ``time_scale``; MP1 feeds the raw ``t``, ``time_scale = 1``)
+makes ``emb(k / 100)`` exactly Diffusion Policy's embedding of the
 integer step ``k`` (a raw ``t`` in ``[0, 1]`` fed into an embedding built for integer steps
 would be nearly constant). A larger scale resolves ``t`` more finely but inflates ``d_t u``
 in the MeanFlow target: on the 2-D toy, ``TIME_SCALE = 1000`` let the target's MSE grow to
@@ -110,26 +111,29 @@ def _jvp(module: nn.Module, x: torch.Tensor, dx: torch.Tensor):
 
 
 class SinusoidalTimeEmbedding(nn.Module):
-    """``t (B,) -> (B, dim)``: sin/cos features of ``TIME_SCALE * t``, then a 2-layer MLP."""
+    """``t (B,) -> (B, dim)``: sin/cos features of ``scale * t``, then a 2-layer MLP."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, scale: float = TIME_SCALE):
         super().__init__()
         if dim % 2:
             raise ValueError(f"time embedding dim must be even, got {dim}")
+        if not scale > 0:
+            raise ValueError(f"time embedding scale must be > 0, got {scale}")
+        self.scale = float(scale)
         half = dim // 2
         freqs = torch.exp(-math.log(10000.0) * torch.arange(half) / max(half - 1, 1))
         self.register_buffer("freqs", freqs, persistent=False)
         self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        arg = (TIME_SCALE * t)[:, None] * self.freqs[None, :]
+        arg = (self.scale * t)[:, None] * self.freqs[None, :]
         return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1))
 
     def jvp(self, t: torch.Tensor, dt: torch.Tensor):
-        """``(emb(t), J dt)``, each ``(B, dim)``: with ``a = TIME_SCALE t freqs``,
-        ``d[sin a, cos a] = [cos a, -sin a] TIME_SCALE freqs dt``, then the MLP's rule."""
-        arg = (TIME_SCALE * t)[:, None] * self.freqs[None, :]
-        darg = (TIME_SCALE * dt)[:, None] * self.freqs[None, :]
+        """``(emb(t), J dt)``, each ``(B, dim)``: with ``a = scale t freqs``,
+        ``d[sin a, cos a] = [cos a, -sin a] scale freqs dt``, then the MLP's rule."""
+        arg = (self.scale * t)[:, None] * self.freqs[None, :]
+        darg = (self.scale * dt)[:, None] * self.freqs[None, :]
         sin, cos = arg.sin(), arg.cos()
         return _jvp(self.mlp, torch.cat([sin, cos], dim=-1),
                     torch.cat([cos * darg, -sin * darg], dim=-1))
@@ -174,14 +178,18 @@ class ConditionalResidualBlock1D(nn.Module):
 
 
 class _TimeCondNet(nn.Module):
-    """Shared part: embeddings of ``t`` and ``t - r`` concatenated with ``cond``."""
+    """Shared part: embeddings of ``t`` and ``t - r`` concatenated with ``cond``.
 
-    def __init__(self, cond_dim: int, time_dim: int):
+    ``config`` records ``time_scale`` only when it is not ``TIME_SCALE``, so the saved
+    configs of networks at the default are those of networks made before the option."""
+
+    def __init__(self, cond_dim: int, time_dim: int, time_scale: float = TIME_SCALE):
         super().__init__()
         self.cond_dim = cond_dim
-        self.emb_t = SinusoidalTimeEmbedding(time_dim)
-        self.emb_d = SinusoidalTimeEmbedding(time_dim)
+        self.emb_t = SinusoidalTimeEmbedding(time_dim, time_scale)
+        self.emb_d = SinusoidalTimeEmbedding(time_dim, time_scale)
         self.emb_dim = 2 * time_dim + cond_dim
+        self._scale = {} if time_scale == TIME_SCALE else {"time_scale": float(time_scale)}
 
     def embed(self, r: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None) -> torch.Tensor:
         parts = [self.emb_t(t), self.emb_d(t - r)]
@@ -214,15 +222,17 @@ class ConditionalUnet1D(_TimeCondNet):
             ``H`` must be divisible by ``2 ** (len(down_dims) - 1)``.
         time_dim: width of each time embedding.
         kernel_size, n_groups: conv kernel and GroupNorm groups.
+        time_scale: the embeddings see ``time_scale * t`` (``TIME_SCALE`` or MP1's 1).
     """
 
     def __init__(self, action_dim: int, cond_dim: int = 0, down_dims=(64, 128, 256),
-                 time_dim: int = 64, kernel_size: int = 5, n_groups: int = 8):
-        super().__init__(cond_dim, time_dim)
+                 time_dim: int = 64, kernel_size: int = 5, n_groups: int = 8,
+                 time_scale: float = TIME_SCALE):
+        super().__init__(cond_dim, time_dim, time_scale)
         down_dims = tuple(int(d) for d in down_dims)
         self.config = dict(kind="unet1d", action_dim=action_dim, cond_dim=cond_dim,
                            down_dims=list(down_dims), time_dim=time_dim,
-                           kernel_size=kernel_size, n_groups=n_groups)
+                           kernel_size=kernel_size, n_groups=n_groups) | self._scale
         self.levels = len(down_dims)
         dims = (action_dim, *down_dims)
         block = lambda a, b: ConditionalResidualBlock1D(  # noqa: E731
@@ -294,11 +304,11 @@ class ResidualMLP(_TimeCondNet):
     """
 
     def __init__(self, shape, cond_dim: int = 0, width: int = 256, depth: int = 4,
-                 time_dim: int = 64):
-        super().__init__(cond_dim, time_dim)
+                 time_dim: int = 64, time_scale: float = TIME_SCALE):
+        super().__init__(cond_dim, time_dim, time_scale)
         shape = [int(s) for s in (shape if isinstance(shape, list | tuple) else [shape])]
         self.config = dict(kind="mlp", shape=shape, cond_dim=cond_dim, width=width, depth=depth,
-                           time_dim=time_dim)
+                           time_dim=time_dim) | self._scale
         self.shape = tuple(shape)
         n = math.prod(shape)
         self.inp = nn.Linear(n, width)

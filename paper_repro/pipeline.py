@@ -396,15 +396,19 @@ def _init_worker() -> None:
 
 
 def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int = 1,
-             progress: bool = True, recompute: bool = False, on_done=None) -> None:
+             progress: bool = True, recompute: bool = False, on_done=None,
+             work=None) -> None:
     """Run independent ``repro`` jobs of one ``kind`` on ``workers`` processes (spawned, one
-    torch thread each; ``workers = 1``: in this process). Prints one line per finished job
+    torch thread each; ``workers = 1``: in this process): ``work(profile, kind, job,
+    recompute) -> seconds``, a module-level function (default ``_do_job``; the training
+    study passes its own). Prints one line per finished job
     to stderr (headless-safe), then calls ``on_done(job)`` in this process; the first
     failure cancels the jobs not started and raises (after the running jobs end; an
     interrupt, Ctrl-C or ``SIGTERM`` under ``sigterm_as_interrupt``, stops them at once:
     what they finished stays cached, a training resumes from its last checkpoint)."""
     if not jobs:
         return
+    work = work or _do_job
     t0 = time.perf_counter()
 
     def done(i: int, job: tuple, seconds: float) -> None:
@@ -416,7 +420,7 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
 
     if workers == 1 or len(jobs) == 1:
         for i, job in enumerate(jobs, 1):
-            done(i, job, _do_job(profile, kind, job, recompute))
+            done(i, job, work(profile, kind, job, recompute))
         return
     for job in jobs:  # recompute: delete each target once, here; workers only rebuild
         for path in _target(profile, kind, job):
@@ -425,7 +429,7 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
                              initializer=_init_worker) as pool:
-        futures = {pool.submit(_do_job, profile.to_dict(), kind, job): job for job in jobs}
+        futures = {pool.submit(work, profile.to_dict(), kind, job): job for job in jobs}
         try:
             for i, future in enumerate(as_completed(futures), 1):
                 done(i, futures[future], future.result())

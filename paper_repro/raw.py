@@ -75,7 +75,7 @@ def train_key(profile: str | ReproProfile, task: str, objective: str, seed: int)
     """16 hex of what the run's weights depend on: its ``TrainConfig`` (less the machine's
     ``dataset`` path), the task's demo count, observations and knobs, the frozen encoder."""
     profile = get_profile(profile)
-    config = cfgs.to_dict(repro.train_config(profile, task, objective, seed))
+    config = cfgs.key_dict(repro.train_config(profile, task, objective, seed))
     config.pop("dataset")
     encoder = profile.real_encoder.to_dict() if profile.uses_encoder(task) else None
     key = {"train": config, "demos": profile.demos_of(task), "obs": profile.obs_of(task),

@@ -18,8 +18,9 @@ without provenance, a filmstrip's ``shot.json``, by its ``film.json``) are check
 their provenance the same way, and a run's training log (``seed<k>.metrics.csv.gz``, which
 has no sha column) by its ``run.json``, which must be there. The design logs (``HISTORY``:
 the calibration attempts, and the probe of the pretrained encoder that Table 1 tried before
-its end-to-end CNN) keep every row at the commit that made it, so they are not checked: they
-record how the knobs and the design were chosen, before the release.
+its end-to-end CNN; the training study's ``budget`` and ``tuning`` tables and its evidence under
+``raw/study/``) keep every row at the commit that made it, so they are not checked: they
+record how the knobs, the recipes and the design were chosen, before the release.
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ from paper_repro import claims, io, provenance
 
 RELEASE_FILE = "RELEASE.json"
 STATUSES = ("running", "complete")
-HISTORY = ("calibration", "calibration_failures", "calibration_privileged", "encoder_probe")
+HISTORY = ("calibration", "calibration_failures", "calibration_privileged", "encoder_probe",
+           "budget", "tuning")
+HISTORY_DIRS = ("raw/study",)  # the training study's evidence (``study``), a design log too
 SHA_COLUMNS = ("git_sha", "train_git_sha", "eval_git_sha", "git_sha_at_write")
 
 
@@ -61,11 +64,16 @@ def read(results: Path) -> dict | None:
 LOG_SUFFIX = ".metrics.csv.gz"  # a run's training log (raw.METRICS): traced by its run.json
 
 
+def _in_history_dir(path: Path, results: Path) -> bool:
+    rel = path.relative_to(results).as_posix()
+    return any(rel.startswith(d + "/") for d in HISTORY_DIRS)
+
+
 def _tables(results: Path):
     """``(name, frame)`` of every CSV under ``results`` (``raw/``'s gzipped ones included)
     but ``HISTORY`` and the runs' training logs."""
     paths = [p for pattern in ("*.csv", "*.csv.gz") for p in Path(results).rglob(pattern)]
-    for path in sorted(paths):
+    for path in sorted(p for p in paths if not _in_history_dir(p, results)):
         if path.name.split(".")[0] not in HISTORY and not path.name.endswith(LOG_SUFFIX):
             yield path.relative_to(results).as_posix(), pd.read_csv(path, dtype=str)
 
@@ -74,13 +82,14 @@ def _records(results: Path):
     """``(name, provenance)`` of every JSON record under ``results/raw/`` and, as
     ``(name, None)``, every training log without its run's ``run.json``."""
     raw = Path(results) / "raw"
-    for path in sorted(raw.rglob("*.json")):
+    for path in sorted(p for p in raw.rglob("*.json") if not _in_history_dir(p, results)):
         record = json.loads(path.read_text())
         if "git_sha" not in record.get("provenance", record) and (
                 path.with_name("film.json").is_file()):
             continue  # a film's data (a filmstrip's shot.json): traced by its film.json
         yield path.relative_to(results).as_posix(), record.get("provenance", record)
-    for path in sorted(raw.rglob("*" + LOG_SUFFIX)):
+    logs = (p for p in raw.rglob("*" + LOG_SUFFIX) if not _in_history_dir(p, results))
+    for path in sorted(logs):
         if not path.with_name(path.name.removesuffix(LOG_SUFFIX) + ".run.json").is_file():
             yield path.relative_to(results).as_posix(), None
 

@@ -21,7 +21,11 @@ returns a tensor shaped like ``z1``. All run under ``torch.inference_mode()``.
   with ``DDPM_TRAIN_STEPS = 100`` steps of the ``squaredcos_cap_v2`` schedule, as Diffusion
   Policy; numerically the same as diffusers' ``DDIMScheduler(num_train_timesteps=100,
   beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-  steps_offset=0, prediction_type="epsilon")``. The network is called at ``r = t = k / 100``.
+  steps_offset=0, prediction_type="epsilon")`` with its default ``timestep_spacing="leading"``
+  (Diffusion Policy's: DDIM-2 starts at ``k = 50``, ``abar = 0.48``, not from pure noise).
+  The network is called at ``r = t = k / 100``.
+- ``ddim_trailing(steps=K)``: the same with diffusers' ``timestep_spacing="trailing"``
+  (Lin et al. 2024: the first step at ``k = 99``, pure noise).
 
 With ``return_intermediates=True`` every sampler returns ``(x, states)``: ``states`` an
 ordered dict ``label -> z`` of the intermediate states (HybridFlow's ``x_coarse``,
@@ -248,13 +252,31 @@ def _hybridflow(net, z1, cond, alpha, refine, return_intermediates):
     return _out(x_final, states, return_intermediates)
 
 
+DDIM_SPACINGS = ("leading", "trailing")
+
+
+def ddim_timesteps(steps: int, spacing: str = "leading") -> list[tuple[int, int]]:
+    """``[(k, k_prev), ...]`` of a ``steps``-step DDIM on ``DDPM_TRAIN_STEPS = N`` training
+    steps, as diffusers' ``DDIMScheduler``: ``"leading"`` ``k_i = i (N // K)``,
+    ``i = K-1 .. 0``; ``"trailing"`` ``k_i = round(N - i N / K) - 1``, ``i = 0 .. K-1``;
+    both with ``k_prev = k - N // K`` (negative: the clean sample, ``abar_prev = 1``)."""
+    n = DDPM_TRAIN_STEPS
+    if spacing == "leading":
+        ks = [i * (n // steps) for i in reversed(range(steps))]
+    elif spacing == "trailing":
+        ks = [int(round(n - i * n / steps)) - 1 for i in range(steps)]
+    else:
+        raise ValueError(f"unknown DDIM spacing {spacing!r}; known: {', '.join(DDIM_SPACINGS)}")
+    return [(k, k - n // steps) for k in ks]
+
+
 @torch.inference_mode()
 def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
          return_intermediates: bool = False):
     """Deterministic DDIM with diffusers' "leading" timestep spacing.
 
-    Timesteps ``k_i = i * (100 // K)`` for ``i = K-1 .. 0``; with ``abar`` the cumulative
-    alphas and ``abar_prev = 1`` past the last step:
+    Timesteps ``k_i = i * (100 // K)`` for ``i = K-1 .. 0`` (``ddim_timesteps``); with
+    ``abar`` the cumulative alphas and ``abar_prev = 1`` past the last step:
     ``x0 = (z - sqrt(1 - abar_k) eps) / sqrt(abar_k)`` (clipped to [-1, 1]),
     ``z <- sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps``.
     """
@@ -262,22 +284,29 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
     return _ddim(net, z1, cond, steps, clip_sample, return_intermediates)
 
 
-def _ddim(net, z1, cond, steps, clip_sample, return_intermediates):
-    steps = SAMPLERS["ddim"].check_steps(steps)
+@torch.inference_mode()
+def ddim_trailing(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
+                  return_intermediates: bool = False):
+    """``ddim`` with diffusers' "trailing" spacing, ``k_i = round(100 - i 100 / K) - 1``."""
+    _check_inputs(z1, cond)
+    return _ddim(net, z1, cond, steps, clip_sample, return_intermediates, "trailing")
+
+
+def _ddim(net, z1, cond, steps, clip_sample, return_intermediates, spacing="leading"):
+    name = "ddim" if spacing == "leading" else "ddim_trailing"
+    steps = SAMPLERS[name].check_steps(steps)
     abar = _abar()
-    ratio = DDPM_TRAIN_STEPS // steps
     z, states = z1, {}
-    for i in reversed(range(steps)):
-        k = i * ratio
+    for k, k_prev in ddim_timesteps(steps, spacing):
         a_t = abar[k]
-        a_prev = abar[k - ratio] if k - ratio >= 0 else 1.0
+        a_prev = abar[k_prev] if k_prev >= 0 else 1.0
         eps = _call(net, z, k / DDPM_TRAIN_STEPS, k / DDPM_TRAIN_STEPS, cond)
         x0 = (z - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)
         if clip_sample:
             x0 = x0.clamp(-1.0, 1.0)
         z = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
-        states[f"k={k}->{max(k - ratio, -1)}"] = z  # -1: the clean sample
-    return _out(_finite(z, "ddim"), states, return_intermediates)
+        states[f"k={k}->{max(k_prev, -1)}"] = z  # -1: the clean sample
+    return _out(_finite(z, name), states, return_intermediates)
 
 
 # ------------------------------------------------------------------------------ registry
@@ -294,6 +323,8 @@ class SamplerSpec:
         power_of_two: whether the step count must be a power of two (shortcut's dyadic grid).
         ablation: a variant kept to test a claim (the paper's printed equations), left out
             of the latency benchmark.
+        variant_of: the sampler this one costs the same as, call for call (another timestep
+            spacing); also left out of the latency benchmark.
     """
 
     fn: Callable
@@ -303,6 +334,7 @@ class SamplerSpec:
     max_steps: int | None = None
     power_of_two: bool = False
     ablation: bool = False
+    variant_of: str | None = None
 
     def allows(self, steps) -> bool:
         """Whether ``steps`` is a valid step count of this sampler."""
@@ -329,6 +361,8 @@ SAMPLERS: dict[str, SamplerSpec] = {
     "hybridflow": SamplerSpec(hybridflow, lambda k: 2, 2, takes_steps=False),
     "euler": SamplerSpec(euler, lambda k: k, 16),
     "ddim": SamplerSpec(ddim, lambda k: k, 16, max_steps=DDPM_TRAIN_STEPS),
+    "ddim_trailing": SamplerSpec(ddim_trailing, lambda k: k, 16, max_steps=DDPM_TRAIN_STEPS,
+                                 variant_of="ddim"),
     "shortcut": SamplerSpec(shortcut, lambda k: k, 4, max_steps=SHORTCUT_MAX_STEPS,
                             power_of_two=True),
 }
@@ -374,8 +408,9 @@ def _sample(name: str, net, z1, cond, steps: int | None, alpha: float, refine: s
     steps = spec(name).default_steps if steps is None else steps
     if name == "hybridflow":
         return _hybridflow(net, z1, cond, alpha, refine, return_intermediates)
-    if name == "ddim":
-        return _ddim(net, z1, cond, steps, True, return_intermediates)
+    if name in ("ddim", "ddim_trailing"):
+        return _ddim(net, z1, cond, steps, True, return_intermediates,
+                     "leading" if name == "ddim" else "trailing")
     core = _CORES.get(name)
     if core is None:  # a sampler without a private core: its validated entry point
         return sample(name, net, z1, cond, steps, alpha, refine, return_intermediates)

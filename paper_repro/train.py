@@ -1,4 +1,5 @@
-"""Training: AdamW, cosine schedule with warmup, EMA, sampled validation loss, exact resume, DDP.
+"""Training: AdamW, cosine or constant schedule with warmup, EMA, sampled validation loss,
+exact resume, DDP.
 
     paper-repro train --dataset data/lift.hdf5 --objective meanflow --out runs/lift/meanflow/0
     python -m paper_repro.train ...                         # the same command line
@@ -13,6 +14,8 @@
                    ``val_<sampler>_<steps>``
     checkpoints/   resumable checkpoints while running
     policy/        ``Policy.save`` of the EMA weights (the artefact evaluation loads)
+    snapshots/     ``step<k>/``: ``Policy.save`` of the EMA weights after step ``k`` of
+                   ``policy_snapshots`` (the budget points of a constant-schedule run)
     run.json       config, dataset sha256, obs keys, final metrics (the last row),
                    train_time_s (wall time of the training loop, validation and checkpoints
                    included, summed over resumptions), provenance; written last, so it marks
@@ -89,9 +92,12 @@ def global_batch_indices(n: int, batch_size: int, seed: int, step: int) -> torch
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
     """LR of optimiser step ``step`` (0-based): linear warmup over ``cfg.warmup`` steps, then
-    half a cosine to 0 at ``cfg.train_steps`` (diffusers' ``get_cosine_schedule_with_warmup``)."""
+    half a cosine to 0 at ``cfg.train_steps`` (diffusers' ``get_cosine_schedule_with_warmup``)
+    or, with ``lr_schedule="constant"``, ``cfg.lr`` (``get_constant_schedule_with_warmup``)."""
     if step < cfg.warmup:
         return cfg.lr * step / cfg.warmup
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
     progress = (step - cfg.warmup) / max(1, cfg.train_steps - cfg.warmup)
     return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
 
@@ -195,11 +201,13 @@ def _resume(out: Path, key: dict, policy, ema, optimizer) -> tuple[bool, int, fl
     return True, record["step"], record["elapsed_s"]
 
 
-def _step_draws(cfg: TrainConfig, spec, step: int, shape, shard: slice, rank: int) -> dict:
-    """This rank's rows of step ``step``'s loss draws (``spec.draws`` on the global batch);
-    also re-seeds the global torch RNG (image augmentation) with ``(seed, AUG, step, rank)``."""
+def _step_draws(cfg: TrainConfig, spec, options, step: int, shape, shard: slice,
+                rank: int) -> dict:
+    """This rank's rows of step ``step``'s loss draws (``spec.draws`` on the global batch,
+    under the recipe ``options``); also re-seeds the global torch RNG (image augmentation)
+    with ``(seed, AUG, step, rank)``."""
     g = rng.generator(cfg.seed, rng.LOSS, step)
-    draws = {k: v[shard] for k, v in spec.draws(cfg.batch_size, shape, g).items()}
+    draws = {k: v[shard] for k, v in spec.draws(cfg.batch_size, shape, g, options).items()}
     if spec.own_generator:
         draws["generator"] = rng.generator(cfg.seed, rng.LOSS, step, rank)
     torch.manual_seed(rng.derive_seed(cfg.seed, rng.AUG, step, rank))
@@ -238,7 +246,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
                          f"{world} DDP processes")
     if not Path(cfg.dataset).is_file():
         raise FileNotFoundError(f"dataset not found: {cfg.dataset}")
-    key = {"config": cfgs.to_dict(cfg), "dataset_sha256": sha256_file(cfg.dataset)}
+    key = {"config": cfgs.key_dict(cfg), "dataset_sha256": sha256_file(cfg.dataset)}
     run = ckpts.finished_run(out, key)
     if run is not None:
         return run
@@ -256,7 +264,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
         net = DistributedDataParallel(policy.net)
         if any(p.requires_grad for p in policy.encoder.parameters()):
             encoder = DistributedDataParallel(policy.encoder)
-    spec = losses.OBJECTIVES[cfg.objective]
+    spec, options = losses.OBJECTIVES[cfg.objective], cfg.options
+    recipe = {} if options is None else {"options": options}
     log = _open_log(cfg, out, start if resumed else None, ema, val_batch) if rank == 0 else None
 
     shard = slice(rank * cfg.batch_size // world, (rank + 1) * cfg.batch_size // world)
@@ -270,9 +279,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
         t0 = time.perf_counter()
         idx = global_batch_indices(len(data), cfg.batch_size, cfg.seed, step)[shard]
         batch = gather_windows(data, idx.numpy())
-        draws = _step_draws(cfg, spec, step, shape, shard, rank)
+        draws = _step_draws(cfg, spec, options, step, shape, shard, rank)
         loss, mse, grad_norm, lr = _optimizer_step(cfg, step, policy, ema, optimizer, batch,
-                                                   draws, net, encoder)
+                                                   draws | recipe, net, encoder)
         dt = time.perf_counter() - t0
         window = [window[0] + loss, window[1] + mse, window[2] + grad_norm, window[3] + dt,
                   window[4] + 1]
@@ -282,6 +291,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
             final = _log_window(cfg, done, window, lr, world, log, ema, val_batch)
             bar.set_postfix(loss=f"{final['train_loss']:.4g}", refresh=False)
             window = [0.0, 0.0, 0.0, 0.0, 0]
+        if done in cfg.policy_snapshots and rank == 0:  # before the checkpoint of the step
+            ema.save(snapshot_dir(out, done))
         if done % cfg.ckpt_every == 0 and done < cfg.train_steps and rank == 0:
             ckpts.save_checkpoint(out / ckpts.CKPT_DIR, done, policy, ema, optimizer,
                                   key | {"elapsed_s": elapsed + time.perf_counter() - t0,
@@ -298,6 +309,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
     if world > 1:
         dist.barrier()
     return run
+
+
+def snapshot_dir(out_dir: str | os.PathLike, step: int) -> Path:
+    """``<run>/snapshots/step<k>``: the EMA policy after step ``k`` (``policy_snapshots``)."""
+    return Path(out_dir) / "snapshots" / f"step{step}"
 
 
 def _finish(out: Path, run: dict, log: ckpts.MetricsLog, ema: Policy) -> None:

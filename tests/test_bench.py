@@ -35,12 +35,13 @@ def test_cases_cover_every_valid_sampler_and_step_count(policies):
     assert not any(s == "meanflow_printed" for _, s, _ in got)  # an ablation: not timed
     for p in policies:
         assert {s for o, s, _ in got if o == p.objective} == {
-            s for s in losses.OBJECTIVES[p.objective].samplers if not samplers.SAMPLERS[s].ablation}
+            s for s in losses.OBJECTIVES[p.objective].samplers
+            if not (samplers.SAMPLERS[s].ablation or samplers.SAMPLERS[s].variant_of)}
     # every case is allowed by its sampler's step rule, and every allowed count is a case
     for p in policies:
         for s in losses.OBJECTIVES[p.objective].samplers:
             spec = samplers.SAMPLERS[s]
-            if spec.ablation or not spec.takes_steps:
+            if spec.ablation or spec.variant_of or not spec.takes_steps:
                 continue
             assert {k for o, n, k in got if o == p.objective and n == s} == {
                 k for k in (1, 3, 4, 128) if spec.allows(k)}
@@ -89,7 +90,7 @@ def test_cli_bench_writes_csv_with_provenance(dataset, tmp_path, capsys):
     assert cli.main(argv) == 0
     rows = list(csv.DictReader(open(out)))
     assert {r["sampler"] for r in rows} == {n for n, s in samplers.SAMPLERS.items()
-                                            if not s.ablation}
+                                            if not (s.ablation or s.variant_of)}
     assert rows[0]["torch_threads"] == "1" and rows[0]["git_sha"] and rows[0]["batch_size"] == "1"
     assert "DDIM-16 / HybridFlow" in capsys.readouterr().out
     assert cli.main(["bench", "--dataset", dataset, "--out", str(tmp_path / "x.csv"),

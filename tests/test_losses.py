@@ -141,7 +141,8 @@ def test_shortcut_self_consistency_target_by_hand():
 def test_objective_specs_hold_every_table_of_an_objective():
     # the tables that used to be spread over samplers / policy / train / repro
     valid = {"meanflow": ("meanflow", "hybridflow", "euler", "meanflow_printed"),
-             "flow_matching": ("euler",), "ddpm": ("ddim",), "shortcut": ("shortcut", "euler")}
+             "flow_matching": ("euler",), "ddpm": ("ddim", "ddim_trailing"),
+             "shortcut": ("shortcut", "euler")}
     default = {"meanflow": "hybridflow", "flow_matching": "euler", "ddpm": "ddim",
                "shortcut": "shortcut"}
     val = {"meanflow": (("meanflow", 1), ("meanflow", 2), ("meanflow", 4), ("hybridflow", 2)),
@@ -169,7 +170,7 @@ def test_check_sampler():
     assert losses.check_sampler("meanflow", "meanflow_printed") == "meanflow_printed"
     assert losses.check_sampler("shortcut", "euler") == "euler"
     with pytest.raises(ValueError, match=r"sampler 'hybridflow' does not fit objective "
-                                         r"'ddpm'; valid: \['ddim'\]"):
+                                         r"'ddpm'; valid: \['ddim', 'ddim_trailing'\]"):
         losses.check_sampler("ddpm", "hybridflow")
     with pytest.raises(ValueError, match="unknown objective"):
         losses.check_sampler("gan", "euler")

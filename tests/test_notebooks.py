@@ -40,6 +40,7 @@ EXPECTED = {
            "results/table1_real_robot.csv", "results/table1_real_robot.md"],
     "06": ["figures/latency_vs_nfe.png", "figures/latency_encoder_split.png",
            "results/latency.csv", "results/latency_split.csv", "results/latency_summary.csv"],
+    "07": ["figures/fig_training_budget.png", "results/budget.csv", "results/tuning.csv"],
 }
 
 

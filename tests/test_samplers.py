@@ -121,7 +121,8 @@ def test_registry_nfe():
     assert samplers.nfe("meanflow", 4) == 4
     assert samplers.nfe("meanflow_printed", 3) == 3
     assert set(samplers.SAMPLERS) == {"meanflow", "hybridflow", "euler", "ddim", "shortcut",
-                                      "meanflow_printed"}
+                                      "meanflow_printed", "ddim_trailing"}
+    assert samplers.nfe("ddim_trailing", 2) == 2
     assert [n for n, s in samplers.SAMPLERS.items() if s.ablation] == ["meanflow_printed"]
     assert (samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE) == (0.15, "reflow")
     assert samplers.spec("ddim") is samplers.SAMPLERS["ddim"]

@@ -288,7 +288,7 @@ def test_train_writes_metrics_policy_and_run_json(dataset, tmp_path, objective):
     assert not (tmp_path / C.CKPT_DIR).exists()
     saved = json.loads((tmp_path / C.RUN_FILE).read_text())
     assert saved == json.loads(json.dumps(run))
-    assert saved["config"] == cfgs.to_dict(cfg) and saved["provenance"]["git_sha"]
+    assert saved["config"] == cfgs.key_dict(cfg) and saved["provenance"]["git_sha"]
     assert saved["config"]["train_steps"] == 20 and saved["config"]["chunk_horizon"] == 16
     assert saved["format"] == C.RUN_FORMAT
     policy = Policy.load(tmp_path / C.POLICY_DIR)
@@ -383,12 +383,12 @@ def test_a_run_written_with_the_old_field_names_is_still_finished(dataset, tmp_p
     old = run | {"config": _legacy(run["config"])}
     assert "steps" in old["config"] and "train_steps" not in old["config"]
     (tmp_path / C.RUN_FILE).write_text(json.dumps(old))
-    assert C.migrate_train_config(old["config"]) == cfgs.to_dict(cfg)
-    assert C.migrate_key(old)["config"] == cfgs.to_dict(cfg)
+    assert C.migrate_train_config(old["config"]) == cfgs.key_dict(cfg)
+    assert C.migrate_key(old)["config"] == cfgs.key_dict(cfg)
     assert C.migrate_key({"step": 3}) == {"step": 3}  # a record without a config
     monkeypatch.setattr(T, "load_splits", lambda *a: pytest.fail("retrained an old run"))
     again = T.train(cfg, tmp_path)  # recognised as the same, finished run
-    assert again["config"] == cfgs.to_dict(cfg) and again["final"] == run["final"]
+    assert again["config"] == cfgs.key_dict(cfg) and again["final"] == run["final"]
     with pytest.raises(ValueError, match="different config"):
         T.train(dataclasses.replace(cfg, train_steps=6), tmp_path)
 
@@ -419,7 +419,7 @@ def test_a_checkpoint_written_with_the_old_field_names_is_resumed(dataset, tmp_p
     assert "horizon" in record["config"] and "chunk_horizon" not in record["config"]
     path.write_text(json.dumps(record))
     loaded, _ = C.load_checkpoint(out / C.CKPT_DIR)
-    assert loaded["config"] == cfgs.to_dict(cfg)  # migrated on read
+    assert loaded["config"] == cfgs.key_dict(cfg)  # migrated on read
     T.train(cfg, out, quiet=True)  # resumed from step 10, not refused as a different config
     a, b = weights(tmp_path / "ref"), weights(out)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -439,7 +439,7 @@ def test_a_new_objective_is_one_entry_in_the_registry(dataset, tmp_path, monkeyp
     # validation, the policy, evaluation and the benchmark read everything from it
     calls = []
 
-    def draws(n, shape, g):
+    def draws(n, shape, g, options=None):
         calls.append((n, shape, g.initial_seed()))
         return _logit_normal_draws(n, shape, g)
 

@@ -72,3 +72,20 @@ def scatter2d(ax, pts, label=None, color=None, s=2.0, alpha=0.5):
     ax.scatter(pts[:, 0], pts[:, 1], s=s, alpha=alpha, color=color, label=label,
                linewidths=0)
     ax.set_aspect("equal")
+
+
+def budget_curves(ax, curves, task: str) -> None:
+    """Success against training samples (``study.budget_table`` rows of one ``task``): one
+    line per curve point (method, sampler, steps), the mean over training seeds, the band
+    spanning the seeds; log-scaled samples."""
+    d = curves[curves["task"] == task]
+    for (method, sampler, steps), g in d.groupby(["method", "sampler", "steps"], sort=False):
+        by = g.groupby("train_samples")["rate"]
+        x = by.mean().index.values
+        label = f"{sampler}-{steps}" if sampler != "hybridflow" else "HybridFlow (2 NFE)"
+        style = "--" if sampler == "meanflow" and steps == 2 else "-"
+        color = COLORS["hybridflow" if sampler == "hybridflow" else method]
+        line_with_band(ax, x, 100 * by.mean().values, 100 * by.min().values,
+                       100 * by.max().values, label=label, color=color, ls=style)
+    ax.set(title=task, xscale="log", xlabel="training samples (steps x 256)",
+           ylabel="success, calibration seeds (%)", ylim=(-2, 102))
