@@ -22,6 +22,13 @@ weighted statistics most callers need, e.g. ``lambda w, a, b: mean(w, a) / mean(
   tables that keep no per-episode rows; ``seed_rate_difference`` picks Newcombe (one seed)
   or the hierarchical bootstrap (several) from ``{seed: (k, n)}`` counts.
 
+Seed-level rule (the training seed is the unit of replication): ``seed_t_interval``, the
+Student-t interval over per-seed differences, and ``seed_level_difference``, the union of it
+with the hierarchical bootstrap (the wider of the two on each side): with three to five seeds
+the bootstrap's percentile interval is about the seeds' range and covers well under 95%; the
+t-interval's coverage is the nominal one when the per-seed differences are near normal
+(``tests/test_stats.py`` simulates both).
+
 Shared arguments: ``resamples`` (number of resamples ``m``), ``seed`` (of
 ``numpy.random.default_rng``), ``level`` (coverage; 95% where a function has none), ``z`` (the
 normal quantile, 1.96 for 95%). Every interval function returns ``(estimate, low, high)``
@@ -36,6 +43,7 @@ import math
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from scipy import stats as _scipy_stats
 
 Statistic = Callable[..., np.ndarray]
 CHUNK = 100  # resamples drawn at once (bounds memory; fixed: the hierarchical draws depend on it)
@@ -381,3 +389,35 @@ def hierarchical_mean(means, ses, resamples: int = 2000, seed: int = 0,
     idx = rng.integers(0, s, (resamples, s))
     boot = (m[idx] + se[idx] * rng.standard_normal((resamples, s))).mean(1)
     return float(m.mean()), *_percentiles(boot)
+
+
+def seed_t_interval(diffs, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean of ``(S,)`` per-seed values (``S >= 2``, e.g. per-seed differences of success
+    rates) and its Student-t interval, ``mean +- t_{S-1, (1 + level) / 2} sd / sqrt(S)``
+    (``sd`` with ``S - 1`` degrees of freedom)."""
+    d = _array(diffs, "diffs")
+    if d.ndim != 1 or len(d) < 2:
+        raise ValueError(f"diffs must be 1-D with at least 2 seeds, got shape {d.shape}")
+    _check_options(2, level)
+    half = (_scipy_stats.t.ppf((1 + level) / 2, len(d) - 1) * d.std(ddof=1)
+            / math.sqrt(len(d)))
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def seed_level_difference(k1, n1, k2, n2, resamples: int = 2000,
+                          seed: int = 0) -> dict[str, float]:
+    """``p1 - p2`` of two methods trained with the same ``S >= 2`` seeds, with both 95%
+    intervals and the rule's: ``{"estimate", "t_low", "t_high", "boot_low", "boot_high",
+    "low", "high"}``. ``t_*``: ``seed_t_interval`` of the per-seed differences
+    ``k1_s / n1_s - k2_s / n2_s``; ``boot_*``: ``hierarchical_rate_difference``; ``low, high``:
+    their union (the wider of the two on each side). ``estimate`` is the pooled difference
+    (the mean of the per-seed ones when every seed has the same episodes)."""
+    k1, n1 = _seed_counts(k1, n1, ("k1", "n1"))
+    k2, n2 = _seed_counts(k2, n2, ("k2", "n2"))
+    if len(k1) != len(k2) or len(k1) < 2:
+        raise ValueError(f"k1 and k2 must have one entry per seed, at least 2, got {len(k1)} "
+                         f"and {len(k2)}")
+    est, b_lo, b_hi = hierarchical_rate_difference(k1, n1, k2, n2, resamples, seed)
+    _, t_lo, t_hi = seed_t_interval(k1 / n1 - k2 / n2)
+    return {"estimate": est, "t_low": t_lo, "t_high": t_hi, "boot_low": b_lo,
+            "boot_high": b_hi, "low": min(t_lo, b_lo), "high": max(t_hi, b_hi)}
