@@ -265,11 +265,18 @@ _POINT = ["task", "recipe", "seed", "budget", "sampler", "steps", "alpha"]
 
 def evidence(root: Path | None = None) -> pd.DataFrame:
     """Every committed per-episode row of the study under ``<root>/results/raw/study/``
-    (default ``io.out_root()``; an empty frame if none)."""
+    (default ``io.out_root()``; an empty frame if none), with ``train_git_sha`` and
+    ``train_git_dirty`` from the job's ``run.json``."""
     root = Path(root or io.out_root()) / "results" / "raw" / "study"
-    frames = [pd.read_csv(p) for p in sorted(root.glob("*/*/*/seed*.evals.csv.gz"))]
+    frames = []
+    for path in sorted(root.glob("*/*/*/seed*.evals.csv.gz")):
+        prov = json.loads(path.with_name(path.name.replace(".evals.csv.gz", ".run.json"))
+                          .read_text())["provenance"]
+        frames.append(pd.read_csv(path).assign(train_git_sha=prov["git_sha"],
+                                               train_git_dirty=prov["git_dirty"]))
     if not frames:
-        return pd.DataFrame(columns=[*_POINT, "success", "seed_block", "git_sha", "git_dirty"])
+        return pd.DataFrame(columns=[*_POINT, "success", "seed_block", "git_sha", "git_dirty",
+                                     "train_git_sha", "train_git_dirty"])
     df = pd.concat(frames, ignore_index=True)
     if (df["seed_block"] != "calibration").any():
         raise ValueError("study evidence holds episodes off the calibration block")
@@ -279,14 +286,16 @@ def evidence(root: Path | None = None) -> pd.DataFrame:
 def points_table(df: pd.DataFrame) -> pd.DataFrame:
     """One row per evaluated point: successes, episodes, rate and the codes that made it."""
     if df.empty:
-        return pd.DataFrame(columns=[*_POINT, "successes", "episodes", "rate", "eval_git_sha",
-                                     "git_dirty"])
+        return pd.DataFrame(columns=[*_POINT, "successes", "episodes", "rate", "train_git_sha",
+                                     "eval_git_sha", "git_dirty"])
     g = df.groupby(_POINT, sort=True)
     out = g.agg(successes=("success", "sum"), episodes=("success", "size")).reset_index()
     out["rate"] = out["successes"] / out["episodes"]
-    out["eval_git_sha"] = g["git_sha"].agg(lambda s: ";".join(sorted(set(s)))).values
-    out["git_dirty"] = g["git_dirty"].agg(lambda s: bool(s.astype(str).str.lower()
-                                                         .eq("true").any())).values
+    for col, src in (("train_git_sha", "train_git_sha"), ("eval_git_sha", "git_sha")):
+        out[col] = g[src].agg(lambda s: ";".join(sorted(set(map(str, s))))).values
+    dirty = df["git_dirty"].astype(str).str.lower().eq("true") | df[
+        "train_git_dirty"].astype(str).str.lower().eq("true")
+    out["git_dirty"] = dirty.groupby([df[c] for c in _POINT], sort=True).any().values
     return out
 
 
@@ -310,15 +319,18 @@ def tuning_table(points: pd.DataFrame) -> pd.DataFrame:
     def score_row(base: dict, sampler, steps, alpha) -> dict:
         row = dict(base, sampler=sampler, steps=steps, alpha=alpha, seed=0,
                    seed_block="calibration")
-        rates, shas = [], set()
+        rates, shas, dirty = [], {"train_git_sha": set(), "eval_git_sha": set()}, False
         for task in TASKS:
             key = (task, base["recipe"], 0, base["budget"], sampler, steps, alpha)
             hit = seed0.loc[key] if key in seed0.index else None
             row[f"{task}_success"] = None if hit is None else f"{hit.successes}/{hit.episodes}"
             rates.append(float("nan") if hit is None else hit.rate)
-            shas |= set() if hit is None else set(hit.eval_git_sha.split(";"))
+            if hit is not None:
+                for col in shas:
+                    shas[col] |= set(hit[col].split(";"))
+                dirty |= bool(hit.git_dirty)
         row["score"] = sum(rates) / len(rates)
-        row["eval_git_sha"] = ";".join(sorted(shas))
+        row |= {col: ";".join(sorted(v)) for col, v in shas.items()} | {"git_dirty": dirty}
         return row
 
     for trial in trials():

@@ -57,13 +57,13 @@ def _points(scores: dict, alphas: dict | None = None) -> pd.DataFrame:
             rows.append({"task": task, "recipe": t["recipe"], "seed": 0, "budget": t["budget"],
                          "sampler": t["sampler"], "steps": t["steps"], "alpha": t["alpha"],
                          "successes": int(rate * 100), "episodes": 100, "rate": rate,
-                         "eval_git_sha": "abc", "git_dirty": False})
+                         "train_git_sha": "def", "eval_git_sha": "abc", "git_dirty": False})
     for (recipe, budget, alpha), rates in (alphas or {}).items():
         for task, rate in zip(study.TASKS, rates, strict=True):
             rows.append({"task": task, "recipe": recipe, "seed": 0, "budget": budget,
                          "sampler": "hybridflow", "steps": 2, "alpha": alpha,
                          "successes": int(rate * 100), "episodes": 100, "rate": rate,
-                         "eval_git_sha": "abc", "git_dirty": False})
+                         "train_git_sha": "def", "eval_git_sha": "abc", "git_dirty": False})
     return pd.DataFrame(rows)
 
 
@@ -80,6 +80,8 @@ def test_the_choice_is_the_best_mean_and_ties_go_to_the_smaller_budget():
     assert ddpm.loc[ddpm["chosen"], "trial"].tolist() == ["ddpm/release@10000"]
     assert set(table.loc[table["chosen"], "method"]) == {"ddpm"}  # the others are incomplete
     assert (table["seed_block"] == "calibration").all()
+    done = table[table["score"].notna()]
+    assert (done["train_git_sha"] == "def").all() and (done["eval_git_sha"] == "abc").all()
     # one better trial wins
     scores["ddpm/lr1e-4@20000"] = (0.9, 0.1)  # mean 0.5 > 0.4
     table = study.tuning_table(_points(scores))
@@ -147,6 +149,7 @@ def test_one_job_end_to_end(tmp_path, monkeypatch):
         assert run["config"] == cfgs.key_dict(cfg) and run["config"]["lr_schedule"] == "constant"
         points = study.points_table(ev)
         assert points["episodes"].tolist() == [2] * 8
+        assert (points["train_git_sha"] == run["provenance"]["git_sha"]).all()
         curves = study.budget_table(points)
         assert set(curves["budget"]) == {10, 20} and len(curves) == 6  # the 3 curve points
         # a recipe changed after the job ran makes it not done
@@ -158,6 +161,8 @@ def test_one_job_end_to_end(tmp_path, monkeypatch):
 def test_evidence_off_the_calibration_block_is_refused(tmp_path):
     folder = tmp_path / "results" / "raw" / "study" / "can" / "ddpm" / "release"
     folder.mkdir(parents=True)
+    (folder / "seed0.run.json").write_text(json.dumps(
+        {"provenance": {"git_sha": "x", "git_dirty": False}}))
     pd.DataFrame({"seed_block": ["test"], "success": [1]}).to_csv(
         folder / "seed0.evals.csv.gz", index=False)
     with io.roots("smoke", out=tmp_path), pytest.raises(ValueError, match="calibration"):
