@@ -28,6 +28,7 @@ import tempfile
 from unittest import mock
 
 import torch
+from _image_before import crop_images
 from _timing import interleave, print_table, summarize, write_json
 from bench_train_overhead import train_step
 
@@ -44,11 +45,17 @@ def _before_normalize(self, key, x):
     return x * f.scale + f.offset
 
 
+def _before_prepare(self, obs):
+    """``ImageEncoder``'s image path of 2c864f6: the CNN on the permuted (channels-last)
+    strides of the cropped windows."""
+    return {k: crop_images(obs[k].flatten(0, 1), self.crop_sizes[k], self.training)
+            .permute(0, 3, 1, 2).clone().mul_(2.0).sub_(1.0) for k in self.image_keys}
+
+
 @contextlib.contextmanager
 def _previous_layout():
     with mock.patch.object(data.Normalizer, "normalize", _before_normalize), \
-            mock.patch.object(encoders, "_to_nchw",  # channels-last strides, as before
-                              lambda images: images.permute(0, 3, 1, 2).clone()):
+            mock.patch.object(encoders.ImageEncoder, "prepare", _before_prepare):
         yield
 
 

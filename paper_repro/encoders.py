@@ -196,24 +196,51 @@ def _camera_net(cfg: ImageEncoderConfig) -> nn.Sequential:
 
 def crop_images(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.Tensor:
     """Crop ``(N, H, W, C) -> (N, h, w, C)``: an independent random window per image, or the
-    centre window (offsets ``(H - h) // 2``, ``(W - w) // 2``)."""
-    n, height, width, _ = x.shape
-    h, w = size
+    centre window (offsets ``(H - h) // 2``, ``(W - w) // 2``). The random windows' tops and
+    then lefts are drawn from the global torch RNG (``crop_offsets``)."""
     if not random:
-        top, left = (height - h) // 2, (width - w) // 2
-        return x[:, top : top + h, left : left + w]
-    tops = torch.randint(0, height - h + 1, (n,)).tolist()
-    lefts = torch.randint(0, width - w + 1, (n,)).tolist()
+        return _centre(x, size)
+    h, w = size
+    tops, lefts = crop_offsets(x.shape[0], x.shape[1:3], size)
     return torch.stack(
         [img[t : t + h, l : l + w] for img, t, l in zip(x, tops, lefts, strict=True)]
     )
 
 
-def _to_nchw(images: torch.Tensor) -> torch.Tensor:
-    """``(N, h, w, C) -> (N, C, h, w)``, a contiguous copy (never the caller's memory): the
-    GroupNorm CNN runs ~2x slower on CPU on the permuted (channels-last) strides."""
-    x = images.permute(0, 3, 1, 2).contiguous()
-    return x.clone() if x.data_ptr() == images.data_ptr() else x
+def crop_offsets(n: int, image: tuple[int, int], size: tuple[int, int]):
+    """``(tops, lefts)``: ``n`` random window offsets each, ``top ~ U{0, ..., H - h}``, then
+    ``left ~ U{0, ..., W - w}``, from the global torch RNG, as lists."""
+    (height, width), (h, w) = image, size
+    tops = torch.randint(0, height - h + 1, (n,)).tolist()
+    lefts = torch.randint(0, width - w + 1, (n,)).tolist()
+    return tops, lefts
+
+
+def _centre(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """The centre ``(N, h, w, C)`` window of ``(N, H, W, C)`` images (a view)."""
+    (height, width), (h, w) = x.shape[1:3], size
+    top, left = (height - h) // 2, (width - w) // 2
+    return x[:, top : top + h, left : left + w]
+
+
+def crop_standardise(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.Tensor:
+    """``(N, H, W, 3)`` images in ``[0, 1]`` -> the CNN input ``(N, 3, h, w)``, a new
+    contiguous tensor ``2 crop(x) - 1`` (never the caller's memory).
+
+    The same windows (``crop_offsets``: the same RNG draws) and the same float operations as
+    ``crop_images(x, size, random).permute(0, 3, 1, 2).contiguous().mul_(2).sub_(1)``
+    (the encoder before issue 44), so bit for bit its values,
+    in one copy instead of two (the stack of the windows and the NHWC -> NCHW copy):
+    each window is copied straight into its NCHW slot, then standardised in place."""
+    n, h, w = x.shape[0], *size
+    out = torch.empty(n, x.shape[3], h, w, dtype=x.dtype, device=x.device)
+    if random:
+        src = x.permute(0, 3, 1, 2)
+        for i, (t, l) in enumerate(zip(*crop_offsets(n, x.shape[1:3], size), strict=True)):
+            out[i].copy_(src[i, :, t : t + h, l : l + w])
+    else:
+        out.copy_(_centre(x, size).permute(0, 3, 1, 2))
+    return out.mul_(2.0).sub_(1.0)
 
 
 class ImageEncoder(nn.Module):
@@ -246,15 +273,38 @@ class ImageEncoder(nn.Module):
 
     def forward(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Args: obs: ``{key: (B, To, ...)}`` normalised. Returns: ``(B, cond_dim)``."""
+        return self.encode(self.prepare(obs), obs)
+
+    def prepare(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The CNNs' inputs: ``{camera: (B To, 3, h, w)}``, each image cropped (random in
+        ``train()`` mode, from the global torch RNG; centre in ``eval()``) and standardised,
+        ``2 x - 1``. No parameters are involved (the data part of a training step)."""
+        return {k: crop_standardise(obs[k].flatten(0, 1), self.crop_sizes[k], self.training)
+                for k in self.image_keys}
+
+    def encode(self, images: Mapping[str, torch.Tensor],
+               obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``prepare``'s images + the low-dim keys of ``obs`` -> ``(B, cond_dim)``."""
         batch, steps = obs[self.image_keys[0]].shape[:2]
-        features = []
-        for key in self.image_keys:
-            images = obs[key].flatten(0, 1)
-            images = crop_images(images, self.crop_sizes[key], random=self.training)
-            images = _to_nchw(images).mul_(2.0).sub_(1.0)
-            features.append(self.cameras[key](images).view(batch, steps, -1))
+        features = [self.cameras[k](images[k]).view(batch, steps, -1) for k in self.image_keys]
         features += [obs[k] for k in self.lowdim_keys]
         return torch.cat(features, dim=-1).flatten(1)
+
+
+def compile_cameras(encoder: ImageEncoder, **compile_kwargs) -> ImageEncoder:
+    """Replace each camera CNN's ``forward`` of ``encoder`` by its ``torch.compile`` (inductor
+    by default; ``compile_kwargs`` go to ``torch.compile``), in place; returns ``encoder``.
+
+    Opt-in (``paper-repro train --compile-encoder``): the parameters, the ``state_dict`` and
+    the random crops are unchanged, the values agree to float32 rounding (inductor fuses
+    GroupNorm and ReLU). Compiling takes ~40 s per camera shape on the dev CPU, paid once per
+    process; apply it after any ``copy.deepcopy`` of the module (a compiled ``forward`` does
+    not deep-copy)."""
+    if not isinstance(encoder, ImageEncoder):
+        raise TypeError(f"compile_cameras needs an ImageEncoder, got {type(encoder).__name__}")
+    for camera in encoder.cameras.values():
+        camera.forward = torch.compile(camera.forward, **compile_kwargs)
+    return encoder
 
 
 @dataclasses.dataclass(frozen=True)

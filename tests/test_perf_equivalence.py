@@ -285,3 +285,84 @@ def test_select_action_sequence_is_the_chunks_of_the_history():
         expected = queue.pop(0).numpy()
         assert action.dtype == np.float32 and np.array_equal(action, expected)
         action[...] = 1e6  # the returned action is the caller's: the queue is not changed
+
+
+# --------------------------------------------------------------------------- issue 44
+
+
+def _image_before():
+    """``benchmarks/_image_before.py``: the image path before issue 44 (what the benchmark
+    times as ``before``), loaded by path."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "_image_before.py"
+    spec = importlib.util.spec_from_file_location("_image_before", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+TABLE1_CNN = dict(channels=(8, 16, 32), strides=(2, 2, 2), num_keypoints=16, feature_dim=32)
+
+
+def _table1_encoder(dtype):
+    from paper_repro.encoders import ImageEncoder, ImageEncoderConfig
+
+    shapes = {"agentview_image": (84, 84, 3), "wrist_image": (84, 84, 3), "eef": (9,)}
+    torch.manual_seed(0)
+    enc = ImageEncoder(ImageEncoderConfig(shapes, 2, **TABLE1_CNN)).to(dtype)
+    with torch.no_grad():  # non-trivial GroupNorm affine parameters (they start at 1 and 0)
+        for m in enc.modules():
+            if isinstance(m, torch.nn.GroupNorm):
+                m.weight.normal_(1.0, 0.3)
+                m.bias.normal_(0.0, 0.3)
+    g = torch.Generator().manual_seed(3)
+    obs = {k: (torch.randint(0, 256, (5, 2, *s), generator=g) / 255.0 if len(s) == 3
+               else torch.randn(5, 2, *s, generator=g)).to(dtype) for k, s in shapes.items()}
+    return enc, obs
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_image_prepare_gives_the_previous_crops_bit_for_bit(training):
+    """Fixed seed: the fused crop draws the same windows from the global RNG and gives the
+    same float32 CNN inputs as the per-image crop loop + NCHW copy it replaced, and leaves
+    the RNG where the old path left it (the next step's draws are the same too)."""
+    before = _image_before()
+    enc, obs = _table1_encoder(torch.float32)
+    enc.train(training)
+    torch.manual_seed(7)
+    got, after_now = enc.prepare(obs), torch.rand(3)
+    torch.manual_seed(7)
+    want, after_before = before.prepare(enc, obs), torch.rand(3)
+    assert list(got) == list(want) == ["agentview_image", "wrist_image"]
+    for key in got:
+        assert got[key].shape == (10, 3, 76, 76) and got[key].is_contiguous()
+        assert torch.equal(got[key], want[key])
+    assert torch.equal(after_now, after_before)
+    if training:  # and the windows are random: the two images of one frame differ
+        assert not torch.equal(got["agentview_image"][0], enc.prepare(obs)["agentview_image"][0])
+
+
+def test_image_encoder_forward_backward_float64_equals_the_previous_encoder():
+    """float64: the encoder's cond and every parameter gradient of a cond-dependent loss
+    agree with the pre-issue-44 encoder on the same weights, the same crops (same seed)."""
+    before = _image_before()
+    enc, obs = _table1_encoder(torch.float64)
+    w = torch.randn(enc.cond_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    results = []
+    for patched in (False, True):
+        enc.zero_grad(set_to_none=True)
+        torch.manual_seed(11)
+        with before.before_issue_44(patched):
+            cond = enc.train()(obs)
+        (cond.tanh() @ w).sum().backward()
+        results.append((cond.detach(), {n: p.grad.clone() for n, p in enc.named_parameters()}))
+    (cond_now, grads_now), (cond_before, grads_before) = results
+    assert cond_now.shape == (5, enc.cond_dim)
+    torch.testing.assert_close(cond_now, cond_before, rtol=1e-12, atol=1e-12)
+    # per camera: 4 convs, 3 norms and 1 linear, each a weight and a bias
+    assert grads_now.keys() == grads_before.keys() and len(grads_now) == 2 * 16
+    for name in grads_now:
+        assert grads_now[name].abs().sum() > 0, name
+        torch.testing.assert_close(grads_now[name], grads_before[name], rtol=1e-10, atol=1e-12)
