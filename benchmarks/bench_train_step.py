@@ -36,9 +36,11 @@ parts of one step, each timed in sequence inside the same step:
 
 The split step computes what ``train._optimizer_step`` computes (the same loss; the cond's
 gradient is carried from the generator's backward to the encoder's by hand); ``train.py
-step`` is the loop's own step (``bench_train_overhead.train_step``), timed whole. Each is timed for ``now`` (the package) and ``before``
-(``benchmarks/_image_before.py``: the image path before issue 44, patched in), all four
-interleaved in every repetition; ratios are per repetition against ``now``.
+step`` is the loop's own step (``bench_train_overhead.train_step``), timed whole. Each is
+timed for ``now`` (the package) and ``before`` (``benchmarks/_image_before.py``: the image
+path before issue 44, patched in), all four interleaved in every repetition; ratios are per
+repetition against ``now``. ``--compile`` adds ``compiled`` (``now`` with
+``encoders.compile_cameras``). The load average is printed with every table.
 
     .venv/bin/python benchmarks/bench_train_step.py --policy-net image [--objectives ddpm]
 """

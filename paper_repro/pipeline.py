@@ -546,7 +546,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "paper-repro repro --profile full --stage train --workers 2",
             "paper-repro repro --profile full --stage eval --recompute  # roll out again",
             "paper-repro repro --profile full --stage calibrate --knob square.time_limit=20",
-            "paper-repro repro --profile full --stage calibrate --train train_steps=10000"))
+            "paper-repro repro --profile full --stage calibrate --train train_steps=10000",
+            "paper-repro repro --profile full --plan --workers 2   # times, measured or "
+            "projected"))
     p.add_argument("--profile", default="full", choices=list(PROFILES),
                    help="reproduction profile (default full)")
     p.add_argument("--stage", default="all", choices=STAGES, help="stage to run (default all)")
@@ -571,6 +573,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="git-commit each finished run's raw files and the stage's times "
                         "(results-only commits, as the release run does)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--plan", action="store_true",
+                   help="run nothing: print every run of the profile with its measured or "
+                        "projected time and the wall time at --workers (paper_repro.plan)")
     p.set_defaults(func=main)
     return p
 
@@ -599,6 +604,12 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     torch.set_num_threads(args.threads)
     profile = with_train_overrides(with_knobs(get_profile(args.profile), args.knob), args.train)
+    if args.plan:
+        from paper_repro import plan
+
+        with io.roots(profile.name):
+            print(plan.format_plan(plan.plan(profile, args.tasks), args.workers, profile.name))
+        return 0
     with io.roots(profile.name) as (out, _), sigterm_as_interrupt():  # only full writes results/
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
                           workers=args.workers, recompute=args.recompute, commit=args.commit)
