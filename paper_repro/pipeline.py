@@ -548,7 +548,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             "paper-repro repro --profile full --stage calibrate --knob square.time_limit=20",
             "paper-repro repro --profile full --stage calibrate --train train_steps=10000",
             "paper-repro repro --profile full --plan --workers 2   # times, measured or "
-            "projected"))
+            "projected",
+            "paper-repro repro --profile smoke --stage eval --tasks lift --device cuda"))
     p.add_argument("--profile", default="full", choices=list(PROFILES),
                    help="reproduction profile (default full)")
     p.add_argument("--stage", default="all", choices=STAGES, help="stage to run (default all)")
@@ -573,11 +574,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="git-commit each finished run's raw files and the stage's times "
                         "(results-only commits, as the release run does)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--device", default=None,
+                   help="where the runs train: cpu (default) or cuda (set as "
+                        "$PAPER_REPRO_DEVICE for the workers; evaluation stays on the CPU)")
     p.add_argument("--plan", action="store_true",
                    help="run nothing: print every run of the profile with its measured or "
                         "projected time and the wall time at --workers (paper_repro.plan)")
     p.set_defaults(func=main)
     return p
+
+
+@contextlib.contextmanager
+def training_device(device: str | None):
+    """Within it, ``train.train`` defaults to ``device`` (checked first,
+    ``train.resolve_device``), in this process and in the workers it spawns (as
+    ``$PAPER_REPRO_DEVICE``); ``None`` changes nothing."""
+    from paper_repro import train
+
+    if device is None:
+        yield
+        return
+    train.resolve_device(device)
+    saved = os.environ.get(train.DEVICE_ENV)
+    os.environ[train.DEVICE_ENV] = device
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(train.DEVICE_ENV, None)
+        else:
+            os.environ[train.DEVICE_ENV] = saved
 
 
 @contextlib.contextmanager
@@ -610,7 +636,8 @@ def main(args: argparse.Namespace) -> int:
         with io.roots(profile.name):
             print(plan.format_plan(plan.plan(profile, args.tasks), args.workers, profile.name))
         return 0
-    with io.roots(profile.name) as (out, _), sigterm_as_interrupt():  # only full writes results/
+    with io.roots(profile.name) as (out, _), sigterm_as_interrupt(), \
+            training_device(args.device):  # only full writes results/
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
                           workers=args.workers, recompute=args.recompute, commit=args.commit)
         print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())

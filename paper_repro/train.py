@@ -64,6 +64,25 @@ from paper_repro.encoders import is_feature_map_key, is_image_key
 from paper_repro.io import atomic_write, sha256_file
 from paper_repro.policy import Policy
 
+DEVICE_ENV = "PAPER_REPRO_DEVICE"  # the default device of train(); repro --device sets it
+
+
+def resolve_device(device: str | torch.device | None = None) -> torch.device:
+    """The training device: ``device``, else ``$PAPER_REPRO_DEVICE`` (``repro --device``
+    sets it for its worker processes), else the CPU (the package's default). ``ValueError``
+    for a device torch does not know, or CUDA asked for where it is not available."""
+    name = device if device is not None else os.environ.get(DEVICE_ENV) or "cpu"
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown device {name!r}; expected 'cpu', 'cuda' or 'cuda:N'") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but CUDA is not available here")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {name!r}: training runs on 'cpu' or 'cuda'")
+    return device
+
+
 # --------------------------------------------------------------------------- data order
 
 
@@ -195,13 +214,19 @@ def _resume(out: Path, key: dict, policy, ema, optimizer) -> tuple[bool, int, fl
     return True, record["step"], record["elapsed_s"]
 
 
-def _step_draws(cfg: TrainConfig, spec, step: int, shape, shard: slice, rank: int) -> dict:
-    """This rank's rows of step ``step``'s loss draws (``spec.draws`` on the global batch);
-    also re-seeds the global torch RNG (image augmentation) with ``(seed, AUG, step, rank)``."""
+def _step_draws(cfg: TrainConfig, spec, step: int, shape, shard: slice, rank: int,
+                device: torch.device | None = None) -> dict:
+    """This rank's rows of step ``step``'s loss draws (``spec.draws`` on the global batch,
+    drawn on the CPU, then moved to ``device``); also re-seeds the global torch RNG (image
+    augmentation) with ``(seed, AUG, step, rank)``. A loss that draws itself gets a
+    generator on ``device`` seeded with ``(seed, LOSS, step, rank)``."""
     g = rng.generator(cfg.seed, rng.LOSS, step)
-    draws = {k: v[shard] for k, v in spec.draws(cfg.batch_size, shape, g).items()}
+    draws = {k: v[shard].to(device) for k, v in spec.draws(cfg.batch_size, shape, g).items()}
     if spec.own_generator:
-        draws["generator"] = rng.generator(cfg.seed, rng.LOSS, step, rank)
+        own = rng.generator(cfg.seed, rng.LOSS, step, rank)
+        if device is not None and device.type != "cpu":
+            own = torch.Generator(device).manual_seed(own.initial_seed())
+        draws["generator"] = own
     torch.manual_seed(rng.derive_seed(cfg.seed, rng.AUG, step, rank))
     return draws
 
@@ -225,13 +250,19 @@ def _optimizer_step(cfg: TrainConfig, step: int, policy, ema, optimizer, batch, 
     return loss.item(), metrics["mse"], grad_norm.item(), lr
 
 
-def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> dict:
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False,
+          device: str | torch.device | None = None) -> dict:
     """Train (or resume, or return the cached run) into ``out_dir``; see the module docstring.
+
+    ``device``: where the policy trains (``resolve_device``: default ``$PAPER_REPRO_DEVICE``,
+    else the CPU). It is not part of the run's config: the same config trained elsewhere is
+    the same run (its numbers agree to float rounding, not bit for bit).
 
     Returns the ``run.json`` record: ``config``, ``dataset_sha256``, ``obs_keys``, ``final``
     (last train loss and validation losses), ``train_time_s``, ``provenance``, ...
     """
     out = Path(out_dir)
+    device = resolve_device(device)
     rank, world = _distributed()
     if cfg.batch_size % world:
         raise ValueError(f"batch_size={cfg.batch_size} must be divisible by the "
@@ -243,7 +274,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
     if run is not None:
         return run
     train_eps, valid_eps, keys = load_splits(cfg)
-    policy = build_policy(cfg, train_eps, keys)
+    policy = build_policy(cfg, train_eps, keys).to(device)
     data = SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                            cfg.n_action_steps)
     val_batch = validation_batch(valid_eps, keys, cfg)
@@ -270,7 +301,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
         t0 = time.perf_counter()
         idx = global_batch_indices(len(data), cfg.batch_size, cfg.seed, step)[shard]
         batch = gather_windows(data, idx.numpy())
-        draws = _step_draws(cfg, spec, step, shape, shard, rank)
+        draws = _step_draws(cfg, spec, step, shape, shard, rank, device)
         loss, mse, grad_norm, lr = _optimizer_step(cfg, step, policy, ema, optimizer, batch,
                                                    draws, net, encoder)
         dt = time.perf_counter() - t0
@@ -381,6 +412,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="override any TrainConfig field, e.g. --set net.width=128 "
                         "(repeatable; 'paper-repro config --list train' lists the fields)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--device", help=f"where to train: cpu (default), cuda, cuda:1 (default: "
+                                    f"${DEVICE_ENV}, else cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=main, out_kind="dir")
     return p
@@ -402,7 +435,7 @@ def main(args: argparse.Namespace) -> int:
              "batch_size": args.batch_size}
     assignments = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
     cfg = cfgs.override(cfgs.TRAIN[args.preset], assignments + args.set)
-    run = train(cfg, args.out, quiet=args.quiet)
+    run = train(cfg, args.out, quiet=args.quiet, device=args.device)
     if int(os.environ.get("RANK", "0")) == 0:
         vals = ", ".join(f"{k} {v:.3g}" for k, v in run["final"].items()
                          if k.startswith("val_"))

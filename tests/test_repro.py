@@ -9,6 +9,7 @@ from pathlib import Path
 import h5py
 import pandas as pd
 import pytest
+import torch
 
 from paper_repro import (
     cli,
@@ -213,12 +214,28 @@ def test_cli_demos_stage(monkeypatch, tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--threads", "0"], "--threads must be >= 1"),
-    (["--knob", "lift"], "expected TASK.KNOB=VALUE")])
+    (["--knob", "lift"], "expected TASK.KNOB=VALUE"),
+    (["--device", "tpu"], "unknown device 'tpu'")])
 def test_cli_bad_input_exits_2(argv, message, capsys):
     assert cli.main(["repro", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("paper-repro repro: error:") and message in err
     assert len(err.splitlines()) == 1
+
+
+def test_cli_device_reaches_the_trainings_and_is_restored(monkeypatch):
+    """``repro --device`` is the default device of ``train.train`` for the stage (the
+    environment its spawned workers inherit), and only for the stage."""
+    from paper_repro import train
+
+    monkeypatch.delenv(train.DEVICE_ENV, raising=False)
+    seen = []
+    monkeypatch.setattr(pipeline, "run_stage", lambda *a, **k: seen.append(
+        (os.environ.get(train.DEVICE_ENV), train.resolve_device())) or {})
+    assert cli.main(["repro", "--profile", "smoke", "--device", "cpu", "--quiet"]) == 0
+    assert cli.main(["repro", "--profile", "smoke", "--quiet"]) == 0
+    assert seen == [("cpu", torch.device("cpu")), (None, torch.device("cpu"))]
+    assert train.DEVICE_ENV not in os.environ
 
 
 @pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"], ["--tasks", "nope"]])

@@ -649,3 +649,55 @@ def test_cli_reports_bad_input_in_one_line_with_status_2(dataset, tmp_path, caps
         err = capsys.readouterr().err
         assert err.strip().splitlines()[-1].startswith(message), err
         assert not out.exists()
+
+
+# --------------------------------------------------------------------------- device (issue 44)
+
+
+def test_resolve_device_defaults_to_the_cpu_and_checks_the_request(monkeypatch):
+    monkeypatch.delenv(T.DEVICE_ENV, raising=False)
+    assert T.resolve_device() == torch.device("cpu")
+    monkeypatch.setenv(T.DEVICE_ENV, "cpu")
+    assert T.resolve_device() == torch.device("cpu")
+    assert T.resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="unknown device 'gpu0'"):
+        T.resolve_device("gpu0")
+    with pytest.raises(ValueError, match="training runs on 'cpu' or 'cuda'"):
+        T.resolve_device("meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            T.resolve_device("cuda")
+        monkeypatch.setenv(T.DEVICE_ENV, "cuda")  # repro --device cuda in a worker
+        with pytest.raises(ValueError, match="'cuda' asked for"):
+            T.resolve_device()
+
+
+def test_explicit_cpu_device_trains_the_same_run_bit_for_bit(dataset, tmp_path):
+    cfg = tiny(dataset, objective="shortcut", train_steps=10, val_every=10, ckpt_every=10)
+    T.train(cfg, tmp_path / "default")
+    T.train(cfg, tmp_path / "cpu", device="cpu")
+    a, b = weights(tmp_path / "default"), weights(tmp_path / "cpu")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_cli_refuses_a_bad_device_with_status_2(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["train", "--preset", "smoke", "--out", str(out), "--dataset", dataset,
+                     "--device", "tpu"]) == 2
+    assert "unknown device 'tpu'" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("objective", list(losses.OBJECTIVES))
+def test_train_on_cuda(dataset, tmp_path, objective):
+    """Every objective trains on the GPU end to end; with the draws made on the CPU (all but
+    shortcut's own bootstrap rows, drawn by a CUDA generator: other numbers) it agrees with
+    the CPU run of the same config to float rounding."""
+    cfg = tiny(dataset, objective=objective, lr=3e-3)
+    cuda = T.train(cfg, tmp_path / "cuda", device="cuda")
+    assert all(np.isfinite(v) for v in cuda["final"].values())
+    if not losses.OBJECTIVES[objective].own_generator:
+        T.train(cfg, tmp_path / "cpu", device="cpu")
+        a, b = weights(tmp_path / "cuda"), weights(tmp_path / "cpu")
+        assert all(torch.allclose(a[k], b[k], rtol=1e-3, atol=1e-4) for k in a)
+    assert Policy.load(tmp_path / "cuda" / C.POLICY_DIR, device="cuda").device.type == "cuda"
