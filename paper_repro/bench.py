@@ -16,7 +16,7 @@ measure the same thing as trained ones.
 
 CSV columns: objective, sampler, steps, nfe, batch_size, p50_ms, p95_ms, mean_ms, min_ms,
 repeats, warmup, threads, params, p50_over_hybridflow with its paired bootstrap 95% interval
-(p50_over_hybridflow_low, _high), then provenance; the printed table
+(p50_over_hybridflow_low, _high), then provenance (with the ``device``); the printed table
 ends with the DDIM-16 / HybridFlow p50 ratio.
 """
 
@@ -94,17 +94,23 @@ def bench(policies: list[Policy], cfg: BenchConfig) -> list[dict]:
 
     ``p50_over_hybridflow`` is the case's median over the first HybridFlow case's median, with
     a paired bootstrap 95% interval (``_low``, ``_high``): the repeats interleave the cases, so
-    repeat ``r`` of every case shares the machine's load of that moment."""
+    repeat ``r`` of every case shares the machine's load of that moment. Policies on an
+    accelerator (all on the first one's device) are timed until the chunk is on the host."""
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
         todo = cases(policies, cfg.step_counts)
         obs = {id(p): example_obs(p, cfg.batch_size) for p in policies}
-        gen = torch.Generator().manual_seed(0)
+        device = policies[0].device
+        gen = torch.Generator(device).manual_seed(0)
 
         def call(policy, name, k):
             sampling = SamplingConfig(name, k)
-            return lambda: policy.predict_action_chunk(obs[id(policy)], sampling, gen)
+            if device.type == "cpu":
+                return lambda: policy.predict_action_chunk(obs[id(policy)], sampling, gen)
+            # on an accelerator the chunk counts once it is back on the host (a robot needs
+            # it there; .cpu() waits for the kernels)
+            return lambda: policy.predict_action_chunk(obs[id(policy)], sampling, gen).cpu()
 
         ms = interleaved([call(*case) for case in todo], cfg.repeats, cfg.warmup)
     finally:
@@ -200,6 +206,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                                "preset's)")
     p.add_argument("--batch-size", type=int, help="observations per call (default 1: one robot)")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default 1)")
+    p.add_argument("--device", default="cpu",
+                   help="where the policies run: cpu (default) or cuda (timed until each "
+                        "chunk is back on the host)")
     p.set_defaults(func=main, out_kind="file")
     return p
 
@@ -210,13 +219,17 @@ def main(args: argparse.Namespace) -> int:
              "batch_size": args.batch_size, "threads": args.threads}
     cfg = cfgs.override(cfgs.BENCH[args.preset],
                         [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None])
+    from paper_repro.train import resolve_device
+
+    device = resolve_device(args.device)
     if args.dataset:
-        policies = untrained_policies(args.dataset, cfgs.TRAIN[args.preset])
+        policies = [p.to(device) for p in untrained_policies(args.dataset, cfgs.TRAIN[args.preset])]
     else:
-        policies = [Policy.load(find_policy_dir(p)) for p in args.policy]
+        policies = [Policy.load(find_policy_dir(p), device) for p in args.policy]
     start = time.perf_counter()
     rows = bench(policies, cfg)
-    meta = provenance.collect(wall_time_s=time.perf_counter() - start, torch_threads=cfg.threads)
+    meta = provenance.collect(wall_time_s=time.perf_counter() - start, torch_threads=cfg.threads,
+                              device=str(device))
     write_csv(Path(args.out), [r | meta for r in rows])
     print(format_table(rows))
     return 0

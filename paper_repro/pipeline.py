@@ -555,6 +555,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--stage", default="all", choices=STAGES, help="stage to run (default all)")
     p.add_argument("--tasks", nargs="*", choices=TASK_NAMES, metavar="TASK",
                    help="only these tasks (default: the profile's): %(choices)s")
+    p.add_argument("--seeds", nargs="+", type=int, metavar="SEED",
+                   help="only these of the profile's training seeds (default: all of them)")
     p.add_argument("--knob", action="append", default=[], metavar="TASK.KNOB=VALUE",
                    help="override a task's difficulty knob (a calibration attempt; its cache "
                         "and results are kept apart by the knobs' hash), repeatable")
@@ -630,6 +632,12 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     torch.set_num_threads(args.threads)
     profile = with_train_overrides(with_knobs(get_profile(args.profile), args.knob), args.train)
+    if args.seeds:
+        unknown = sorted(set(args.seeds) - set(profile.seeds))
+        if unknown:
+            raise ValueError(f"--seeds {unknown} are not seeds of profile {profile.name!r}: "
+                             f"{profile.seeds}")
+        profile = dataclasses.replace(profile, seeds=tuple(dict.fromkeys(args.seeds)))
     if args.plan:
         from paper_repro import plan
 

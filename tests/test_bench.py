@@ -91,8 +91,23 @@ def test_cli_bench_writes_csv_with_provenance(dataset, tmp_path, capsys):
     assert {r["sampler"] for r in rows} == {n for n, s in samplers.SAMPLERS.items()
                                             if not s.ablation}
     assert rows[0]["torch_threads"] == "1" and rows[0]["git_sha"] and rows[0]["batch_size"] == "1"
+    assert rows[0]["device"] == "cpu"
     assert "DDIM-16 / HybridFlow" in capsys.readouterr().out
+    assert cli.main([*argv[:-1], str(tmp_path / "y.csv"), "--device", "tpu"]) == 2
+    assert "unknown device 'tpu'" in capsys.readouterr().err
+    assert not (tmp_path / "y.csv").exists()
     assert cli.main(["bench", "--dataset", dataset, "--out", str(tmp_path / "x.csv"),
                      "--repeats", "0"]) == 2
     assert "repeats must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_bench_on_cuda_times_until_the_chunk_is_on_the_host(policies):
+    on_gpu = [p.to("cuda") for p in policies[:1]]
+    try:
+        rows = B.bench(on_gpu, BenchConfig(step_counts=(2,), repeats=3, warmup=1))
+        assert rows and all(r["p50_ms"] > 0 for r in rows)
+    finally:
+        for p in on_gpu:
+            p.to("cpu")

@@ -215,7 +215,8 @@ def test_cli_demos_stage(monkeypatch, tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--threads", "0"], "--threads must be >= 1"),
     (["--knob", "lift"], "expected TASK.KNOB=VALUE"),
-    (["--device", "tpu"], "unknown device 'tpu'")])
+    (["--device", "tpu"], "unknown device 'tpu'"),
+    (["--profile", "smoke", "--seeds", "0", "7"], "--seeds [7] are not seeds of profile")])
 def test_cli_bad_input_exits_2(argv, message, capsys):
     assert cli.main(["repro", *argv]) == 2
     err = capsys.readouterr().err.strip()
@@ -236,6 +237,10 @@ def test_cli_device_reaches_the_trainings_and_is_restored(monkeypatch):
     assert cli.main(["repro", "--profile", "smoke", "--quiet"]) == 0
     assert seen == [("cpu", torch.device("cpu")), (None, torch.device("cpu"))]
     assert train.DEVICE_ENV not in os.environ
+    profiles_seen = []
+    monkeypatch.setattr(pipeline, "run_stage", lambda p, *a, **k: profiles_seen.append(p) or {})
+    assert cli.main(["repro", "--profile", "smoke", "--seeds", "1", "--quiet"]) == 0
+    assert profiles_seen[0].seeds == (1,)
 
 
 @pytest.mark.parametrize("argv", [["--profile", "nope"], ["--stage", "nope"], ["--tasks", "nope"]])
