@@ -235,6 +235,9 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
                 whole()
 
         fns[f"{name} split"], fns[f"{name} train.py step"] = run_split, run_whole
+    gflop_fwd, gflop_bwd = conv_gflop(policy.encoder, cfg.batch_size)
+    a, b = torch.randn(512, 1024), torch.randn(1024, round(gflop_fwd * 1e9 / (2 * 512 * 1024)))
+    fns["gemm"] = lambda: a @ b  # this core's matmul rate at the conv forward's FLOP count
     load_start = _load()
     ms = bench.interleaved(list(fns.values()), reps, warmup=3)
     load_end = _load()
@@ -258,9 +261,15 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
                                     total, now_total, strict=True)], 0.05),
                                 "ratio_p95": quantile([a / b for a, b in zip(
                                     total, now_total, strict=True)], 0.95)}
-    gflop_fwd, gflop_bwd = conv_gflop(policy.encoder, cfg.batch_size)
+    gemm_gflop = 2 * a.shape[0] * a.shape[1] * b.shape[1] / 1e9
+    conv = {"encoder_fwd": gflop_fwd, "encoder_bwd": gflop_bwd}
+    rate = {name: {p: statistics.median((conv[p] / r[p]) / (gemm_gflop / g) for r, g in zip(
+        rows[-reps:], times["gemm"], strict=True)) for p in conv}  # per repetition
+        for name, rows in parts.items()}
     return {"objective": objective, "batch": cfg.batch_size, "reps": reps,
             "conv_gflop_fwd": gflop_fwd, "conv_gflop_bwd": gflop_bwd,
+            "gemm_gflop_per_s": statistics.median(gemm_gflop / t for t in times["gemm"]),
+            "encoder_gflop_per_s_over_gemm": rate,
             "compile_s": round(compile_s, 1) if compiled else None,
             "threads": torch.get_num_threads(), "loadavg_start": load_start,
             "loadavg_end": load_end, "split": split,
@@ -281,12 +290,17 @@ def print_split(res: dict) -> None:
     for n in names[1:]:
         t = res["split"][n]["total"]
         print(f"  total {n}/now p5-p95: {t['ratio_p5']:.3f} - {t['ratio_p95']:.3f}")
+    print(f"  this core's matmul (same FLOP as the conv forward, interleaved): "
+          f"{res['gemm_gflop_per_s']:.0f} GFLOP/s")
     for name in names:
         f, b = (res["split"][name][p]["median_ms"] for p in ("encoder_fwd", "encoder_bwd"))
+        over = res["encoder_gflop_per_s_over_gemm"][name]
         print(f"  {name}: the convolutions' {res['conv_gflop_fwd']:.2f} GFLOP forward ran at "
-              f"{res['conv_gflop_fwd'] / f * 1e3:.0f} GFLOP/s in encoder_fwd, their "
+              f"{res['conv_gflop_fwd'] / f * 1e3:.0f} GFLOP/s in encoder_fwd "
+              f"({over['encoder_fwd']:.0%} of the matmul's rate), their "
               f"{res['conv_gflop_bwd']:.2f} GFLOP backward at "
-              f"{res['conv_gflop_bwd'] / b * 1e3:.0f} GFLOP/s in encoder_bwd")
+              f"{res['conv_gflop_bwd'] / b * 1e3:.0f} GFLOP/s in encoder_bwd "
+              f"({over['encoder_bwd']:.0%})")
     if res["compile_s"] is not None:
         print(f"  compiling the camera CNNs took {res['compile_s']} s")
     print_table("whole steps", res["step"], "now train.py step")
