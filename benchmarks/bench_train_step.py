@@ -39,8 +39,8 @@ gradient is carried from the generator's backward to the encoder's by hand); ``t
 step`` is the loop's own step (``bench_train_overhead.train_step``), timed whole. Each is
 timed for ``now`` (the package) and ``before`` (``benchmarks/_image_before.py``: the image
 path before issue 44, patched in), all four interleaved in every repetition; ratios are per
-repetition against ``now``. ``--compile`` adds ``compiled`` (``now`` with
-``encoders.compile_cameras``). The load average is printed with every table.
+repetition against ``now``. ``--compile`` adds ``compiled`` (``now`` with the camera CNNs
+``torch.compile``-d, ``compile_cameras``). The load average is printed with every table.
 
     .venv/bin/python benchmarks/bench_train_step.py --policy-net image [--objectives ddpm]
 """
@@ -198,6 +198,15 @@ def conv_gflop(encoder, batch: int) -> tuple[float, float]:
     return fwd[0] / 1e9, bwd[0] / 1e9
 
 
+def compile_cameras(encoder) -> None:
+    """Each camera CNN's ``forward`` of an ``ImageEncoder`` replaced by its ``torch.compile``
+    (inductor), in place: the ``compiled`` variant. Tried for issue 44 and not kept in the
+    package: it compiled in 18-40 s here but the step was no faster (0.8-1.2x, no consistent
+    gain) - inductor leaves the convolutions to the same oneDNN kernels."""
+    for camera in encoder.cameras.values():
+        camera.forward = torch.compile(camera.forward)
+
+
 def _load() -> str:
     with open("/proc/loadavg") as f:
         return " ".join(f.read().split()[:3])
@@ -208,7 +217,7 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
     from _image_before import before_issue_44
     from bench_train_overhead import train_step
 
-    from paper_repro import bench, config, encoders, repro
+    from paper_repro import bench, config, repro
 
     cfg = config.override(repro.train_config("full", "pick_place_color", objective, 0),
                           [f'dataset="{dataset}"'])
@@ -221,8 +230,8 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
             whole, whole_policy = train_step(cfg)[:2]
         if name == "compiled":
             t0 = time.perf_counter()
-            encoders.compile_cameras(policy.encoder)
-            encoders.compile_cameras(whole_policy.encoder)
+            compile_cameras(policy.encoder)
+            compile_cameras(whole_policy.encoder)
             split(), whole()
             compile_s = time.perf_counter() - t0
 
@@ -333,7 +342,7 @@ def main(argv=None) -> list[dict]:
                     choices=list(losses.OBJECTIVES), help="with --policy-net image")
     ap.add_argument("--compile", action="store_true",
                     help="with --policy-net image: add a variant with the camera CNNs "
-                         "torch.compile-d (encoders.compile_cameras)")
+                         "torch.compile-d")
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--reps", type=int, default=None,
                     help="repetitions (default: 15 for the U-Net, 60 for the MLP)")

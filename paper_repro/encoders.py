@@ -291,22 +291,6 @@ class ImageEncoder(nn.Module):
         return torch.cat(features, dim=-1).flatten(1)
 
 
-def compile_cameras(encoder: ImageEncoder, **compile_kwargs) -> ImageEncoder:
-    """Replace each camera CNN's ``forward`` of ``encoder`` by its ``torch.compile`` (inductor
-    by default; ``compile_kwargs`` go to ``torch.compile``), in place; returns ``encoder``.
-
-    Opt-in (``paper-repro train --compile-encoder``): the parameters, the ``state_dict`` and
-    the random crops are unchanged, the values agree to float32 rounding (inductor fuses
-    GroupNorm and ReLU). Compiling takes ~40 s per camera shape on the dev CPU, paid once per
-    process; apply it after any ``copy.deepcopy`` of the module (a compiled ``forward`` does
-    not deep-copy)."""
-    if not isinstance(encoder, ImageEncoder):
-        raise TypeError(f"compile_cameras needs an ImageEncoder, got {type(encoder).__name__}")
-    for camera in encoder.cameras.values():
-        camera.forward = torch.compile(camera.forward, **compile_kwargs)
-    return encoder
-
-
 @dataclasses.dataclass(frozen=True)
 class KeypointNetConfig:
     """Config of ``KeypointNet``.

@@ -249,31 +249,3 @@ def test_frozen_encoder_is_the_head_on_the_trunk_maps():
     with pytest.raises(ValueError, match="no '\\*_image' key"):
         FrozenEncoderConfig({"robot0_eef_pos": (3,)})
 
-
-def test_compile_cameras_rejects_other_encoders():
-    from paper_repro.encoders import compile_cameras
-
-    with pytest.raises(TypeError, match="needs an ImageEncoder"):
-        compile_cameras(LowDimEncoder(LowDimEncoderConfig({"a": (2,)})))
-
-
-@pytest.mark.slow
-def test_compiled_cameras_agree_with_eager_and_keep_the_state_dict():
-    from paper_repro.encoders import compile_cameras
-
-    enc = ImageEncoder(ImageEncoderConfig(IMAGE_SHAPES, n_obs_steps=2, **SMALL_CNN)).train()
-    eager = make_encoder(enc.config).train()
-    eager.load_state_dict(enc.state_dict())
-    compile_cameras(enc)
-    assert enc.state_dict().keys() == eager.state_dict().keys()
-    obs = image_obs(4)
-    outs, grads = [], []
-    for e in (enc, eager):
-        torch.manual_seed(1)  # the same random crops
-        out = e(obs)
-        out.square().sum().backward()
-        outs.append(out.detach())
-        grads.append([p.grad for p in e.parameters()])
-    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)
-    for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
