@@ -48,6 +48,7 @@ repetition against ``now``. ``--compile`` adds ``compiled`` (``now`` with the ca
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import tempfile
 import time
@@ -138,8 +139,7 @@ def image_split_step(cfg):
     from paper_repro import data, train
 
     _, policy, opt, ds = train_step(cfg)
-    ema = train.build_policy(cfg, *data.load_splits(cfg)[::2]).requires_grad_(False)
-    ema.load_state_dict(policy.state_dict())
+    ema = copy.deepcopy(policy).requires_grad_(False)
     spec, enc = losses.OBJECTIVES[cfg.objective], policy.encoder
     shape, shard = (cfg.chunk_horizon, policy.action_dim), slice(0, cfg.batch_size)
     done = [0]
@@ -251,25 +251,23 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
     ms = bench.interleaved(list(fns.values()), reps, warmup=3)
     load_end = _load()
     times = {name: (ms[:, j] / 1e3).tolist() for j, name in enumerate(fns)}
+    # per part and variant: median ms, median share of its step, median per-repetition ratio
+    # to now's same part; the split step's total also gets the ratio's p5-p95
+    columns = {name: {p: [r[p] for r in rows[-reps:]] for p in PARTS}
+               for name, rows in parts.items()}
+    for cols in columns.values():
+        cols["total"] = [sum(r) for r in zip(*(cols[p] for p in PARTS), strict=True)]
     split = {}
-    for name, rows in parts.items():
-        rows = rows[-reps:]
-        total = [sum(r.values()) for r in rows]
-        now_total = [sum(r.values()) for r in parts["now"][-reps:]]
-        split[name] = {p: {"median_ms": 1e3 * statistics.median(r[p] for r in rows),
-                           "share": statistics.median(r[p] / t for r, t in
-                                                      zip(rows, total, strict=True)),
-                           "ratio_to_now": statistics.median(
-                               r[p] / n[p] for r, n in zip(rows, parts["now"][-reps:],
-                                                          strict=True))}
-                       for p in PARTS}
-        split[name]["total"] = {"median_ms": 1e3 * statistics.median(total), "share": 1.0,
-                                "ratio_to_now": statistics.median(
-                                    a / b for a, b in zip(total, now_total, strict=True)),
-                                "ratio_p5": quantile([a / b for a, b in zip(
-                                    total, now_total, strict=True)], 0.05),
-                                "ratio_p95": quantile([a / b for a, b in zip(
-                                    total, now_total, strict=True)], 0.95)}
+    for name, cols in columns.items():
+        split[name] = {}
+        for p, ts in cols.items():
+            ratios = [a / b for a, b in zip(ts, columns["now"][p], strict=True)]
+            split[name][p] = {"median_ms": 1e3 * statistics.median(ts),
+                              "share": statistics.median(
+                                  a / t for a, t in zip(ts, cols["total"], strict=True)),
+                              "ratio_to_now": statistics.median(ratios),
+                              "ratio_p5": quantile(ratios, 0.05),
+                              "ratio_p95": quantile(ratios, 0.95)}
     gemm_gflop = 2 * a.shape[0] * a.shape[1] * b.shape[1] / 1e9
     conv = {"encoder_fwd": gflop_fwd, "encoder_bwd": gflop_bwd}
     rate = {name: {p: statistics.median((conv[p] / r[p]) / (gemm_gflop / g) for r, g in zip(

@@ -51,9 +51,10 @@ class RunCost:
         task, objective, seed: the run.
         steps, batch_size: its configured training budget.
         train_s, eval_s: training and evaluation (+ validation) seconds.
-        measured: both parts measured (``True``) or at least one projected.
-        source: how each part was obtained, e.g. ``"measured"`` or
-            ``"projected: 0.106 s/step x 20000 (3 runs); eval of 3 runs"``.
+        measured: read from the run's raw files (``True``) or projected.
+        source: ``"measured"``, or how it was projected, e.g. ``"projected: 0.1082 s/step
+            (pick_place_color meanflow, 3 runs) x 20000; eval pick_place_color meanflow
+            (3 runs)"``.
     """
 
     task: str
@@ -80,6 +81,12 @@ def _csv_seconds(path: Path) -> float:
     return float(df.groupby("cache_path")["wall_time_s"].first().sum())
 
 
+def _eval_seconds(run_json: Path) -> float:
+    """The evaluation + validation seconds of the run whose raw ``run.json`` is given."""
+    base = str(run_json)[: -len(raw.RUN)]
+    return _csv_seconds(Path(base + raw.EVALS)) + _csv_seconds(Path(base + raw.VAL))
+
+
 @dataclasses.dataclass(frozen=True)
 class Sample:
     """A committed run's measured costs (the pool projections draw from)."""
@@ -102,11 +109,10 @@ def samples(roots: Sequence[Path] | None = None) -> list[Sample]:
                 continue
             seen.add(path.resolve())
             record = json.loads(path.read_text())
-            config, base = record["config"], str(path)[: -len(raw.RUN)]
+            config = record["config"]
             out.append(Sample(record["task"], record["objective"], int(config["batch_size"]),
                               record["train_time_s"] / config["train_steps"],
-                              _csv_seconds(Path(base + raw.EVALS))
-                              + _csv_seconds(Path(base + raw.VAL))))
+                              _eval_seconds(path)))
     return out
 
 
@@ -124,10 +130,8 @@ def run_cost(profile: ReproProfile, task: str, objective: str, seed: int,
     record = raw.run_record(profile, task, objective, seed) if measured else None
     if record is not None:
         run = json.loads(record.read_text())
-        base = str(record)[: -len(raw.RUN)]
-        eval_s = _csv_seconds(Path(base + raw.EVALS)) + _csv_seconds(Path(base + raw.VAL))
         return RunCost(task, objective, seed, cfg.train_steps, cfg.batch_size,
-                       float(run["train_time_s"]), eval_s, True, "measured")
+                       float(run["train_time_s"]), _eval_seconds(record), True, "measured")
     same = [s for s in pool if s.task == task and s.batch_size == cfg.batch_size]
     steps = [s.step_s for s in same if s.objective == objective]
     how = f"{task} {objective}"
