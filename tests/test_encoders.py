@@ -248,3 +248,4 @@ def test_frozen_encoder_is_the_head_on_the_trunk_maps():
     assert torch.equal(again(obs), cond)
     with pytest.raises(ValueError, match="no '\\*_image' key"):
         FrozenEncoderConfig({"robot0_eef_pos": (3,)})
+
