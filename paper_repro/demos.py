@@ -27,7 +27,8 @@ Step ``t`` pairs the observation and state seen before action ``t`` with that ac
 the reward observed after it. Only successful episodes are kept; attempt ``k`` uses episode
 seed ``DEMO_SEED_OFFSET + seed + k`` (expert seed ``[episode_seed, 1]``), so a file is a
 pure function of its arguments: same arguments, same bytes. Files are written to
-``<out>.tmp`` and renamed into place, so a crash never leaves a partial file.
+a per-process ``.<out>.tmp-<pid>`` and renamed into place, so a crash never leaves a
+partial file.
 """
 
 from __future__ import annotations

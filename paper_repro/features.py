@@ -29,7 +29,7 @@ Feature file (``write_features``), robomimic layout, so ``data.read_episodes`` a
     mask/train, mask/valid       copied
 
 ``ensure_features`` returns the file when its format, both source hashes and its content
-hash check out, and otherwise rebuilds it (atomically: ``<out>.tmp`` then a rename): a stale
+hash check out, and otherwise rebuilds it (atomically: ``io.atomic_h5``): a stale
 file (other demos or another encoder) or a corrupt one (a changed array, a truncated file)
 is never used.
 

@@ -21,14 +21,37 @@ import hashlib
 import io
 import json
 import os
+import stat
 from pathlib import Path
 
 
-def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` via a fsynced temporary file and ``os.replace``."""
+def check_regular(path: str | os.PathLike) -> Path:
+    """``path`` if it is absent or a regular file (or a link to one); a ``ValueError`` naming
+    it when it is something else (a directory, a FIFO, a device node, a socket), which an
+    ``os.replace`` would silently swap for a file (as root, even ``/dev/sda``)."""
     path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return path
+    if not stat.S_ISREG(mode):
+        raise ValueError(f"{path} exists and is not a regular file; refusing to replace it")
+    return path
+
+
+def tmp_name(path: str | os.PathLike) -> Path:
+    """The temporary name this process writes ``path`` under: ``.<name>.tmp-<pid>`` beside
+    it, so two processes never share one (``stale_tmp`` finds those of dead processes)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a fsynced temporary file and ``os.replace``; refuses a
+    ``path`` that is not a regular file (``check_regular``)."""
+    path = check_regular(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = tmp_name(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)
@@ -43,13 +66,14 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
 
 @contextlib.contextmanager
 def atomic_h5(out: str | os.PathLike):
-    """An HDF5 file opened for writing at ``<out>.tmp`` and renamed to ``out`` only if the
-    ``with`` block succeeds (demos, feature caches): a crash never leaves a partial file."""
+    """An HDF5 file opened for writing at this process's ``tmp_name(out)`` and renamed to
+    ``out`` only if the ``with`` block succeeds (demos, feature caches): a crash never leaves
+    a partial file, and two processes never write one temporary file."""
     import h5py
 
-    out = Path(out)
+    out = check_regular(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
+    tmp = tmp_name(out)
     try:
         with h5py.File(tmp, "w") as f:
             yield f

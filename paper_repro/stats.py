@@ -62,7 +62,11 @@ def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     denom = 1 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z / denom * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # exactly 0 at k = 0 and 1 at k = n (where c - h and c + h are 0 and 1 in exact
+    # arithmetic; in floats 1 - 1e-16 would exclude a genuine 100/100)
+    low = 0.0 if k == 0 else max(0.0, centre - half)
+    high = 1.0 if k == n else min(1.0, centre + half)
+    return low, high
 
 
 def newcombe(k1: int, n1: int, k2: int, n2: int, z: float = 1.96) -> tuple[float, float, float]:
@@ -71,7 +75,7 @@ def newcombe(k1: int, n1: int, k2: int, n2: int, z: float = 1.96) -> tuple[float
     With ``(l_i, u_i)`` the Wilson interval of ``p_i = k_i / n_i``:
     ``(d - sqrt((p1 - l1)^2 + (u2 - p2)^2), d + sqrt((u1 - p1)^2 + (p2 - l2)^2))``.
     For independent samples (``k_i`` successes of ``n_i`` trials); with paired outcomes it is
-    conservative. Returns ``(d, low, high)``.
+    conservative. Returns ``(d, low, high)``, the bounds clipped to ``[-1, 1]``.
     """
     _check_count(k1, n1, ("k1", "n1"))
     _check_count(k2, n2, ("k2", "n2"))
@@ -79,7 +83,8 @@ def newcombe(k1: int, n1: int, k2: int, n2: int, z: float = 1.96) -> tuple[float
     l1, u1 = wilson_interval(k1, n1, z)
     l2, u2 = wilson_interval(k2, n2, z)
     d = p1 - p2
-    return d, d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
+    return (d, max(-1.0, d - math.hypot(p1 - l1, u2 - p2)),
+            min(1.0, d + math.hypot(u1 - p1, p2 - l2)))
 
 
 # --------------------------------------------------------------------- weighted statistics

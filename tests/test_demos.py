@@ -40,7 +40,7 @@ def test_layout(demo_file):
         train = [x.decode() for x in f["mask/train"][()]]
         valid = [x.decode() for x in f["mask/valid"][()]]
         assert sorted(train + valid) == names and not set(train) & set(valid)
-    assert not path.with_name(path.name + ".tmp").exists()
+    assert not list(path.parent.glob(f".{path.name}.tmp*"))
 
 
 def test_states_replay_observations(demo_file):
