@@ -76,10 +76,9 @@ def task_name(env_name: str) -> str:
     return ROBOMIMIC_ENV_NAMES.get(env_name, env_name)
 
 
-def dataset_task(path: str | os.PathLike) -> str | None:
-    """The task of a robomimic-layout file (``data.attrs["env_args"]["env_name"]`` through
-    ``task_name``), ``None`` when it records none; ``ValueError`` naming the file when its
-    ``env_args`` is not JSON."""
+def dataset_env_args(path: str | os.PathLike) -> dict | None:
+    """``data.attrs["env_args"]`` of a robomimic-layout file, ``None`` when it records none;
+    ``ValueError`` naming the file when it is not a JSON object."""
     try:
         with h5py.File(path, "r") as f:
             raw = f["data"].attrs.get("env_args") if "data" in f else None
@@ -90,9 +89,19 @@ def dataset_task(path: str | os.PathLike) -> str | None:
     if raw is None:
         return None
     try:
-        name = json.loads(raw).get("env_name")
-    except (json.JSONDecodeError, AttributeError) as err:
+        env_args = json.loads(raw)
+    except json.JSONDecodeError as err:
         raise ValueError(f"{path}: data.attrs['env_args'] is not a JSON object: {err}") from None
+    if not isinstance(env_args, dict):
+        raise ValueError(f"{path}: data.attrs['env_args'] is not a JSON object")
+    return env_args
+
+
+def dataset_task(path: str | os.PathLike) -> str | None:
+    """The task of a robomimic-layout file (``data.attrs["env_args"]["env_name"]`` through
+    ``task_name``), ``None`` when it records none; ``ValueError`` naming the file when its
+    ``env_args`` is not JSON."""
+    name = (dataset_env_args(path) or {}).get("env_name")
     return None if name is None else task_name(name)
 
 

@@ -118,6 +118,52 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     return {"path": str(out), "episodes": len(names), "attempts": attempts, "total": total}
 
 
+def dataset_knobs(env_args: dict) -> dict | None:
+    """The task knobs a file of ours (``env_args["package"] == "paper_repro"``, or the older
+    ``type == "paper_repro"``) was recorded under: its ``env_kwargs`` less ``obs``, lists as
+    tuples; ``None`` for another package's file (robomimic's), whose knobs are not ours."""
+    if "paper_repro" not in (env_args.get("package"), env_args.get("type")):
+        return None
+    kwargs = env_args.get("env_kwargs", {})
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items() if k != "obs"}
+
+
+def check_actions(path: str | os.PathLike, task: str, episodes: list[dict],
+                  env_args: dict) -> list[str]:
+    """Warnings (printed to stderr, and returned) for demos of a file of ours whose actions
+    leave the task's action bounds (``env.action_spec()``, at the file's knobs): the
+    environment clips every action, so such a demo teaches targets it never executed (a
+    ``1e6`` would dominate the normaliser). ``episodes``: ``data.read_episodes``' (already
+    checked finite); another package's file is not checked (its actions mean other things)."""
+    import sys
+
+    from paper_repro import envs
+
+    knobs = dataset_knobs(env_args)
+    if knobs is None or task not in envs.REGISTRY:
+        return []
+    env = envs.make(task, **knobs)
+    spec = env.action_spec()
+    env.close()
+    low, high = spec.minimum.astype(np.float64), spec.maximum.astype(np.float64)
+    tol = 1e-6 * np.maximum(1.0, np.abs(np.concatenate([low, high]))).max()
+    warnings = []
+    for ep in episodes:
+        a = ep["actions"].astype(np.float64)
+        excess = np.maximum(a - high, low - a)  # (T, Da): > 0 outside the bounds
+        bad = excess > tol
+        if bad.any():
+            t, d = np.unravel_index(np.argmax(excess), excess.shape)
+            warnings.append(
+                f"warning: {path}: {ep['name']} (demo index {ep['name'].split('_', 1)[-1]}) has "
+                f"actions outside {task}'s action bounds at {int(bad.any(axis=1).sum())} of "
+                f"{len(a)} steps (worst: step {t}, dimension {d}, {a[t, d]:.6g} outside "
+                f"[{low[d]:.6g}, {high[d]:.6g}]); the environment clips them")
+    for w in warnings:
+        print(w, file=sys.stderr)
+    return warnings
+
+
 def _rollout(env, expert, ep_seed: int) -> dict | None:
     """One episode of ``expert`` (from ``envs.scripted_expert``); its arrays if it succeeded."""
     ts = env.reset(seed=ep_seed)

@@ -385,10 +385,14 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     policy_dir, task = resolve_policy(args.policy, args.task)
+    from paper_repro import envs  # imports MuJoCo
+
+    knobs = parse_knobs(args.knob)
+    envs.check_knobs(task, knobs)  # a bad value is an error before any work
     flags = {"task": task, "episodes": args.episodes, "batch_size": args.batch_size,
              "sampling.sampler": args.sampler, "sampling.steps": args.steps,
              "sampling.alpha": args.alpha, "sampling.refine": args.refine, "seed": args.seed,
-             "knobs": parse_knobs(args.knob)}
+             "knobs": knobs}
     cfg = cfgs.override(cfgs.EVAL[args.preset],
                         [f"{k}={json.dumps(v)}" for k, v in flags.items()
                          if v is not None and v != {}])

@@ -59,7 +59,14 @@ from paper_repro import checkpoint as ckpts
 from paper_repro import config as cfgs
 from paper_repro import losses, progress, provenance, rng
 from paper_repro.config import SamplingConfig, TrainConfig
-from paper_repro.data import SequenceDataset, gather_windows, load_splits, validation_batch
+from paper_repro.data import (
+    SequenceDataset,
+    dataset_env_args,
+    gather_windows,
+    load_splits,
+    validation_batch,
+)
+from paper_repro.demos import check_actions
 from paper_repro.encoders import is_feature_map_key, is_image_key
 from paper_repro.io import atomic_write, sha256_file
 from paper_repro.policy import Policy
@@ -243,6 +250,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
     if run is not None:
         return run
     train_eps, valid_eps, keys = load_splits(cfg)
+    check_actions(cfg.dataset, cfg.task, train_eps + valid_eps,
+                  dataset_env_args(cfg.dataset) or {})
     policy = build_policy(cfg, train_eps, keys)
     data = SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                            cfg.n_action_steps)

@@ -35,6 +35,7 @@ import numpy as np
 
 # MUJOCO_GL (headless by default) is set by paper_repro/__init__.py, before any mujoco import
 from paper_repro.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register
+from paper_repro.envs.base import check_knobs as check_knobs_of
 
 DEMO_SEED_OFFSET = 0  # demo episode seeds: 0 .. 999_999
 SEED_BLOCK = 1_000_000  # episode seeds per block
@@ -49,8 +50,8 @@ for _mod in _TASK_MODULES:
 TASKS: tuple[str, ...] = tuple(REGISTRY)
 
 __all__ = ["CALIBRATION_SEED_OFFSET", "CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET",
-           "SEED_BLOCK", "SEED_BLOCKS", "TASKS", "ManipulationEnv", "make", "register",
-           "scripted_expert"]
+           "SEED_BLOCK", "SEED_BLOCKS", "TASKS", "ManipulationEnv", "check_knobs", "make",
+           "register", "scripted_expert"]
 
 
 def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> ManipulationEnv:
@@ -63,11 +64,20 @@ def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> M
         **knobs: overrides of the task's difficulty knobs (fields of ``<Task>.Knobs``).
 
     Raises:
-        ValueError: unknown task, obs mode or knob.
+        ValueError: unknown task, obs mode or knob, or a knob value of the wrong type or out
+        of its range (``base.check_knobs``).
     """
     if task not in REGISTRY:
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
     return REGISTRY[task](seed=seed, obs=obs, **knobs)
+
+
+def check_knobs(task: str, knobs: dict):
+    """The task's ``Knobs`` of the overrides ``knobs``, each checked (name, type, range:
+    ``base.check_knobs``) without building the scene; ``ValueError`` naming the knob."""
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
+    return check_knobs_of(task, REGISTRY[task].Knobs, knobs)
 
 
 def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeStep], np.ndarray]:

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from collections.abc import Callable, Iterator
 from typing import Any, ClassVar
 
@@ -51,6 +53,68 @@ ROBOMIMIC_GYM_TYPE = 2  # robomimic.envs.env_base.EnvType.GYM_TYPE (env_args["ty
 
 
 REGISTRY: dict[str, type[ManipulationEnv]] = {}
+
+# The range of every numeric knob, checked with its type before a task is built
+# (``check_knobs``): a float knob is finite and >= 0 (sizes, tolerances, durations, ranges of
+# a uniform draw) unless listed here; a tuple knob is finite element-wise, and >= 0 unless it
+# is an interval ``(low, high)`` of positions, which only needs ``low <= high``.
+KNOB_MIN = {"time_limit": 1.0 / CONTROL_HZ}  # s: at least one control step
+POSITIVE_KNOBS = ("grip_force", "max_speed", "max_yaw_rate")
+INTERVAL_KNOBS = ("nut_x_range", "nut_y_range", "bar_x_range", "bar_y_range")
+
+
+def _knob_error(task: str, name: str, what: str, value: Any) -> ValueError:
+    return ValueError(f"knob {name!r} of task {task!r} must be {what}, got {value!r} "
+                      f"({type(value).__name__})")
+
+
+def _is_number(value: Any) -> bool:
+    return (isinstance(value, int | float | np.integer | np.floating)
+            and not isinstance(value, bool | np.bool_))
+
+
+def _check_knob(task: str, name: str, kind: Any, value: Any) -> None:
+    """``value`` of knob ``name`` against its annotation ``kind`` (``bool``, ``int``, ``str``,
+    ``float``, ``float | None``, ``tuple[float, ...]``) and its range (``KNOB_MIN``,
+    ``POSITIVE_KNOBS``, ``INTERVAL_KNOBS``; ``ValueError`` naming the knob)."""
+    if kind is bool or kind is str:
+        if not isinstance(value, kind):
+            raise _knob_error(task, name, f"a {kind.__name__}", value)
+        return
+    if isinstance(kind, types.UnionType) and value is None:  # float | None: None allowed
+        return
+    if typing.get_origin(kind) is tuple:
+        size = len(typing.get_args(kind))
+        if not isinstance(value, tuple | list) or len(value) != size or not all(
+                _is_number(v) and math.isfinite(v) for v in value):
+            raise _knob_error(task, name, f"{size} finite numbers", value)
+        ok = value[0] <= value[1] if name in INTERVAL_KNOBS else min(value) >= 0
+        if not ok:
+            raise _knob_error(task, name, "an interval (low, high) with low <= high"
+                              if name in INTERVAL_KNOBS else "numbers >= 0", value)
+        return
+    integer = kind is int
+    if not _is_number(value) or (integer and not isinstance(value, int | np.integer)):
+        raise _knob_error(task, name, "an integer" if integer else "a number", value)
+    low = KNOB_MIN.get(name, 0.0)
+    if not math.isfinite(value) or value < low or (name in POSITIVE_KNOBS and value <= 0):
+        bound = f"> {low:g}" if name in POSITIVE_KNOBS else f">= {low:g}"
+        raise _knob_error(task, name, f"finite and {bound}", value)
+
+
+def check_knobs(task: str, knobs_class: type, knobs: dict[str, Any]):
+    """The ``knobs_class`` instance (a task's ``Knobs``) of the overrides ``knobs``, each
+    checked for its name, type and range first: a ``ValueError`` naming the knob (``--knob
+    time_limit=-5``, ``time_limit="x"``), never an episode of one step or a ``TypeError``
+    from deep inside the task."""
+    names = [f.name for f in dataclasses.fields(knobs_class)]
+    unknown = sorted(set(knobs) - set(names))
+    if unknown:
+        raise ValueError(f"unknown knob(s) {unknown} for task {task!r}; known knobs: {names}")
+    hints = typing.get_type_hints(knobs_class)
+    for name, value in knobs.items():
+        _check_knob(task, name, hints[name], value)
+    return knobs_class(**knobs)
 
 
 def register(name: str) -> Callable[[type[ManipulationEnv]], type[ManipulationEnv]]:
@@ -89,12 +153,7 @@ class ManipulationEnv(dm_env.Environment):
     def __init__(self, seed: int | None = None, obs: str = "low_dim", **knobs: Any):
         if obs not in self.OBS_MODES:
             raise ValueError(f"obs must be one of {self.OBS_MODES}, got {obs!r}")
-        names = [f.name for f in dataclasses.fields(self.Knobs)]
-        unknown = sorted(set(knobs) - set(names))
-        if unknown:
-            raise ValueError(f"unknown knob(s) {unknown} for task {self.name!r}; "
-                             f"known knobs: {names}")
-        self.knobs = self.Knobs(**knobs)
+        self.knobs = check_knobs(self.name, self.Knobs, knobs)
         self.obs_mode = obs
         # False: the next observations carry black camera frames instead of renders (rollouts
         # render only the frames the policy reads: ``evaluate.rollout_batch``)
