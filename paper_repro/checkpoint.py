@@ -6,14 +6,17 @@ included) and ``config.json`` (what rebuilds the modules, with the sha256 of the
 A run directory holds::
 
     metrics.csv    ``MetricsLog``: one row every ``log_every`` steps (append-only, flushed)
-    checkpoints/   ``<step>.safetensors`` + ``<step>.json`` while running; removed at the end
+    checkpoints/   ``<step>.safetensors`` + ``<step>.json`` while running (the two newest);
+                   removed at the end
     policy/        ``Policy.save`` of the EMA weights (the artefact evaluation loads)
     run.json       the finished run's record, written last: it marks the run as done
 
 Checkpoints never pickle: model, EMA, optimiser state tensors and the torch RNG go to
 safetensors (optimiser tensors flattened to ``optim.<param>.<name>``); the optimiser's scalars
 and param groups, the numpy / python RNG states and the caller's metadata go to the JSON,
-with the sha256 of the tensors file so a torn pair is detected and skipped.
+with the sha256 of the tensors file; the step and the data position are in both files (the
+tensors' safetensors metadata is covered by that sha256), so a torn pair or an edited step is
+detected and the previous checkpoint used (``load_checkpoint``).
 
 Config fields renamed since a run was written (``LEGACY_TRAIN_FIELDS``) are migrated when a
 record is read, so runs cached under the old names are still found.
@@ -36,7 +39,7 @@ from safetensors import SafetensorError
 
 from paper_repro.io import atomic_write, read_json
 
-CHECKPOINT_FORMAT = "paper_repro.train.checkpoint/1"
+CHECKPOINT_FORMAT = "paper_repro.train.checkpoint/2"  # /2: step and data position checked
 POLICY_FORMAT = "paper_repro.policy/1"  # Policy.save: WEIGHTS_FILE + CONFIG_FILE
 WEIGHTS_FILE, CONFIG_FILE = "model.safetensors", "config.json"
 RUN_FORMAT = "paper_repro.train.run/1"
@@ -62,18 +65,42 @@ def migrate_key(record: dict) -> dict:
 
 class MetricsLog:
     """Append-only CSV, flushed after each row. Resuming at ``step`` first drops the rows
-    logged after ``step`` (they will be logged again)."""
+    logged after ``step`` (they will be logged again) and a torn last line (a process killed
+    mid-row), keeping the other lines' bytes as they are: the log then ends as the
+    uninterrupted run's does, bit for bit. A damaged line before the last, or a header
+    other than ``columns``, is a ``ValueError`` naming the file."""
 
     def __init__(self, path: Path, columns: list[str], resume_step: int | None):
         self.path, self.columns = path, columns
-        rows = []
+        header = ",".join(columns) + "\n"
+        kept = [header]
         if resume_step is not None and path.exists():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-        lines = [",".join(columns)] + [",".join(r.get(c, "") for c in columns) for r in rows]
-        atomic_write(path, ("\n".join(lines) + "\n").encode())
+            kept = self._kept_lines(path, header, resume_step)
+        atomic_write(path, "".join(kept).encode())
         self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, columns)
+
+    @staticmethod
+    def _kept_lines(path: Path, header: str, resume_step: int) -> list[str]:
+        """The header and the complete lines of rows up to ``resume_step``, as written."""
+        with open(path, newline="") as f:  # the rows end in "\r\n" (csv's), the header in "\n"
+            lines = f.read().splitlines(keepends=True)
+        if not lines or lines[0] != header:
+            raise ValueError(f"{path} does not start with the header {header.strip()!r}; "
+                             "remove the run directory to start over")
+        kept = lines[:1]
+        for i, line in enumerate(lines[1:], start=2):
+            fields = next(csv.reader([line]))
+            if not line.endswith("\n") or len(fields) != header.count(",") + 1:
+                if i == len(lines):  # torn by a kill mid-write: logged again below
+                    print(f"warning: {path}: dropped its torn last line {line!r}",
+                          file=sys.stderr)
+                    break
+                raise ValueError(f"{path}: line {i} is damaged ({line!r}); remove the run "
+                                 "directory to start over")
+            if int(fields[0]) <= resume_step:
+                kept.append(line)
+        return kept
 
     def write(self, row: dict) -> None:
         self.writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v)
@@ -99,11 +126,17 @@ def _set_rng_state(state: dict, torch_state: torch.Tensor) -> None:
     random.setstate((version, tuple(internal), gauss))
 
 
+CHECKPOINT_KEEP = 2  # the newest checkpoints kept: a damaged newest falls back to the other
+CHECKPOINT_KEYS = ("format", "step", "data_position", "elapsed_s", "tensors_sha256",
+                   "optimizer", "rng")
+
+
 def save_checkpoint(directory: Path, step: int, policy, ema, optimizer, meta: dict) -> None:
-    """Write ``<step>.safetensors`` (model, EMA, optimiser tensors, torch RNG) then
-    ``<step>.json`` (the rest, with the tensors' sha256), each atomically; then delete older
-    checkpoints. Never pickles: optimiser state tensors are flattened to
-    ``optim.<param>.<name>``, its scalars and param groups go to the JSON."""
+    """Write ``<step>.safetensors`` (model, EMA, optimiser tensors, torch RNG; its metadata
+    the step and the data position) then ``<step>.json`` (the rest: the step, the data
+    position ``meta["data_position"]``, the tensors' sha256), each atomically; then delete
+    all but the ``CHECKPOINT_KEEP`` newest. Never pickles: optimiser state tensors are
+    flattened to ``optim.<param>.<name>``, its scalars and param groups go to the JSON."""
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {f"model.{k}": v for k, v in policy.state_dict().items()}
     tensors |= {f"ema.{k}": v for k, v in ema.state_dict().items()}
@@ -116,9 +149,11 @@ def save_checkpoint(directory: Path, step: int, policy, ema, optimizer, meta: di
             else:
                 scalars.setdefault(str(pid), {})[name] = value
     tensors["rng.torch"] = torch.get_rng_state()
-    blob = safetensors.torch.save({k: v.detach().to("cpu", copy=True) for k, v in tensors.items()})
-    record = meta | {
-        "format": CHECKPOINT_FORMAT, "step": step,
+    position = meta.get("data_position")
+    blob = safetensors.torch.save({k: v.detach().to("cpu", copy=True) for k, v in tensors.items()},
+                                  metadata={"step": str(step), "data_position": str(position)})
+    record = {"elapsed_s": None} | meta | {
+        "format": CHECKPOINT_FORMAT, "step": step, "data_position": position,
         "tensors_sha256": hashlib.sha256(blob).hexdigest(),
         "optimizer": {"param_groups": opt["param_groups"], "scalars": scalars},
         "rng": _rng_state(),
@@ -126,31 +161,95 @@ def save_checkpoint(directory: Path, step: int, policy, ema, optimizer, meta: di
     stem = f"{step:09d}"
     atomic_write(directory / f"{stem}.safetensors", blob)
     atomic_write(directory / f"{stem}.json", json_bytes(record))
-    for old in directory.glob("*.json"):
-        if old.stem != stem:
-            old.unlink()
-            old.with_suffix(".safetensors").unlink(missing_ok=True)
+    for old in sorted(directory.glob("*.json"), reverse=True)[CHECKPOINT_KEEP:]:
+        old.unlink()
+        old.with_suffix(".safetensors").unlink(missing_ok=True)
 
 
-def load_checkpoint(directory: Path) -> tuple[dict, dict[str, torch.Tensor]] | None:
-    """The newest complete checkpoint ``(record, tensors)`` in ``directory``, or ``None``."""
+def remove_stale_tmp(directory: Path) -> None:
+    """Delete the temporary files (``io.tmp_name``) that killed processes left in
+    ``directory`` and its ``checkpoints/`` (the caller holds the run's lock: no live writer)."""
+    for folder in (directory, directory / CKPT_DIR):
+        for stale in folder.glob(".*.tmp-*"):
+            stale.unlink(missing_ok=True)
+
+
+def _checkpoint_problem(path: Path, record, blob: bytes,
+                        batch_size: int | None) -> str | None:
+    """What is wrong with the checkpoint ``path`` (its JSON ``record``, its tensors ``blob``),
+    ``None`` if nothing: every key there, the format, the step of the file name, the sha256 of
+    the tensors, the step and data position their metadata records, and (``batch_size``
+    given) ``data_position == step * batch_size``."""
+    if not isinstance(record, dict):
+        return "its JSON is not an object"
+    missing = [k for k in CHECKPOINT_KEYS if k not in record]
+    if missing:
+        return f"it lacks the keys {missing}"
+    if record["format"] != CHECKPOINT_FORMAT:
+        return f"its format is {record['format']!r}, not {CHECKPOINT_FORMAT!r}"
+    if record["step"] != int(path.stem):
+        return f"its step {record['step']!r} is not the step {int(path.stem)} of its name"
+    if hashlib.sha256(blob).hexdigest() != record["tensors_sha256"]:
+        return "its tensors do not match their sha256"
+    meta = _safetensors_metadata(blob)  # what save_checkpoint wrote: the sha256 matched
+    if meta.get("step") != str(record["step"]) or (
+            meta.get("data_position") != str(record["data_position"])):
+        return (f"its step / data position {record['step']!r} / {record['data_position']!r} "
+                f"are not those of its tensors ({meta.get('step')} / "
+                f"{meta.get('data_position')})")
+    if batch_size is not None and record["data_position"] != record["step"] * batch_size:
+        return (f"its data position {record['data_position']!r} is not step x batch size = "
+                f"{record['step'] * batch_size}")
+    return None
+
+
+def _safetensors_metadata(blob: bytes) -> dict:
+    """The ``__metadata__`` of a safetensors blob (8-byte header length, JSON header)."""
+    n = int.from_bytes(blob[:8], "little")
+    try:
+        return json.loads(blob[8:8 + n]).get("__metadata__") or {}
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as err:
+        raise ValueError(f"bad header: {err}") from None
+
+
+def load_checkpoint(directory: Path, batch_size: int | None = None
+                    ) -> tuple[dict, dict[str, torch.Tensor]] | None:
+    """The newest sound checkpoint ``(record, tensors)`` in ``directory``, or ``None``.
+
+    A damaged or incomplete one (``_checkpoint_problem``: an edited step, a missing key, torn
+    tensors) is skipped with a warning that names it and the one used instead (the previous:
+    ``CHECKPOINT_KEEP``), or says that the run starts over when none is sound."""
+    skipped = []
     for path in sorted(directory.glob("*.json"), reverse=True):
         try:
-            record = migrate_key(json.loads(path.read_text()))
+            record = json.loads(path.read_text())
             blob = path.with_suffix(".safetensors").read_bytes()
-        except (OSError, json.JSONDecodeError):
-            print(f"warning: skipping unreadable checkpoint {path}", file=sys.stderr)
+            problem = _checkpoint_problem(path, record, blob, batch_size)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError) as err:
+            problem = f"it does not read ({err})"
+        if problem is not None:
+            print(f"warning: skipping checkpoint {path}: {problem}", file=sys.stderr)
+            skipped.append(path)
             continue
-        if hashlib.sha256(blob).hexdigest() != record.get("tensors_sha256"):
-            print(f"warning: skipping checkpoint {path}: its tensors do not match",
+        if skipped:
+            print(f"warning: resuming from the previous checkpoint {path} instead",
                   file=sys.stderr)
-            continue
-        return record, safetensors.torch.load(blob)
+        return migrate_key(record), safetensors.torch.load(blob)
+    if skipped:
+        print(f"warning: no sound checkpoint in {directory}: the run starts over from step 0",
+              file=sys.stderr)
     return None
 
 
 def restore_checkpoint(record: dict, tensors: dict, policy, ema, optimizer) -> None:
-    """Load what ``save_checkpoint`` wrote into the modules, the optimiser and the RNGs."""
+    """Load what ``save_checkpoint`` wrote into the modules, the optimiser and the RNGs
+    (``ValueError`` naming the missing parts of an incomplete record or tensors file)."""
+    missing = [k for k in ("optimizer", "rng") if k not in record]
+    missing += [k for k in ("rng.torch",) if k not in tensors]
+    if missing:
+        raise ValueError(f"checkpoint of step {record.get('step')} is incomplete: it lacks "
+                         f"{missing}")
+
     def part(prefix):
         return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
 

@@ -174,7 +174,8 @@ class TrainConfig:
         val_every: steps between validation losses (a multiple of ``log_every``; the last
             step is always validated).
         val_windows: held-out windows used for the validation loss (evenly spaced).
-        ckpt_every: steps between resumable checkpoints.
+        ckpt_every: steps between resumable checkpoints (a multiple of ``log_every``, so a
+            resumed run logs the same windows as an uninterrupted one).
     """
 
     task: str = "lift"
@@ -274,6 +275,10 @@ class TrainConfig:
                              f"log_every={self.log_every}")
         _int("val_windows", self.val_windows, 1)
         _int("ckpt_every", self.ckpt_every, 1)
+        if self.ckpt_every % self.log_every:  # a resumed window would mean other steps
+            raise ValueError(f"ckpt_every={self.ckpt_every} must be a multiple of "
+                             f"log_every={self.log_every}: a run resumed mid-window logs "
+                             "means over other steps than an uninterrupted one")
 
     @property
     def warmup(self) -> int:

@@ -191,7 +191,7 @@ def build_policy(cfg: TrainConfig, episodes: list[dict], keys: list[str]) -> Pol
 
 def _resume(out: Path, key: dict, policy, ema, optimizer) -> tuple[bool, int, float]:
     """Restore the newest checkpoint in ``out`` if there is one: ``(resumed, step, elapsed)``."""
-    ckpt = ckpts.load_checkpoint(out / ckpts.CKPT_DIR)
+    ckpt = ckpts.load_checkpoint(out / ckpts.CKPT_DIR, batch_size=key["config"]["batch_size"])
     if ckpt is None:
         return False, 0, 0.0
     record, tensors = ckpt
@@ -321,10 +321,9 @@ def _finish(out: Path, run: dict, log: ckpts.MetricsLog, ema: Policy) -> None:
 def _open_log(cfg: TrainConfig, out: Path, resume_step: int | None, ema,
               val_batch) -> ckpts.MetricsLog:
     """The run's metrics log (rank 0), with the step-0 validation row on a fresh start; also
-    removes temporary files a process killed mid-write left behind."""
+    removes temporary files a process killed mid-write left behind (in ``checkpoints/`` too)."""
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp-*"):
-        stale.unlink()
+    ckpts.remove_stale_tmp(out)
     val_columns = [f"val_{s}_{k}" for s, k in losses.OBJECTIVES[cfg.objective].val_samplers]
     log = ckpts.MetricsLog(out / ckpts.METRICS_FILE, ["step", "train_loss", "train_mse", "lr",
                                                       "grad_norm", "step_time_s", *val_columns],

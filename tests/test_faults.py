@@ -10,7 +10,10 @@ import stat
 
 import h5py
 import pytest
+import safetensors.torch
+import torch
 
+from paper_repro import checkpoint as C
 from paper_repro import cli, demos, envs, io, stats, train
 from paper_repro.config import NetConfig, TrainConfig
 
@@ -89,3 +92,118 @@ def test_6b_a_demo_action_of_1e6_is_reported_with_its_demo_index(dataset, tmp_pa
 def test_6c_a_wrong_knob_type_names_the_knob(knob, value):
     with pytest.raises(ValueError, match=f"knob '{knob}' of task 'lift'"):
         envs.make("lift", **{knob: value})
+
+
+# ----------------------------------------------------------------------------- 3. checkpoints
+
+
+class _Stop(Exception):
+    pass
+
+
+def _killed_after(cfg, out, monkeypatch, checkpoints: int) -> None:
+    """Train ``cfg`` into ``out`` and die right after its ``checkpoints``-th checkpoint."""
+    real, saved = C.save_checkpoint, []
+
+    def save_and_stop(directory, step, *args):
+        real(directory, step, *args)
+        saved.append(step)
+        if len(saved) == checkpoints:
+            raise _Stop
+
+    monkeypatch.setattr(C, "save_checkpoint", save_and_stop)
+    with pytest.raises(_Stop):
+        train.train(cfg, out, quiet=True)
+    monkeypatch.setattr(C, "save_checkpoint", real)
+
+
+def _weights(run):
+    return safetensors.torch.load_file(str(run / C.POLICY_DIR / C.WEIGHTS_FILE))
+
+
+def _same_weights(a, b) -> bool:
+    wa, wb = _weights(a), _weights(b)
+    return wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory):
+    """An uninterrupted run of ``CKPT_CFG``."""
+    out = tmp_path_factory.mktemp("ref") / "run"
+    train.train(tiny(dataset, **CKPT_CFG), out, quiet=True)
+    return out
+
+
+CKPT_CFG = dict(objective="flow_matching", train_steps=20, log_every=5, val_every=10,
+                ckpt_every=5)
+
+
+def _edit_json(path, change) -> None:
+    record = json.loads(path.read_text())
+    change(record)
+    path.write_text(json.dumps(record))
+
+
+def test_3a_an_edited_checkpoint_step_falls_back_to_the_previous_checkpoint(
+        dataset, reference, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _killed_after(tiny(dataset, **CKPT_CFG), out, monkeypatch, checkpoints=2)  # steps 5, 10
+    newest = out / C.CKPT_DIR / "000000010.json"
+    _edit_json(newest, lambda r: r.update(step=15))  # would skip steps 10-14
+    capsys.readouterr()
+    train.train(tiny(dataset, **CKPT_CFG), out, quiet=True)
+    err = capsys.readouterr().err
+    assert f"skipping checkpoint {newest}" in err and "000000005.json instead" in err
+    assert _same_weights(out, reference)
+
+
+def test_3b_a_checkpoint_without_rng_or_optimizer_is_skipped_with_a_clear_warning(
+        dataset, reference, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    _killed_after(tiny(dataset, **CKPT_CFG), out, monkeypatch, checkpoints=2)
+    _edit_json(out / C.CKPT_DIR / "000000010.json", lambda r: r.pop("rng"))
+    _edit_json(out / C.CKPT_DIR / "000000005.json", lambda r: r.pop("optimizer"))
+    capsys.readouterr()
+    train.train(tiny(dataset, **CKPT_CFG), out, quiet=True)  # starts over, not stuck
+    err = capsys.readouterr().err
+    assert "lacks the keys ['rng']" in err and "lacks the keys ['optimizer']" in err
+    assert "starts over from step 0" in err
+    assert _same_weights(out, reference)
+    with pytest.raises(ValueError, match=r"incomplete: it lacks \['rng'\]"):
+        C.restore_checkpoint({"optimizer": {}}, {"rng.torch": None}, None, None, None)
+
+
+def _lines_without_times(path) -> list[str]:
+    """The log's lines with their bytes (line ends included) but the step_time_s field."""
+    lines = path.read_bytes().decode().splitlines(keepends=True)
+    column = lines[0].rstrip().split(",").index("step_time_s")
+    return [",".join(f for i, f in enumerate(line.split(",")) if i != column) for line in lines]
+
+
+def test_3c_a_torn_last_line_of_metrics_is_truncated_and_the_log_equals_an_uninterrupted_one(
+        dataset, reference, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    _killed_after(tiny(dataset, **CKPT_CFG), out, monkeypatch, checkpoints=2)
+    log = out / C.METRICS_FILE
+    before = log.read_bytes()
+    with open(log, "a", newline="") as f:
+        f.write("1")  # the row of step 15, after the checkpoint, torn by the kill
+    train.train(tiny(dataset, **CKPT_CFG), out, quiet=True)
+    assert log.read_bytes().startswith(before)  # the rows up to step 10 kept byte for byte
+    assert _lines_without_times(log) == _lines_without_times(reference / C.METRICS_FILE)
+
+
+def test_3d_ckpt_every_must_be_a_multiple_of_log_every(dataset):
+    with pytest.raises(ValueError, match="ckpt_every=7 must be a multiple of log_every=5"):
+        tiny(dataset, log_every=5, ckpt_every=7)
+
+
+def test_3e_stale_temporary_files_in_checkpoints_are_removed_on_resume(
+        dataset, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    cfg = tiny(dataset, **CKPT_CFG)
+    _killed_after(cfg, out, monkeypatch, checkpoints=1)
+    stale = out / C.CKPT_DIR / ".000000010.safetensors.tmp-999999"  # a killed writer's
+    stale.write_bytes(b"\0" * 1000)
+    _killed_after(cfg, out, monkeypatch, checkpoints=1)  # the resumed run, stopped again
+    assert (out / C.CKPT_DIR).is_dir() and not stale.exists()

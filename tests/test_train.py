@@ -528,8 +528,8 @@ def test_checkpoint_holds_no_pickle_and_restores_optimizer_state(dataset, tmp_pa
 
 def test_sigkill_and_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset,
                                                                            tmp_path):
-    sets = ["objective=\"flow_matching\"", "train_steps=100", "ckpt_every=10", "net.width=32",
-            "net.depth=1"]
+    sets = ["objective=\"flow_matching\"", "train_steps=100", "log_every=10", "ckpt_every=10",
+            "net.width=32", "net.depth=1"]
     cfg = cfgs.override(cfgs.TRAIN["smoke"], [f"dataset={json.dumps(dataset)}", *sets])
     out = tmp_path / "killed"
     proc = subprocess.Popen(
