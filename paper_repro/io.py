@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
+import glob
 import hashlib
 import io
 import json
@@ -67,19 +69,88 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
 @contextlib.contextmanager
 def atomic_h5(out: str | os.PathLike):
     """An HDF5 file opened for writing at this process's ``tmp_name(out)`` and renamed to
-    ``out`` only if the ``with`` block succeeds (demos, feature caches): a crash never leaves
-    a partial file, and two processes never write one temporary file."""
+    ``out`` only if the ``with`` block succeeds (demos, feature caches), under ``out``'s lock
+    (``locked``: a second writer exits with "locked by pid N"; dead writers' temporary files
+    are removed): a crash never leaves a partial file, two processes never write one."""
     import h5py
 
     out = check_regular(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(out)
+    with locked(out):
+        try:
+            with h5py.File(tmp, "w") as f:
+                yield f
+            os.replace(tmp, out)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+
+class LockedError(BlockingIOError):
+    """Another live process holds the artefact's lock (``locked``)."""
+
+
+_HELD: dict[Path, int] = {}  # lock file -> depth: this process's locks (re-entrant)
+
+
+def lock_path(target: str | os.PathLike) -> Path:
+    """The lock file of an artefact (a run directory, a demo or feature file):
+    ``.<name>.lock`` beside it."""
+    target = Path(target).resolve()
+    return target.with_name(f".{target.name}.lock")
+
+
+def _acquire(path: Path, wait: bool, target) -> int:
+    """An open descriptor of ``path`` holding its ``flock``; retried when the file was
+    removed (by its previous holder's release) between the open and the lock."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise LockedError(f"{target} is locked by pid {holder} (another process writes "
+                              "it); wait for it to finish or stop it") from None
+        try:
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                return fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def locked(target: str | os.PathLike, wait: bool = False):
+    """Hold the advisory ``fcntl`` lock of the artefact ``target`` (``lock_path``) for the
+    ``with`` block. Another process holding it: ``wait`` for it, else a ``LockedError``
+    "``<target>`` is locked by pid N" (the command line exits 2). The lock file holds its
+    holder's pid and is removed on release; the kernel drops the lock when its holder dies,
+    so a killed process never leaves the artefact locked. Re-entrant within one process. On
+    taking the lock, the temporary files of dead writers of ``target`` (``tmp_name``: no live
+    writer is left) are removed."""
+    path = lock_path(target)
+    if path in _HELD:
+        _HELD[path] += 1
+        try:
+            yield path
+        finally:
+            _HELD[path] -= 1
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = _acquire(path, wait, target)
     try:
-        with h5py.File(tmp, "w") as f:
-            yield f
-        os.replace(tmp, out)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        for stale in path.parent.glob(f".{glob.escape(path.name[1:-5])}.tmp-*"):
+            stale.unlink(missing_ok=True)
+        _HELD[path] = 1
+        try:
+            yield path
+        finally:
+            del _HELD[path]
+            path.unlink(missing_ok=True)  # while still locked: see _acquire
     finally:
-        tmp.unlink(missing_ok=True)
+        os.close(fd)  # releases the lock
 
 
 def sha256_file(path: str | os.PathLike) -> str:

@@ -41,6 +41,7 @@ objective's ``val_samplers``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import functools
 import json
@@ -68,7 +69,7 @@ from paper_repro.data import (
 )
 from paper_repro.demos import check_actions
 from paper_repro.encoders import is_feature_map_key, is_image_key
-from paper_repro.io import atomic_write, sha256_file
+from paper_repro.io import atomic_write, locked, sha256_file
 from paper_repro.policy import Policy
 
 # --------------------------------------------------------------------------- data order
@@ -246,6 +247,13 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False) -> 
     if not Path(cfg.dataset).is_file():
         raise FileNotFoundError(f"dataset not found: {cfg.dataset}")
     key = {"config": cfgs.to_dict(cfg), "dataset_sha256": sha256_file(cfg.dataset)}
+    # rank 0 holds the run directory's lock: a second training on it exits "locked by pid N"
+    with locked(out) if rank == 0 else contextlib.nullcontext():
+        return _train(cfg, out, key, rank, world, quiet)
+
+
+def _train(cfg: TrainConfig, out: Path, key: dict, rank: int, world: int, quiet: bool) -> dict:
+    """``train`` once the run directory is locked."""
     run = ckpts.finished_run(out, key)
     if run is not None:
         return run

@@ -3,10 +3,13 @@ before its fix. The faults are grouped as the issue numbers them: 1 edited evide
 and temporary names, 3 checkpoint metadata, 4 damage, 5 evaluation knobs, 6 unchecked values.
 """
 
+import contextlib
 import json
 import os
 import shutil
 import stat
+import subprocess
+import sys
 
 import h5py
 import pytest
@@ -40,6 +43,48 @@ def test_4b_wilson_and_newcombe_bounds_reach_0_and_1_exactly():
         assert -1.0 <= low <= d <= high <= 1.0
     assert stats.newcombe(100, 100, 0, 100)[2] == 1.0
     assert stats.newcombe(0, 100, 100, 100)[1] == -1.0
+
+
+# ----------------------------------------------------------------------------- 2. locks
+
+
+@contextlib.contextmanager
+def _held_by_another_process(target):
+    """A live process holding ``target``'s lock for the ``with`` block; yields its pid."""
+    code = ("import sys, time\nfrom paper_repro import io\nwith io.locked(sys.argv[1]):\n"
+            "    print('held', flush=True)\n    time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        yield proc.pid
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_2a_a_second_demos_run_on_one_target_exits_2_and_stale_temporaries_go(
+        tmp_path, capsys):
+    out = tmp_path / "lift.hdf5"
+    args = ["demos", "--task", "lift", "--episodes", "2", "--out", str(out), "--quiet"]
+    with _held_by_another_process(out) as pid:
+        assert cli.main(args) == 2
+        assert f"locked by pid {pid}" in capsys.readouterr().err and not out.exists()
+    stale = tmp_path / ".lift.hdf5.tmp-999999"  # a killed writer's temporary file
+    stale.write_bytes(b"partial")
+    assert cli.main(args) == 0 and out.is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5"]
+
+
+def test_2b_a_second_training_on_one_out_exits_2(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--dataset", str(dataset), "--preset", "smoke", "--out", str(out),
+            "--train-steps", "2", "--quiet", "--set", "net.width=32", "--set", "net.depth=1"]
+    with _held_by_another_process(out) as pid:
+        assert cli.main(args) == 2
+        assert f"locked by pid {pid}" in capsys.readouterr().err
+        assert not (out / C.METRICS_FILE).exists()  # it trained no step
+    assert cli.main(args) == 0 and (out / C.RUN_FILE).is_file()
 
 
 # ----------------------------------------------------------------------------- 6. unchecked values
