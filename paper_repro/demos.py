@@ -118,11 +118,12 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     return {"path": str(out), "episodes": len(names), "attempts": attempts, "total": total}
 
 
-def dataset_knobs(env_args: dict) -> dict | None:
-    """The task knobs a file of ours (``env_args["package"] == "paper_repro"``, or the older
-    ``type == "paper_repro"``) was recorded under: its ``env_kwargs`` less ``obs``, lists as
-    tuples; ``None`` for another package's file (robomimic's), whose knobs are not ours."""
-    if "paper_repro" not in (env_args.get("package"), env_args.get("type")):
+def dataset_knobs(env_args: dict, task: str) -> dict | None:
+    """The knobs of ``task`` a file of ours (``env_args["package"] == "paper_repro"``, or the
+    older ``type == "paper_repro"``) was recorded under: its ``env_kwargs`` less ``obs``,
+    lists as tuples; ``None`` for another package's file (robomimic's) or another task's."""
+    ours = "paper_repro" in (env_args.get("package"), env_args.get("type"))
+    if not ours or env_args.get("env_name") != task:
         return None
     kwargs = env_args.get("env_kwargs", {})
     return {k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items() if k != "obs"}
@@ -134,13 +135,14 @@ def check_actions(path: str | os.PathLike, task: str, episodes: list[dict],
     leave the task's action bounds (``env.action_spec()``, at the file's knobs): the
     environment clips every action, so such a demo teaches targets it never executed (a
     ``1e6`` would dominate the normaliser). ``episodes``: ``data.read_episodes``' (already
-    checked finite); another package's file is not checked (its actions mean other things)."""
+    checked finite); another package's or task's file is not checked (its actions mean other
+    things)."""
     import sys
 
     from paper_repro import envs
 
-    knobs = dataset_knobs(env_args)
-    if knobs is None or task not in envs.REGISTRY:
+    knobs = dataset_knobs(env_args, task)
+    if knobs is None:
         return []
     env = envs.make(task, **knobs)
     spec = env.action_spec()

@@ -96,6 +96,64 @@ def resolve_policy(path: str | os.PathLike, task: str | None) -> tuple[Path, str
     return directory, task
 
 
+def trained_knobs(policy: str | os.PathLike, task: str) -> tuple[dict | None, str]:
+    """``(knobs, source)``: the task knobs (those off the task's defaults:
+    ``envs.non_default_knobs``) the policy at ``policy`` (a run directory, or its
+    ``policy/``) was trained under, and where they were read: the run's ``run.json``
+    ``env_args`` (runs since issue 43), else its dataset's ``env_args`` while the dataset is
+    there with the sha256 the run recorded. ``None`` when neither is known, or the run was
+    trained on another task or on another package's demos (robomimic's)."""
+    from paper_repro import demos, envs
+    from paper_repro.data import dataset_env_args
+    from paper_repro.io import sha256_file
+
+    path = Path(policy)
+    run_dir = next((d for d in (path, path.parent) if (d / "run.json").is_file()), None)
+    if run_dir is None:
+        return None, f"{policy} has no run.json"
+    run = json.loads((run_dir / "run.json").read_text())
+    if run.get("task") != task:
+        return None, f"{run_dir} was trained on {run.get('task')!r}, not {task!r}"
+    env_args, source = run.get("env_args"), f"{run_dir / 'run.json'}"
+    dataset = Path(run.get("config", {}).get("dataset", ""))
+    if env_args is None and dataset.is_file() and sha256_file(dataset) == run.get(
+            "dataset_sha256"):
+        env_args, source = dataset_env_args(dataset), f"{dataset} (the run's demos)"
+    if env_args is None:
+        return None, f"neither {run_dir / 'run.json'} nor its dataset records them"
+    knobs = demos.dataset_knobs(env_args, task)
+    if knobs is None:
+        return None, f"{source} records another package's or task's environment"
+    return envs.non_default_knobs(task, knobs), source
+
+
+def eval_knobs(policy: str | os.PathLike, task: str, given: dict) -> dict:
+    """The knobs ``paper-repro eval`` evaluates under: those the policy was trained under
+    (``trained_knobs``) with the ``--knob`` ones ``given`` on top, each checked
+    (``envs.check_knobs``). Prints them, where they come from, and a warning for every
+    ``--knob`` that changes the training's value or when the training's are unknown."""
+    import sys
+
+    from paper_repro import envs
+
+    trained, source = trained_knobs(policy, task)
+    knobs = (trained or {}) | given
+    envs.check_knobs(task, knobs)
+    if trained is None:
+        print(f"warning: the knobs the policy was trained under are unknown ({source}); "
+              "evaluating under the task's defaults and --knob", file=sys.stderr)
+    else:
+        changed = [f"{k} {trained.get(k, 'default')} -> {v}" for k, v in given.items()
+                   if trained.get(k, "default") != v]
+        if changed:
+            print("warning: evaluating under other knobs than the training's: "
+                  + ", ".join(changed), file=sys.stderr)
+    parts = ([f"the training's (from {source})"] if trained is not None
+             else ["the task's defaults"]) + ([f"--knob {json.dumps(given)}"] if given else [])
+    print(f"knobs {json.dumps(knobs, sort_keys=True)}: " + " + ".join(parts))
+    return knobs
+
+
 def _stack(observations: list[dict], keys) -> dict[str, np.ndarray]:
     return {k: np.stack([o[k] for o in observations]) for k in keys}
 
@@ -360,7 +418,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"HybridFlow Local Refine mode (default {samplers.DEFAULT_REFINE})")
     p.add_argument("--seed", type=int, help="noise seed (default 0)")
     p.add_argument("--knob", action="append", default=[], metavar="NAME=VALUE",
-                   help="task difficulty knob, e.g. --knob time_limit=10 (repeatable)")
+                   help="task difficulty knob on top of those the policy was trained under "
+                        "(its run.json or dataset env_args, the default), e.g. --knob "
+                        "time_limit=10 (repeatable; printed and written into the CSV)")
     p.add_argument("--videos", type=int, default=0, metavar="N",
                    help="also film the first N episodes as GIFs (agentview + wrist camera, "
                         "step and success overlaid) into <out>_videos/ (default 0)")
@@ -385,10 +445,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     policy_dir, task = resolve_policy(args.policy, args.task)
-    from paper_repro import envs  # imports MuJoCo
-
-    knobs = parse_knobs(args.knob)
-    envs.check_knobs(task, knobs)  # a bad value is an error before any work
+    knobs = eval_knobs(args.policy, task, parse_knobs(args.knob))  # checked before any work
     flags = {"task": task, "episodes": args.episodes, "batch_size": args.batch_size,
              "sampling.sampler": args.sampler, "sampling.steps": args.steps,
              "sampling.alpha": args.alpha, "sampling.refine": args.refine, "seed": args.seed,

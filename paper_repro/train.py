@@ -13,7 +13,8 @@
                    ``val_<sampler>_<steps>``
     checkpoints/   resumable checkpoints while running
     policy/        ``Policy.save`` of the EMA weights (the artefact evaluation loads)
-    run.json       config, dataset sha256, obs keys, final metrics (the last row),
+    run.json       config, dataset sha256, obs keys, the dataset's ``env_args`` (the task's
+                   knobs: evaluation defaults to them), final metrics (the last row),
                    train_time_s (wall time of the training loop, validation and checkpoints
                    included, summed over resumptions), provenance; written last, so it marks
                    a finished run: ``train`` returns at once for the same config
@@ -258,8 +259,8 @@ def _train(cfg: TrainConfig, out: Path, key: dict, rank: int, world: int, quiet:
     if run is not None:
         return run
     train_eps, valid_eps, keys = load_splits(cfg)
-    check_actions(cfg.dataset, cfg.task, train_eps + valid_eps,
-                  dataset_env_args(cfg.dataset) or {})
+    env_args = dataset_env_args(cfg.dataset) or {}
+    check_actions(cfg.dataset, cfg.task, train_eps + valid_eps, env_args)
     policy = build_policy(cfg, train_eps, keys)
     data = SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                            cfg.n_action_steps)
@@ -306,7 +307,7 @@ def _train(cfg: TrainConfig, out: Path, key: dict, rank: int, world: int, quiet:
         elapsed += time.perf_counter() - t0
     bar.close()
     run = key | {"format": ckpts.RUN_FORMAT, "task": cfg.task, "objective": cfg.objective,
-                 "obs_keys": keys, "world_size": world, "final": final,
+                 "obs_keys": keys, "env_args": env_args, "world_size": world, "final": final,
                  "train_time_s": round(elapsed, 3),
                  "steps_per_s": round(cfg.train_steps / elapsed, 3) if elapsed else None,
                  "provenance": provenance.collect(wall_time_s=elapsed)}

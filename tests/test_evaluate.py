@@ -293,7 +293,8 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
             assert exit_.value.code == 2 and message in capsys.readouterr().err
             continue
         assert cli.main(argv) == 2, args
-        err = capsys.readouterr().err.strip()
+        err = "\n".join(line for line in capsys.readouterr().err.strip().splitlines()
+                        if not line.startswith("warning: the knobs"))  # synthetic demos
         assert message in err and len(err.splitlines()) == 1, (args, err)
         assert not out.exists()
     # the sampler and refine flags name their choices

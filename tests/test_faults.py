@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import h5py
+import pandas as pd
 import pytest
 import safetensors.torch
 import torch
@@ -85,6 +86,49 @@ def test_2b_a_second_training_on_one_out_exits_2(dataset, tmp_path, capsys):
         assert f"locked by pid {pid}" in capsys.readouterr().err
         assert not (out / C.METRICS_FILE).exists()  # it trained no step
     assert cli.main(args) == 0 and (out / C.RUN_FILE).is_file()
+
+
+# ----------------------------------------------------------------------------- 5. eval knobs
+
+TRAINED_KNOBS = {"cube_range": 0.05, "time_limit": 2.0}
+
+
+@pytest.fixture(scope="module")
+def knob_run(tmp_path_factory):
+    """A tiny lift policy trained on demos recorded at ``TRAINED_KNOBS``."""
+    root = tmp_path_factory.mktemp("knobs")
+    demos.collect("lift", episodes=3, out=root / "lift.hdf5", **TRAINED_KNOBS)
+    train.train(tiny(root / "lift.hdf5", train_steps=2, log_every=1, val_every=2,
+                     ckpt_every=2), root / "run", quiet=True)
+    return root / "run"
+
+
+def _eval_knobs(run, out, *extra) -> dict:
+    assert cli.main(["eval", "--policy", str(run), "--preset", "smoke", "--episodes", "1",
+                     "--batch-size", "1", "--out", str(out), *extra]) == 0
+    (knobs,) = set(pd.read_csv(out)["knobs"])
+    return json.loads(knobs)
+
+
+def test_5a_eval_defaults_to_the_knobs_the_policy_was_trained_under(knob_run, tmp_path,
+                                                                     capsys):
+    assert _eval_knobs(knob_run, tmp_path / "a.csv") == TRAINED_KNOBS  # from run.json
+    out = capsys.readouterr().out
+    assert f"knobs {json.dumps(TRAINED_KNOBS, sort_keys=True)}: the training's" in out
+    legacy = tmp_path / "legacy"  # a run.json written before it recorded env_args
+    shutil.copytree(knob_run, legacy)
+    _edit_json(legacy / C.RUN_FILE, lambda r: r.pop("env_args"))
+    assert _eval_knobs(legacy, tmp_path / "b.csv") == TRAINED_KNOBS  # from its dataset
+    assert "(the run's demos)" in capsys.readouterr().out
+
+
+def test_5b_other_knobs_are_named_with_knob_written_into_the_csv_and_printed(
+        knob_run, tmp_path, capsys):
+    knobs = _eval_knobs(knob_run, tmp_path / "c.csv", "--knob", "time_limit=1.0")
+    assert knobs == TRAINED_KNOBS | {"time_limit": 1.0}
+    captured = capsys.readouterr()
+    assert "other knobs than the training's: time_limit 2.0 -> 1.0" in captured.err
+    assert '--knob {"time_limit": 1.0}' in captured.out
 
 
 # ----------------------------------------------------------------------------- 6. unchecked values

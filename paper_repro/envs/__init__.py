@@ -27,6 +27,7 @@ knobs are never chosen on a test episode. ``SEED_BLOCKS`` maps a block name to i
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable
 
@@ -51,7 +52,7 @@ TASKS: tuple[str, ...] = tuple(REGISTRY)
 
 __all__ = ["CALIBRATION_SEED_OFFSET", "CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET",
            "SEED_BLOCK", "SEED_BLOCKS", "TASKS", "ManipulationEnv", "check_knobs", "make",
-           "register", "scripted_expert"]
+           "non_default_knobs", "register", "scripted_expert"]
 
 
 def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> ManipulationEnv:
@@ -78,6 +79,18 @@ def check_knobs(task: str, knobs: dict):
     if task not in REGISTRY:
         raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
     return check_knobs_of(task, REGISTRY[task].Knobs, knobs)
+
+
+def non_default_knobs(task: str, knobs: dict) -> dict:
+    """The entries of ``knobs`` (e.g. a file's ``env_kwargs``, every knob's value) that differ
+    from the task's defaults: the overrides that rebuild it, as ``EvalConfig.knobs`` and the
+    evaluation CSVs' ``knobs`` column hold them (lists and tuples compare equal)."""
+    defaults = dataclasses.asdict(check_knobs(task, {}))
+
+    def plain(v):
+        return list(v) if isinstance(v, tuple | list) else v
+
+    return {k: v for k, v in knobs.items() if plain(v) != plain(defaults[k])}
 
 
 def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeStep], np.ndarray]:
