@@ -284,13 +284,24 @@ def finished_run(out_dir: Path, key: dict) -> dict | None:
 # --------------------------------------------------------------------------- saved policies
 
 
+def model_sha256(config: dict) -> str:
+    """The hash of a saved policy's meaning: the sha256 of its ``config.json`` fields but
+    ``model_sha256`` (canonical JSON), so of its weights (``weights_sha256``, the hash the
+    evaluation CSVs' ``policy_sha256`` column names) and of everything that says how to read
+    them (objective, network, encoder, chunking, sampler)."""
+    fields = {k: v for k, v in config.items() if k != "model_sha256"}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
+
+
 def write_policy_files(directory, state_dict: dict, config: dict) -> Path:
     """``WEIGHTS_FILE`` (``state_dict`` as safetensors) then ``CONFIG_FILE`` (``config`` plus
-    the weights' sha256) in ``directory``, each atomically; returns the directory."""
+    the weights' sha256 and the ``model_sha256`` of both) in ``directory``, each atomically;
+    returns the directory."""
     directory = Path(directory)
     tensors = {k: v.detach().to("cpu", copy=True) for k, v in state_dict.items()}
     blob = safetensors.torch.save(tensors, metadata={"format": POLICY_FORMAT})
     config = config | {"weights_sha256": hashlib.sha256(blob).hexdigest()}
+    config["model_sha256"] = model_sha256(config)
     atomic_write(directory / WEIGHTS_FILE, blob)
     atomic_write(directory / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
     return directory
@@ -298,8 +309,9 @@ def write_policy_files(directory, state_dict: dict, config: dict) -> Path:
 
 def read_policy_files(directory) -> tuple[dict, dict[str, torch.Tensor], Path]:
     """``(config, tensors, config path)`` of a saved policy, checked: both files present,
-    the config a ``POLICY_FORMAT`` one with every field, the weights' sha256 the recorded
-    one, the weights a readable safetensors file (``FileNotFoundError`` / ``ValueError``)."""
+    the config a ``POLICY_FORMAT`` one with every field and its ``model_sha256`` (files
+    saved before it, release 1's, have none), the weights' sha256 the recorded one, the
+    weights a readable safetensors file (``FileNotFoundError`` / ``ValueError``)."""
     directory = Path(directory)
     config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
     for path in (config_path, weights_path):
@@ -326,6 +338,10 @@ def _read_policy_config(path: Path) -> dict:
         raise ValueError(f"{path} is not valid JSON: {err}") from None
     if not isinstance(config, dict) or config.get("format") != POLICY_FORMAT:
         raise ValueError(f"{path} is not a {POLICY_FORMAT} checkpoint config")
+    if "model_sha256" in config and model_sha256(config) != config["model_sha256"]:
+        raise ValueError(f"{path} was edited after it was saved: its fields do not match its "
+                         "model_sha256 (the objective, network or sampler the weights were "
+                         "trained with); restore it")
     renames = {"horizon": "chunk_horizon", "sampler": "sampling"}
     config = {renames.get(k, k): v for k, v in config.items()}
     required = ("objective", "action_dim", "chunk_horizon", "n_obs_steps", "n_action_steps",

@@ -4,7 +4,8 @@ verdict that follows from the interval by a rule written next to it.
     paper-repro claims            # results/claims.csv and results/claims.md
     paper-repro claims --readme   # also rewrite the README's claims block
 
-Reads only the committed ``results/*.csv`` (a fresh clone suffices); missing evidence is
+Reads only the committed ``results/*.csv`` (a fresh clone suffices), once the raw files they
+come from match ``results/raw/SHA256SUMS`` (``raw.check_manifest``); missing evidence is
 ``inconclusive`` with ``ours = NOT_RUN`` ("not run"). Verdicts: ``reproduced``,
 ``not reproduced``, ``inconclusive``, ``exceeded`` (above the claimed range); two conditions at
 once give ``inconclusive``. Intervals (``paper_repro.stats``): success differences, Newcombe
@@ -473,7 +474,11 @@ def update_readme(text: str, table_md: str, begin: str = README_BEGIN,
 def write(readme: Path | None = None) -> pd.DataFrame:
     """Write ``results/claims.csv`` (with provenance) and ``results/claims.md``; with
     ``readme``, rewrite its claims, "What reproduced" and Table 1 blocks too. Returns the
-    table."""
+    table. Refuses (``ValueError`` naming them) while a raw file under ``results/raw/`` fails
+    its manifest (``raw.check_manifest``): the tables come from those files."""
+    from paper_repro import raw  # torch, MuJoCo: not for build(), which reads CSVs only
+
+    raw.check_manifest()
     table = build()
     meta = provenance.collect()
     io.save_table(table, "claims", meta)

@@ -154,6 +154,22 @@ def eval_knobs(policy: str | os.PathLike, task: str, given: dict) -> dict:
     return knobs
 
 
+def _check_run_record(policy_dir: Path, objective: str, saved: dict) -> None:
+    """The policy of a training run directory is the one its ``run.json`` recorded: the
+    same objective (release 1's policies have no ``model_sha256`` to check their config
+    with) and, where both record it, the same ``model_sha256``; ``ValueError`` otherwise."""
+    run_json = policy_dir.parent / "run.json"
+    if policy_dir.name != "policy" or not run_json.is_file():
+        return
+    run = json.loads(run_json.read_text())
+    if run.get("objective", objective) != objective:
+        raise ValueError(f"{policy_dir}/config.json says objective {objective!r} but "
+                         f"{run_json} trained {run['objective']!r}: the config was edited")
+    if "model_sha256" in run and run["model_sha256"] != saved.get("model_sha256"):
+        raise ValueError(f"{policy_dir} is not the policy {run_json} recorded "
+                         "(model_sha256 differs)")
+
+
 def _stack(observations: list[dict], keys) -> dict[str, np.ndarray]:
     return {k: np.stack([o[k] for o in observations]) for k in keys}
 
@@ -346,8 +362,10 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
     if out_csv.is_dir():
         raise ValueError(f"--out {out_csv} is a directory; give the CSV file to write")
     policy = Policy.load(policy_path)
+    saved = json.loads((Path(policy_path) / "config.json").read_text())
+    _check_run_record(Path(policy_path), policy.objective, saved)
     sampling = policy.resolve(cfg.sampling)
-    weights = json.loads((Path(policy_path) / "config.json").read_text())["weights_sha256"]
+    weights = saved["weights_sha256"]
     expected = expected_columns(cfg, policy.objective, sampling, weights)
     cached = _read_cached(out_csv, expected, cfg)
     if cached is not None:

@@ -439,12 +439,14 @@ def run_jobs(profile: ReproProfile, kind: str, jobs: list[tuple], workers: int =
 
 def _exporter(profile: ReproProfile, commit: bool):
     """``on_done`` of a ``complete`` job (in this process): ``raw.export_run`` of its run
-    and, with ``commit``, a results-only git commit of the run's raw files."""
+    and, with ``commit``, a results-only git commit of the run's raw files and the manifest
+    that lists them (``raw.MANIFEST``)."""
 
     def finished(run: tuple) -> None:
         files = raw.export_run(profile, *run)
         if commit:
             task, objective, seed = run
+            files = [*files, raw.raw_root() / raw.MANIFEST]
             provenance.commit_outputs(files, f"results/raw: {task} {objective} seed {seed} "
                                              f"(profile {profile.name}, code "
                                              f"{provenance.CODE_SHA[:10]})")

@@ -32,6 +32,10 @@ whose raw evaluations are there counts as trained (``pipeline`` skips its traini
 Checks: all rows of a file share one ``policy_sha256`` (one set of weights) and one
 ``train_key``, and each ``cache_path`` is a CSV of that run; a file failing them, or one that
 does not read (a truncated gzip), raises a ``ValueError`` naming it: never used silently.
+Every raw file is listed with its sha256 in ``<raw_root>/SHA256SUMS``, which ``export_run``
+keeps; a file is read only once it matches its entry (``verify``), so an edited success
+(a ``0`` made ``1``) or run record is refused, with its name (``manifest_problems``: the
+whole directory, for ``claims`` and ``release check``).
 With the run's weights in the cache, the cache is the authority: ``export_run`` leaves out
 (and reports) CSVs of other weights, and ``repro`` checks cached CSVs against those weights.
 """
@@ -50,17 +54,143 @@ from pathlib import Path
 
 from paper_repro import checkpoint, repro
 from paper_repro import config as cfgs
-from paper_repro.io import atomic_write, out_root
+from paper_repro.io import atomic_write, locked, out_root, sha256_file
 from paper_repro.profiles import ReproProfile, get_profile
 
 EVALS, VAL, RUN = "evals.csv.gz", "val.csv.gz", "run.json"  # the suffixes of a run's files
 METRICS, FILMS = "metrics.csv.gz", "films"
 EXTRA = ("cache_path", "cache_columns", "train_key")  # the columns added to the cached ones
+MANIFEST = "SHA256SUMS"  # <raw_root>/SHA256SUMS: "<sha256>  <path under raw/>" per file
 
 
 def raw_root() -> Path:
     """``<out_root>/results/raw``."""
     return out_root() / "results" / "raw"
+
+
+# --------------------------------------------------------------------------- the manifest
+# Every raw file is listed with its sha256 in <raw_root>/SHA256SUMS (the format of
+# ``sha256sum``: ``cd results/raw && sha256sum -c SHA256SUMS`` checks it too). ``export_run``
+# writes the entries of the files it writes; every read of a raw file (``_load``: restore,
+# ``repro.eval_from_raw`` and so the notebooks; ``run_record``, ``film_source``) first checks
+# the file against it (``verify``), and ``claims`` and ``release check`` check the whole
+# directory (``manifest_problems``): an edited file is refused, with its name.
+
+
+def read_manifest(root: Path | None = None) -> dict[str, str]:
+    """``{path under root: sha256}`` of ``<root>/SHA256SUMS`` (default ``raw_root()``); empty
+    when there is none; ``ValueError`` naming it when a line is not ``<sha256>  <path>``."""
+    path = (root or raw_root()) / MANIFEST
+    if not path.is_file():
+        return {}
+    entries = {}
+    for i, line in enumerate(path.read_text().splitlines(), start=1):
+        digest, sep, rel = line.partition("  ")
+        if not sep or not rel or len(digest) != 64 or digest.strip("0123456789abcdef"):
+            raise ValueError(f"{path}: line {i} is not '<sha256>  <path>': {line!r}")
+        entries[rel] = digest
+    return entries
+
+
+def _manifest_bytes(entries: dict[str, str]) -> bytes:
+    return "".join(f"{d}  {r}\n" for r, d in sorted(entries.items())).encode()
+
+
+def record_files(paths, root: Path | None = None) -> None:
+    """Set the manifest entries of ``paths`` (files under ``root``, default ``raw_root()``)
+    to their sha256, and drop those of paths that are gone; under the manifest's lock
+    (``io.locked``, waiting), so concurrent exports never drop each other's entries."""
+    root = root or raw_root()
+    with locked(root / MANIFEST, wait=True):
+        entries = read_manifest(root)
+        for path in map(Path, paths):
+            rel = _rel(path, root)
+            if path.is_file():
+                entries[rel] = sha256_file(path)
+            else:
+                entries.pop(rel, None)
+        _write_if_changed(root / MANIFEST, _manifest_bytes(entries))
+
+
+def write_manifest(root: Path) -> Path:
+    """A manifest of every file under ``root`` as it is now. Only for files known to be the
+    right ones by other means (the first release's, checked against its commit with git):
+    ``export_run`` keeps the manifest itself (``record_files``)."""
+    entries = {_rel(p, root): sha256_file(p) for p in _files(root)}
+    atomic_write(root / MANIFEST, _manifest_bytes(entries))
+    return root / MANIFEST
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return path.relative_to(root).as_posix()
+    except ValueError:
+        return path.resolve().relative_to(root.resolve()).as_posix()
+
+
+def _files(root: Path) -> list[Path]:
+    """The raw files under ``root``: all but the manifest and hidden files (locks, a
+    writer's temporary files)."""
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.name != MANIFEST
+                  and not any(part.startswith(".") for part in p.relative_to(root).parts))
+
+
+_VERIFIED: dict[Path, tuple] = {}  # path -> the (file, manifest) stat it was verified at
+
+
+def _signature(path: Path) -> tuple:
+    st = path.stat()  # ctime: no edit can set it back
+    return st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def verify(path: Path, root: Path | None = None) -> Path:
+    """``path`` (a file under ``root``, default ``raw_root()``) once its bytes match its
+    manifest entry; a ``ValueError`` naming it when they do not or it has none."""
+    root = root or raw_root()
+    manifest = root / MANIFEST
+    fix = (f"restore it (git checkout -- {path}) or delete it to recompute the run; files "
+           f"only count once 'paper-repro repro --stage export' wrote them")
+    if not manifest.is_file():
+        raise ValueError(f"raw evidence {path} is refused: {manifest} is missing; {fix}")
+    signature = (_signature(path), _signature(manifest))
+    if _VERIFIED.get(path) == signature:
+        return path
+    digest = read_manifest(root).get(_rel(path, root))
+    if digest is None:
+        raise ValueError(f"raw evidence {path} is not in {manifest}; {fix}")
+    if sha256_file(path) != digest:
+        raise ValueError(f"raw evidence {path} does not match its sha256 in {manifest} "
+                         f"(edited or damaged); {fix}")
+    _VERIFIED[path] = signature
+    return path
+
+
+def manifest_problems(root: Path | None = None) -> list[tuple[str, str]]:
+    """``(path under root, problem)`` for every raw file under ``root`` (default
+    ``raw_root()``) missing from its manifest or not matching it, and every entry whose file
+    is gone; empty when all agree (or there are no raw files and no manifest)."""
+    root = root or raw_root()
+    files = _files(root) if root.is_dir() else []
+    if not (root / MANIFEST).is_file():
+        return [(_rel(p, root), f"no {MANIFEST} in {root}") for p in files]
+    entries, problems = read_manifest(root), []
+    for path in files:
+        rel = _rel(path, root)
+        digest = entries.pop(rel, None)
+        if digest is None:
+            problems.append((rel, f"not in {MANIFEST}"))
+        elif sha256_file(path) != digest:
+            problems.append((rel, f"does not match its sha256 in {MANIFEST} (edited)"))
+    return problems + [(rel, f"listed in {MANIFEST} but missing") for rel in sorted(entries)]
+
+
+def check_manifest(root: Path | None = None) -> None:
+    """``ValueError`` naming the first raw files at fault (``manifest_problems``)."""
+    problems = manifest_problems(root)
+    if problems:
+        listed = "; ".join(f"{rel}: {why}" for rel, why in problems[:5])
+        raise ValueError(f"{len(problems)} raw files under {root or raw_root()} are refused "
+                         f"({listed}); restore them (git checkout) or re-export them")
 
 
 def raw_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
@@ -212,7 +342,9 @@ def export_run(profile: str | ReproProfile, task: str, objective: str,
         _write_if_changed(out[-1], (run / checkpoint.RUN_FILE).read_bytes())
         out.append(raw_path(profile, task, objective, seed, METRICS))
         _write_if_changed(out[-1], gzip.compress((run / "metrics.csv").read_bytes(), mtime=0))
-    return out + _export_films(profile, task, objective, seed, local)
+    out += _export_films(profile, task, objective, seed, local)
+    record_files(out)
+    return out
 
 
 def _export_films(profile: ReproProfile, task: str, objective: str, seed: int,
@@ -285,6 +417,7 @@ def _load(path: Path) -> tuple[str | None, dict[str, list[dict]]] | None:
             raise ValueError(f"rows of several train_key {sorted(keys)}")
     except (ValueError, KeyError, TypeError) as err:  # KeyError, TypeError: bad cache_columns
         raise ValueError(f"raw evidence {path} is damaged ({err!r}); {fix}") from None
+    verify(path)  # well-formed, but is it what export wrote?
     result = (keys.pop() if keys else None, entries)
     _LOADED[path] = (signature, result)
     return result
@@ -369,7 +502,9 @@ def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int
     """The raw ``run.json`` (``kind=METRICS``: ``metrics.csv.gz``) of a run that ``is_done``,
     else ``None``."""
     path = raw_path(profile, task, objective, seed, kind)
-    return path if path.is_file() and is_done(profile, task, objective, seed) else None
+    if not (path.is_file() and is_done(profile, task, objective, seed)):
+        return None
+    return verify(path)
 
 
 def film_source(profile: str | ReproProfile, task: str, objective: str, seed: int,
@@ -382,5 +517,8 @@ def film_source(profile: str | ReproProfile, task: str, objective: str, seed: in
     if _has_weights(profile, task, objective, seed):
         return None
     path = raw_path(profile, task, objective, seed, FILMS) / film.name
-    return (path if films.is_complete(path, film) and is_done(profile, task, objective, seed)
-            else None)
+    if not (films.is_complete(path, film) and is_done(profile, task, objective, seed)):
+        return None
+    for file in sorted(p for p in path.iterdir() if p.is_file()):
+        verify(file)
+    return path

@@ -20,6 +20,11 @@ has no sha column) by its ``run.json``, which must be there. The design logs (``
 the calibration attempts, and the probe of the pretrained encoder that Table 1 tried before
 its end-to-end CNN) keep every row at the commit that made it, so they are not checked: they
 record how the knobs and the design were chosen, before the release.
+
+``check`` and ``finish`` also refuse raw files that fail ``raw/SHA256SUMS`` (edited,
+unlisted or missing: ``raw.manifest_problems``) and, once the release is complete, raw files
+that differ from the release commit's (``release_commit``): an edited success keeps the
+release's provenance columns, so only its bytes give it away.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import argparse
 import datetime as _dt
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -116,6 +122,46 @@ def stray_rows(results: Path, sha: str) -> pd.DataFrame:
     return pd.DataFrame(found, columns=["table", "row", "column", "value"])
 
 
+def _git(results: Path, *args: str) -> list[str] | None:
+    """The output lines of ``git -C results ARGS``, ``None`` when that is no git checkout."""
+    try:
+        out = subprocess.run(["git", "-C", str(results), *args], capture_output=True,
+                             text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.splitlines() if out.returncode == 0 else None
+
+
+def release_commit(results: Path) -> str | None:
+    """The commit whose ``results/`` is the complete release: the last to change
+    ``RELEASE.json`` (the results commit of ``release finish``), while the working tree's
+    ``RELEASE.json`` is that one's; ``None`` off git or while it is being changed."""
+    if _git(results, "diff", "--quiet", "HEAD", "--", RELEASE_FILE) is None:
+        return None  # not git, or RELEASE.json edited since the commit
+    commit = _git(results, "log", "-1", "--format=%H", "--", RELEASE_FILE)
+    return commit[0] if commit else None
+
+
+def evidence_problems(results: Path) -> pd.DataFrame:
+    """The raw files under ``results/raw/`` that fail their manifest (``raw.verify``: edited,
+    unlisted, missing) and, once the release is complete, those that differ from the
+    release commit's (``release_commit``: changed, added or deleted since), one row each in
+    ``stray_rows``' columns (``row`` -1, ``column`` ``sha256`` or ``release``)."""
+    from paper_repro import raw
+
+    found = [(f"raw/{rel}", -1, "sha256", why)
+             for rel, why in raw.manifest_problems(Path(results) / "raw")]
+    record = read(results)
+    commit = release_commit(results) if record and record["status"] == "complete" else None
+    if commit is not None:
+        changed = (_git(results, "diff", "--name-only", "--relative", commit, "--", "raw")
+                   or []) + (_git(results, "ls-files", "--others", "--exclude-standard",
+                                  "--", "raw") or [])
+        found += [(name, -1, "release", f"differs from the release commit {commit[:10]}")
+                  for name in sorted(set(changed)) if name != f"raw/{raw.MANIFEST}"]
+    return pd.DataFrame(found, columns=["table", "row", "column", "value"])
+
+
 def start(results: Path) -> dict:
     """Write ``RELEASE.json`` naming the code commit this process runs (refuses a dirty tree
     or an unknown sha) and delete the raw files under ``results/raw/`` that other code made
@@ -128,21 +174,27 @@ def start(results: Path) -> dict:
               "finished_utc": None}
     stray = stray_rows(results, record["sha"])
     removed = sorted({t for t in stray["table"] if t.startswith("raw/")})
+    gone = []
     for name in removed:  # raw/<task_dir>/<objective>/seed<k>.<kind>[/...]: all of that run
         folder, run = Path(results).joinpath(*name.split("/")[:3]), name.split("/")[3]
         for path in folder.glob(run.split(".")[0] + ".*"):
+            gone += [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
             shutil.rmtree(path) if path.is_dir() else path.unlink()
+    if gone:
+        from paper_repro import raw
+
+        raw.record_files(gone, Path(results) / "raw")  # their entries dropped
     io.atomic_write(Path(results) / RELEASE_FILE, (json.dumps(record, indent=1) + "\n").encode())
     return record | {"removed": removed}
 
 
 def finish(results: Path) -> dict:
-    """Mark the release complete once ``stray_rows`` is empty (else a ``ValueError`` that
-    names the first tables at fault)."""
+    """Mark the release complete once ``stray_rows`` and ``evidence_problems`` are empty
+    (else a ``ValueError`` that names the first tables or raw files at fault)."""
     record = read(results)
     if record is None:
         raise FileNotFoundError(f"{Path(results) / RELEASE_FILE}: no release started")
-    stray = stray_rows(results, record["sha"])
+    stray = pd.concat([stray_rows(results, record["sha"]), evidence_problems(results)])
     if not stray.empty:
         raise ValueError(f"{len(stray)} rows do not come from {record['sha'][:10]}: "
                          f"{', '.join(stray['table'].unique()[:5])}")
@@ -181,11 +233,18 @@ def main(args: argparse.Namespace) -> int:
     if record is None:
         raise FileNotFoundError(f"{results / RELEASE_FILE}: no release started")
     stray = stray_rows(results, record["sha"])
+    evidence = evidence_problems(results)
     print(f"release {record['sha'][:10]} ({record['status']}): {len(stray)} rows from other "
-          f"code or a dirty tree")
+          f"code or a dirty tree; {len(evidence)} raw files that fail the manifest or differ "
+          f"from the release commit")
     if not stray.empty:
         print(stray.groupby("table").size().to_string())
-    return 1 if len(stray) else 0
+    for row in evidence.itertuples():
+        print(f"{row.table}: {row.value}")
+    if record["status"] == "complete" and release_commit(results) is None:
+        print("note: raw files not compared with the release commit (no git checkout, or "
+              f"{RELEASE_FILE} changed since its commit)")
+    return 1 if len(stray) or len(evidence) else 0
 
 
 if __name__ == "__main__":

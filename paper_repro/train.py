@@ -319,10 +319,12 @@ def _train(cfg: TrainConfig, out: Path, key: dict, rank: int, world: int, quiet:
 
 
 def _finish(out: Path, run: dict, log: ckpts.MetricsLog, ema: Policy) -> None:
-    """Close the log, save the EMA policy, write ``run.json`` last (it marks the run done)
-    and remove the checkpoints."""
+    """Close the log, save the EMA policy, write ``run.json`` last (it marks the run done;
+    with the saved policy's ``model_sha256``) and remove the checkpoints."""
     log.close()
     ema.save(out / ckpts.POLICY_DIR)
+    saved = json.loads((out / ckpts.POLICY_DIR / ckpts.CONFIG_FILE).read_text())
+    run["model_sha256"] = saved["model_sha256"]  # the weights and what they mean
     atomic_write(out / ckpts.RUN_FILE, ckpts.json_bytes(run))
     shutil.rmtree(out / ckpts.CKPT_DIR, ignore_errors=True)
 

@@ -4,6 +4,10 @@ and temporary names, 3 checkpoint metadata, 4 damage, 5 evaluation knobs, 6 unch
 """
 
 import contextlib
+import csv
+import dataclasses
+import gzip
+import io as io_
 import json
 import os
 import shutil
@@ -18,8 +22,23 @@ import safetensors.torch
 import torch
 
 from paper_repro import checkpoint as C
-from paper_repro import cli, demos, envs, io, stats, train
+from paper_repro import (
+    claims,
+    cli,
+    demos,
+    envs,
+    io,
+    pipeline,
+    profiles,
+    provenance,
+    raw,
+    release,
+    repro,
+    stats,
+    train,
+)
 from paper_repro.config import NetConfig, TrainConfig
+from paper_repro.policy import Policy
 
 # ----------------------------------------------------------------------------- 4. damage
 
@@ -44,6 +63,127 @@ def test_4b_wilson_and_newcombe_bounds_reach_0_and_1_exactly():
         assert -1.0 <= low <= d <= high <= 1.0
     assert stats.newcombe(100, 100, 0, 100)[2] == 1.0
     assert stats.newcombe(0, 100, 100, 100)[1] == -1.0
+
+
+# ----------------------------------------------------------------------------- 1. evidence
+
+POINT = ("lift", "meanflow", "hybridflow", 2)
+
+
+@pytest.fixture
+def exported(tmp_path, monkeypatch):
+    """A tiny profile's run trained, evaluated and exported to raw files; then the cache
+    wiped (a fresh clone: only the raw files remain). Yields ``(profile, raw files)``."""
+    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+    p = dataclasses.replace(
+        profiles.PROFILES["smoke"], name="tiny", sim_tasks=("lift",), real_tasks=(),
+        objectives=("meanflow",), seeds=(0,), sim_demos=3, eval_episodes=4, eval_batch=4,
+        train_overrides=("train_steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
+                         "val_windows=16"),
+        step_counts=(1,), alphas=(0.15,), success_alphas=(0.15,), success_tasks=())
+    repro.ensure_eval(p, *POINT)
+    files = raw.export_run(p, "lift", "meanflow", 0)
+    shutil.rmtree(repro.cache_root(p))
+    return p, files
+
+
+def _flip_success(path) -> None:
+    """Set ``success`` 0 -> 1 (or 1 -> 0) on the first row of a raw evaluation file: the
+    file stays well-formed, its provenance columns the release's."""
+    rows = list(csv.reader(io_.StringIO(gzip.decompress(path.read_bytes()).decode())))
+    column = rows[0].index("success")
+    rows[1][column] = "1" if rows[1][column] == "0" else "0"
+    buf = io_.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(rows)
+    path.write_bytes(gzip.compress(buf.getvalue().encode(), mtime=0))
+
+
+def test_1a_an_edited_success_is_refused_by_restore_and_eval_from_raw(exported):
+    p, files = exported
+    evals = raw.raw_path(p, "lift", "meanflow", 0, raw.EVALS)
+    _flip_success(evals)
+    match = f"raw evidence {evals} does not match its sha256"
+    with pytest.raises(ValueError, match=match):
+        raw.restore(p)
+    with pytest.raises(ValueError, match=match):
+        repro.eval_from_raw(p, *POINT)  # what the notebooks read
+    assert not repro.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
+
+
+def test_1b_claims_and_release_check_refuse_an_edited_raw_file(exported, tmp_path, capsys):
+    p, _ = exported
+    evals = raw.raw_path(p, "lift", "meanflow", 0, raw.EVALS)
+    _flip_success(evals)
+    with pytest.raises(ValueError, match="lift/meanflow/seed0.evals.csv.gz: does not match"):
+        claims.write()
+    results = tmp_path / "out" / "results"
+    (results / release.RELEASE_FILE).write_text(json.dumps(
+        {"sha": provenance.CODE_SHA if len(provenance.CODE_SHA) == 40 else "a" * 40,
+         "status": "running", "started_utc": "x", "finished_utc": None}))
+    assert cli.main(["release", "check"]) == 1
+    assert ("raw/lift/meanflow/seed0.evals.csv.gz: does not match its sha256"
+            in capsys.readouterr().out)
+
+
+def test_1c_an_edited_run_json_does_not_flow_into_train_runs(exported):
+    p, files = exported
+    run_json = raw.raw_path(p, "lift", "meanflow", 0, raw.RUN)
+    assert run_json in files
+    _edit_json(run_json, lambda r: r.update(train_time_s=1.0))
+    with pytest.raises(ValueError, match=f"raw evidence {run_json} does not match"):
+        pipeline.aggregate(p)
+
+
+def _git(repo, *args):
+    subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t",
+                    *args], check=True, capture_output=True)
+
+
+def test_1d_release_check_refuses_raw_files_that_differ_from_the_release_commit(
+        tmp_path, monkeypatch, capsys):
+    sha = "a" * 40
+    results = tmp_path / "repo" / "results"
+    (results / "raw" / "lift").mkdir(parents=True)
+    row = pd.DataFrame({"success": [0], "git_sha": [sha], "git_dirty": [False]})
+    row.to_csv(results / "raw" / "lift" / "eval.csv", index=False)
+    raw.write_manifest(results / "raw")
+    (results / release.RELEASE_FILE).write_text(json.dumps(
+        {"sha": sha, "status": "complete", "started_utc": "x", "finished_utc": "y"}))
+    _git(tmp_path / "repo", "init", "-q")
+    _git(tmp_path / "repo", "add", "-A")
+    _git(tmp_path / "repo", "commit", "-qm", "release complete")
+    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "repo"))
+    assert cli.main(["release", "check"]) == 0
+    # a consistent forgery: the file and its manifest entry changed together
+    row.assign(success=[1]).to_csv(results / "raw" / "lift" / "eval.csv", index=False)
+    raw.record_files([results / "raw" / "lift" / "eval.csv"], results / "raw")
+    assert release.stray_rows(results, sha).empty and not raw.manifest_problems(results / "raw")
+    capsys.readouterr()
+    assert cli.main(["release", "check"]) == 1
+    assert "raw/lift/eval.csv: differs from the release commit" in capsys.readouterr().out
+
+
+def test_1e_a_policy_config_edited_to_another_objective_is_refused(knob_run, tmp_path,
+                                                                   capsys):
+    run = tmp_path / "run"
+    shutil.copytree(knob_run, run)
+    config = run / C.POLICY_DIR / C.CONFIG_FILE
+    def as_ddpm(c):  # a MeanFlow network read as a DDPM one
+        c["objective"], c["sampling"] = "ddpm", {"sampler": "ddim", "steps": 16}
+
+    _edit_json(config, as_ddpm)
+    with pytest.raises(ValueError, match="edited after it was saved"):
+        Policy.load(run / C.POLICY_DIR)
+    _edit_json(config, lambda c: c.pop("model_sha256"))  # as a policy of release 1
+    args = ["eval", "--policy", str(run), "--preset", "smoke", "--episodes", "1",
+            "--out", str(tmp_path / "x.csv")]
+    assert cli.main(args) == 2
+    assert "trained 'meanflow': the config was edited" in capsys.readouterr().err
+    saved = json.loads((knob_run / C.POLICY_DIR / C.CONFIG_FILE).read_text())
+    assert saved["model_sha256"] == C.model_sha256(saved)
+    assert json.loads((knob_run / C.RUN_FILE).read_text())["model_sha256"] == (
+        saved["model_sha256"])
 
 
 # ----------------------------------------------------------------------------- 2. locks

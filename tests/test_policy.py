@@ -431,6 +431,11 @@ def test_corrupted_and_mismatched_checkpoints(tmp_path):
 
     weights.write_bytes(b"\x00" * 64)  # unreadable, checksum updated to match
     cfg = json.loads(good_config)
+    cfg["weights_sha256"] = "0" * 64
+    config.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="edited after it was saved"):  # model_sha256
+        Policy.load(tmp_path)
+    cfg.pop("model_sha256")  # the deeper checks, as on a file saved before model_sha256
     cfg["weights_sha256"] = hashlib.sha256(b"\x00" * 64).hexdigest()
     config.write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match="not a readable safetensors file"):
@@ -438,6 +443,7 @@ def test_corrupted_and_mismatched_checkpoints(tmp_path):
 
     weights.write_bytes(good_weights)
     cfg = json.loads(good_config)
+    cfg.pop("model_sha256")
     cfg["net"]["width"] = 32  # config no longer describes the stored tensors
     config.write_text(json.dumps(cfg))
     with pytest.raises(ValueError, match="shape mismatch"):
@@ -463,6 +469,7 @@ def test_old_style_config_json_still_loads(tmp_path):
     old = {("horizon" if k == "chunk_horizon" else "sampler" if k == "sampling" else k): v
            for k, v in config.items()}
     old["sampler"] = {"sampler": "meanflow", "steps": 2, "alpha": 0.15, "refine": "reflow"}
+    old.pop("model_sha256")  # written before it, too
     assert "chunk_horizon" not in old and "sampling" not in old
     (tmp_path / "config.json").write_text(json.dumps(old, indent=2))
     loaded = Policy.load(tmp_path)
