@@ -245,7 +245,7 @@ def restore_checkpoint(record: dict, tensors: dict, policy, ema, optimizer) -> N
     """Load what ``save_checkpoint`` wrote into the modules, the optimiser and the RNGs
     (``ValueError`` naming the missing parts of an incomplete record or tensors file)."""
     missing = [k for k in ("optimizer", "rng") if k not in record]
-    missing += [k for k in ("rng.torch",) if k not in tensors]
+    missing += [] if "rng.torch" in tensors else ["rng.torch"]
     if missing:
         raise ValueError(f"checkpoint of step {record.get('step')} is incomplete: it lacks "
                          f"{missing}")

@@ -43,7 +43,7 @@ def check_regular(path: str | os.PathLike) -> Path:
 
 def tmp_name(path: str | os.PathLike) -> Path:
     """The temporary name this process writes ``path`` under: ``.<name>.tmp-<pid>`` beside
-    it, so two processes never share one (``stale_tmp`` finds those of dead processes)."""
+    it, so two processes never share one (``locked`` removes those of dead processes)."""
     path = Path(path)
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
