@@ -69,12 +69,7 @@ def raw_root() -> Path:
 
 
 # --------------------------------------------------------------------------- the manifest
-# Every raw file is listed with its sha256 in <raw_root>/SHA256SUMS (the format of
-# ``sha256sum``: ``cd results/raw && sha256sum -c SHA256SUMS`` checks it too). ``export_run``
-# writes the entries of the files it writes; every read of a raw file (``_load``: restore,
-# ``repro.eval_from_raw`` and so the notebooks; ``run_record``, ``film_source``) first checks
-# the file against it (``verify``), and ``claims`` and ``release check`` check the whole
-# directory (``manifest_problems``): an edited file is refused, with its name.
+# (the format of ``sha256sum``: ``cd results/raw && sha256sum -c SHA256SUMS`` checks it too)
 
 
 def read_manifest(root: Path | None = None) -> dict[str, str]:
@@ -369,7 +364,7 @@ def _export_films(profile: ReproProfile, task: str, objective: str, seed: int,
     return out
 
 
-_LOADED: dict[Path, tuple[tuple, tuple]] = {}  # path -> ((mtime, size), _load's result)
+_LOADED: dict[Path, tuple[tuple, tuple]] = {}  # path -> (_signature, _load's result)
 
 
 def _load(path: Path) -> tuple[str | None, dict[str, list[dict]]] | None:
@@ -377,8 +372,7 @@ def _load(path: Path) -> tuple[str | None, dict[str, list[dict]]] | None:
     columns, text), ``None`` if there is none; ``ValueError`` naming it if it is damaged."""
     if not path.is_file():
         return None
-    stat = path.stat()
-    signature = (stat.st_mtime_ns, stat.st_size)
+    signature = _signature(path)
     if path in _LOADED and _LOADED[path][0] == signature:
         return _LOADED[path][1]
     fix = f"restore it (git checkout -- {path.name}) or delete it to recompute the run"
