@@ -189,7 +189,8 @@ class TrainConfig:
         val_every: steps between validation losses (a multiple of ``log_every``; the last
             step is always validated).
         val_windows: held-out windows used for the validation loss (evenly spaced).
-        ckpt_every: steps between resumable checkpoints.
+        ckpt_every: steps between resumable checkpoints (a multiple of ``log_every``, so a
+            resumed run logs the same windows as an uninterrupted one).
         policy_snapshots: steps (below ``train_steps``) at which the EMA policy is also saved,
             as ``snapshots/step<k>/`` (``Policy.save``): the budget points of one run.
     """
@@ -300,6 +301,10 @@ class TrainConfig:
                              f"log_every={self.log_every}")
         _int("val_windows", self.val_windows, 1)
         _int("ckpt_every", self.ckpt_every, 1)
+        if self.ckpt_every % self.log_every:  # a resumed window would mean other steps
+            raise ValueError(f"ckpt_every={self.ckpt_every} must be a multiple of "
+                             f"log_every={self.log_every}: a run resumed mid-window logs "
+                             "means over other steps than an uninterrupted one")
         _tuple(self, "policy_snapshots", int)
         snaps = self.policy_snapshots
         if list(snaps) != sorted(set(snaps)) or any(not 1 <= k < self.train_steps for k in snaps):

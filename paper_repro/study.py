@@ -51,7 +51,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from paper_repro import checkpoint, evaluate, io, pipeline, provenance, repro
+from paper_repro import checkpoint, evaluate, io, pipeline, provenance, raw, repro
 from paper_repro import config as cfgs
 from paper_repro import train as T
 from paper_repro.config import EvalConfig, SamplingConfig
@@ -178,9 +178,14 @@ def run_dir(task: str, recipe: str, seed: int) -> Path:
     return study_root() / "runs" / task / recipe / f"seed{seed}"
 
 
+def raw_root(root: Path | None = None) -> Path:
+    """``<root>/results/raw`` (``root``: default ``io.out_root()``), the manifest's folder."""
+    return Path(root or io.out_root()) / "results" / "raw"
+
+
 def raw_dir(task: str, recipe: str, root: Path | None = None) -> Path:
-    """``<root>/results/raw/study/<task>/<recipe>`` (``root``: default ``io.out_root()``)."""
-    return Path(root or io.out_root()) / "results" / "raw" / "study" / task / recipe
+    """``<raw_root>/study/<task>/<recipe>``: a job's evidence."""
+    return raw_root(root) / "study" / task / recipe
 
 
 def policy_at(task: str, recipe: Recipe, seed: int, budget: int) -> Path:
@@ -230,6 +235,7 @@ def export(task: str, name: str, seed: int, run: dict, evals: pd.DataFrame) -> l
     log = (run_dir(task, name, seed) / checkpoint.METRICS_FILE).read_bytes()
     io.atomic_write(files[1], gzip.compress(log, mtime=0))
     io.atomic_write(files[2], checkpoint.json_bytes(run))  # written last: marks the job done
+    raw.record_files(files, raw_root())  # their entries in results/raw/SHA256SUMS
     return files
 
 
@@ -266,12 +272,14 @@ _POINT = ["task", "recipe", "seed", "budget", "sampler", "steps", "alpha"]
 def evidence(root: Path | None = None) -> pd.DataFrame:
     """Every committed per-episode row of the study under ``<root>/results/raw/study/``
     (default ``io.out_root()``; an empty frame if none), with ``train_git_sha`` and
-    ``train_git_dirty`` from the job's ``run.json``."""
-    root = Path(root or io.out_root()) / "results" / "raw" / "study"
-    frames = []
-    for path in sorted(root.glob("*/*/*/seed*.evals.csv.gz")):
-        prov = json.loads(path.with_name(path.name.replace(".evals.csv.gz", ".run.json"))
-                          .read_text())["provenance"]
+    ``train_git_dirty`` from the job's ``run.json``. Every file must match its entry in
+    ``results/raw/SHA256SUMS`` (``raw.verify``): an edited one is refused, by name."""
+    folder, frames = raw_root(root), []
+    for path in sorted((folder / "study").glob("*/*/*/seed*.evals.csv.gz")):
+        run = raw.verify(path.with_name(path.name.replace(".evals.csv.gz", ".run.json")),
+                         folder)
+        prov = json.loads(run.read_text())["provenance"]
+        raw.verify(path, folder)
         frames.append(pd.read_csv(path).assign(train_git_sha=prov["git_sha"],
                                                train_git_dirty=prov["git_dirty"]))
     if not frames:
@@ -385,10 +393,9 @@ def measured_step_s(root: Path | None = None) -> dict[str, float]:
     ``train_time_s / train_steps`` (two runs side by side), their mean (under ``root``,
     default ``io.out_root()``)."""
     out = {}
-    raw = Path(root or io.out_root()) / "results" / "raw"
     for objective in METHODS:
         times = []
-        for path in raw.glob(f"*/{objective}/seed*.run.json"):
+        for path in raw_root(root).glob(f"*/{objective}/seed*.run.json"):
             if path.parts[-3].split("-")[0] in TASKS:
                 record = json.loads(path.read_text())
                 times.append(record["train_time_s"] / record["config"]["train_steps"])

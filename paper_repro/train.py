@@ -16,7 +16,8 @@ exact resume, DDP.
     policy/        ``Policy.save`` of the EMA weights (the artefact evaluation loads)
     snapshots/     ``step<k>/``: ``Policy.save`` of the EMA weights after step ``k`` of
                    ``policy_snapshots`` (the budget points of a constant-schedule run)
-    run.json       config, dataset sha256, obs keys, final metrics (the last row),
+    run.json       config, dataset sha256, obs keys, the dataset's ``env_args`` (the task's
+                   knobs: evaluation defaults to them), final metrics (the last row),
                    train_time_s (wall time of the training loop, validation and checkpoints
                    included, summed over resumptions), provenance; written last, so it marks
                    a finished run: ``train`` returns at once for the same config
@@ -44,6 +45,7 @@ objective's ``val_samplers``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import functools
 import json
@@ -62,9 +64,16 @@ from paper_repro import checkpoint as ckpts
 from paper_repro import config as cfgs
 from paper_repro import losses, progress, provenance, rng
 from paper_repro.config import SamplingConfig, TrainConfig
-from paper_repro.data import SequenceDataset, gather_windows, load_splits, validation_batch
+from paper_repro.data import (
+    SequenceDataset,
+    dataset_env_args,
+    gather_windows,
+    load_splits,
+    validation_batch,
+)
+from paper_repro.demos import check_actions
 from paper_repro.encoders import is_feature_map_key, is_image_key
-from paper_repro.io import atomic_write, sha256_file
+from paper_repro.io import atomic_write, locked, sha256_file
 from paper_repro.policy import Policy
 
 DEVICE_ENV = "PAPER_REPRO_DEVICE"  # the default device of train(); repro --device sets it
@@ -209,7 +218,7 @@ def build_policy(cfg: TrainConfig, episodes: list[dict], keys: list[str]) -> Pol
 
 def _resume(out: Path, key: dict, policy, ema, optimizer) -> tuple[bool, int, float]:
     """Restore the newest checkpoint in ``out`` if there is one: ``(resumed, step, elapsed)``."""
-    ckpt = ckpts.load_checkpoint(out / ckpts.CKPT_DIR)
+    ckpt = ckpts.load_checkpoint(out / ckpts.CKPT_DIR, batch_size=key["config"]["batch_size"])
     if ckpt is None:
         return False, 0, 0.0
     record, tensors = ckpt
@@ -277,10 +286,20 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False,
     if not Path(cfg.dataset).is_file():
         raise FileNotFoundError(f"dataset not found: {cfg.dataset}")
     key = {"config": cfgs.key_dict(cfg), "dataset_sha256": sha256_file(cfg.dataset)}
+    # rank 0 holds the run directory's lock: a second training on it exits "locked by pid N"
+    with locked(out) if rank == 0 else contextlib.nullcontext():
+        return _train(cfg, out, key, rank, world, quiet, device)
+
+
+def _train(cfg: TrainConfig, out: Path, key: dict, rank: int, world: int, quiet: bool,
+           device: torch.device) -> dict:
+    """``train`` once the run directory is locked."""
     run = ckpts.finished_run(out, key)
     if run is not None:
         return run
     train_eps, valid_eps, keys = load_splits(cfg)
+    env_args = dataset_env_args(cfg.dataset) or {}
+    check_actions(cfg.dataset, cfg.task, train_eps + valid_eps, env_args)
     policy = build_policy(cfg, train_eps, keys).to(device)
     data = SequenceDataset(train_eps, keys, cfg.n_obs_steps, cfg.chunk_horizon,
                            cfg.n_action_steps)
@@ -330,7 +349,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, quiet: bool = False,
         elapsed += time.perf_counter() - t0
     bar.close()
     run = key | {"format": ckpts.RUN_FORMAT, "task": cfg.task, "objective": cfg.objective,
-                 "obs_keys": keys, "world_size": world, "final": final,
+                 "obs_keys": keys, "env_args": env_args, "world_size": world, "final": final,
                  "train_time_s": round(elapsed, 3),
                  "steps_per_s": round(cfg.train_steps / elapsed, 3) if elapsed else None,
                  "provenance": provenance.collect(wall_time_s=elapsed)}
@@ -347,10 +366,12 @@ def snapshot_dir(out_dir: str | os.PathLike, step: int) -> Path:
 
 
 def _finish(out: Path, run: dict, log: ckpts.MetricsLog, ema: Policy) -> None:
-    """Close the log, save the EMA policy, write ``run.json`` last (it marks the run done)
-    and remove the checkpoints."""
+    """Close the log, save the EMA policy, write ``run.json`` last (it marks the run done;
+    with the saved policy's ``model_sha256``) and remove the checkpoints."""
     log.close()
     ema.save(out / ckpts.POLICY_DIR)
+    saved = json.loads((out / ckpts.POLICY_DIR / ckpts.CONFIG_FILE).read_text())
+    run["model_sha256"] = saved["model_sha256"]  # the weights and what they mean
     atomic_write(out / ckpts.RUN_FILE, ckpts.json_bytes(run))
     shutil.rmtree(out / ckpts.CKPT_DIR, ignore_errors=True)
 
@@ -358,10 +379,9 @@ def _finish(out: Path, run: dict, log: ckpts.MetricsLog, ema: Policy) -> None:
 def _open_log(cfg: TrainConfig, out: Path, resume_step: int | None, ema,
               val_batch) -> ckpts.MetricsLog:
     """The run's metrics log (rank 0), with the step-0 validation row on a fresh start; also
-    removes temporary files a process killed mid-write left behind."""
+    removes temporary files a process killed mid-write left behind (in ``checkpoints/`` too)."""
     out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp-*"):
-        stale.unlink()
+    ckpts.remove_stale_tmp(out)
     val_columns = [f"val_{s}_{k}" for s, k in losses.OBJECTIVES[cfg.objective].val_samplers]
     log = ckpts.MetricsLog(out / ckpts.METRICS_FILE, ["step", "train_loss", "train_mse", "lr",
                                                       "grad_norm", "step_time_s", *val_columns],

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from paper_repro import config as cfgs
-from paper_repro import io, profiles, study
+from paper_repro import io, profiles, raw, study
 
 
 def test_every_method_gets_the_same_number_of_trials():
@@ -152,6 +152,11 @@ def test_one_job_end_to_end(tmp_path, monkeypatch):
         assert (points["train_git_sha"] == run["provenance"]["git_sha"]).all()
         curves = study.budget_table(points)
         assert set(curves["budget"]) == {10, 20} and len(curves) == 6  # the 3 curve points
+        # an edited episode is refused, by name
+        edited = pd.read_csv(files[0]).assign(success=1)
+        edited.to_csv(files[0], index=False)
+        with pytest.raises(ValueError, match="seed0.evals.csv.gz does not match its sha256"):
+            study.evidence()
         # a recipe changed after the job ran makes it not done
         changed = dataclasses.replace(recipe, overrides=recipe.overrides + ("lr=0.002",))
         monkeypatch.setattr(study, "RECIPES", {recipe.name: changed})
@@ -163,7 +168,28 @@ def test_evidence_off_the_calibration_block_is_refused(tmp_path):
     folder.mkdir(parents=True)
     (folder / "seed0.run.json").write_text(json.dumps(
         {"provenance": {"git_sha": "x", "git_dirty": False}}))
+    raw.record_files(list(folder.iterdir()), tmp_path / "results" / "raw")
     pd.DataFrame({"seed_block": ["test"], "success": [1]}).to_csv(
         folder / "seed0.evals.csv.gz", index=False)
+    raw.record_files(list(folder.iterdir()), tmp_path / "results" / "raw")
     with io.roots("smoke", out=tmp_path), pytest.raises(ValueError, match="calibration"):
         study.evidence()
+
+
+def test_the_study_is_a_design_log_for_the_release_check(tmp_path):
+    # rows of other code under raw/study/ and in budget.csv / tuning.csv are not the
+    # release's results; the same rows elsewhere are
+    from paper_repro import release
+
+    results = tmp_path / "results"
+    study_dir = results / "raw" / "study" / "can" / "ddpm" / "release"
+    study_dir.mkdir(parents=True)
+    other = pd.DataFrame({"git_sha": ["b" * 40], "git_dirty": [False], "x": [1]})
+    other.to_csv(study_dir / "seed0.evals.csv.gz", index=False)
+    (study_dir / "seed0.run.json").write_text(json.dumps(
+        {"provenance": {"git_sha": "b" * 40, "git_dirty": False}}))
+    for name in ("budget", "tuning"):
+        other.to_csv(results / f"{name}.csv", index=False)
+    assert release.stray_rows(results, "a" * 40).empty
+    other.to_csv(results / "success_rates.csv", index=False)
+    assert release.stray_rows(results, "a" * 40)["table"].tolist() == ["success_rates.csv"]
