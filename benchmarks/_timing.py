@@ -13,13 +13,14 @@ import statistics
 from collections.abc import Callable
 from pathlib import Path
 
-from paper_repro import bench, provenance
+from paper_repro.core import provenance
+from paper_repro.runs import bench
 
 
 def interleave(variants: dict[str, Callable[[], object]], reps: int,
                warmup: int = 2) -> dict[str, list[float]]:
-    """``paper_repro.bench.interleaved`` (each variant ``warmup`` times, then ``reps`` rounds of
-    all variants in a rotated order) keyed by name. Returns ``{name: [seconds per
+    """``paper_repro.runs.bench.interleaved`` (each variant ``warmup`` times, then ``reps``
+    rounds of all variants in a rotated order) keyed by name. Returns ``{name: [seconds per
     repetition]}`` (index ``i`` = repetition ``i``)."""
     ms = bench.interleaved(list(variants.values()), reps, warmup)
     return {name: (ms[:, j] / 1e3).tolist() for j, name in enumerate(variants)}

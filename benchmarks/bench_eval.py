@@ -33,10 +33,11 @@ import numpy as np
 import torch
 from _timing import write_json
 
-from paper_repro import config, data, demos, envs, nets
-from paper_repro.config import SamplingConfig
-from paper_repro.evaluate import find_policy_dir, rollout_batch
-from paper_repro.policy import Policy
+from paper_repro.core import config, data, nets
+from paper_repro.core.config import SamplingConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos, envs
+from paper_repro.runs.evaluate import find_policy_dir, rollout_batch
 
 TASK = "lift"
 

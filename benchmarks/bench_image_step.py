@@ -31,8 +31,10 @@ import torch
 from _timing import interleave, print_table, summarize, write_json
 from bench_train_overhead import train_step
 
-from paper_repro import config, data, demos, encoders, losses, repro
-from paper_repro.profiles import PROFILES
+from paper_repro.core import config, data, encoders, losses
+from paper_repro.experiments import repro
+from paper_repro.experiments.profiles import PROFILES
+from paper_repro.robot import demos
 
 
 def _before_normalize(self, key, x):

@@ -15,7 +15,7 @@ Four interleaved comparisons, each at every requested torch thread count:
    (untrained): a low-dim lift policy; the Table 1 image policy of the ``full`` profile (its
    ``obs_exclude`` cameras left out, its ``image_encoder`` CNN: ``repro.train_config`` of
    ``pick_place_color``); and the frozen-encoder design, a policy trained on cached keypoint
-   features (``paper_repro.features``) composed with a frozen ``encoders.KeypointNet`` of the
+   features (``paper_repro.robot.features``) composed with a frozen ``encoders.KeypointNet`` of the
    ``PretrainConfig()`` defaults (randomly initialised: the latency does not depend on the
    weights), so the encoder runs inside the timed ``predict_action_chunk``; "encoder only"
    is its cost per chunk (image normalisation included) and "network call" one call of the
@@ -39,12 +39,14 @@ import time
 import torch
 from _timing import interleave, print_table, summarize, write_json
 
-from paper_repro import data, demos, features, nets, repro, samplers
-from paper_repro.config import TRAIN, SamplingConfig
-from paper_repro.encoders import KeypointNet
-from paper_repro.policy import Policy
-from paper_repro.pretrain import PretrainConfig
-from paper_repro.profiles import PROFILES
+from paper_repro.core import data, nets, samplers
+from paper_repro.core.config import TRAIN, SamplingConfig
+from paper_repro.core.encoders import KeypointNet
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import repro
+from paper_repro.experiments.profiles import PROFILES
+from paper_repro.robot import demos, features
+from paper_repro.robot.pretrain import PretrainConfig
 
 DA, H, COND = 7, 16, 38
 LOWDIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"]

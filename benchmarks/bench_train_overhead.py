@@ -27,7 +27,9 @@ import tempfile
 import torch
 from _timing import interleave, print_table, summarize, write_json
 
-from paper_repro import config, data, demos, losses, rng, train
+from paper_repro.core import config, data, losses, rng
+from paper_repro.robot import demos
+from paper_repro.runs import train
 
 
 def train_step(cfg: config.TrainConfig):

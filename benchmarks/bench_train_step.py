@@ -8,7 +8,7 @@ in it). Variants, interleaved in every repetition:
 
 - ``flow_matching``: ``losses.flow_matching_loss`` (the reference);
 - ``meanflow``: ``losses.meanflow_loss`` with the network's tangent-carrying ``net.jvp`` (the
-  default path for ``paper_repro.nets`` networks);
+  default path for ``paper_repro.core.nets`` networks);
 - ``meanflow[torch.func.jvp]``: the same loss with ``torch.func.jvp`` (the network hidden
   behind a plain function, which has no ``jvp``).
 
@@ -28,7 +28,7 @@ import argparse
 import torch
 from _timing import interleave, print_table, summarize, write_json
 
-from paper_repro import losses, nets
+from paper_repro.core import losses, nets
 
 DA, H, COND = 7, 16, 38
 RATIO_R_NEQ_T = 0.25

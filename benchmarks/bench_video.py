@@ -1,11 +1,11 @@
 """Rollout videos: the cost of filming one episode and the size of the file, GIF against MP4.
 
-One scripted-expert episode per task (episode seed 0), filmed by ``viz.video.EpisodeVideo``
+One scripted-expert episode per task (episode seed 0), filmed by ``runs.video.EpisodeVideo``
 (agentview + wrist cameras, bar overlaid) at each (camera px, every k-th step) setting; for
 each: the steps, frames, the render + overlay time, the GIF encode time and size (Pillow, one
 64-colour palette) and, when ``imageio-ffmpeg`` is installed, the MP4 encode time and size
 (H.264, CRF 28). Physics time is excluded. The writer of ``paper-repro eval --videos`` and of
-the README gallery was chosen on these numbers (``paper_repro.viz.video``).
+the README gallery was chosen on these numbers (``paper_repro.runs.video``).
 
     .venv/bin/python benchmarks/bench_video.py [--tasks lift transport] [--json out.json]
 """
@@ -19,8 +19,8 @@ from pathlib import Path
 
 from _timing import write_json
 
-from paper_repro import envs
-from paper_repro.viz import video
+from paper_repro.robot import envs
+from paper_repro.runs import video
 
 SETTINGS = ((128, 1), (128, 2), (96, 3))  # (camera px, every k-th control step)
 

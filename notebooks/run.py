@@ -11,7 +11,7 @@ papermill does: ``papermill NB.ipynb OUT.ipynb -p PROFILE smoke`` works the same
 them, with the start time, the git sha and each cell's wall time, in the executed copy's
 metadata (``metadata.paper_repro``). ``--out`` defaults to ``$PAPER_REPRO_OUT``, else the
 repository for ``full`` and the git-ignored ``out/<profile>/`` for any other profile
-(``paper_repro.io.default_out_root``), so a quick run never overwrites committed results.
+(``paper_repro.core.io.default_out_root``), so a quick run never overwrites committed results.
 
 Progress: one line per executed code cell (index, wall time, elapsed) and, while a cell runs,
 a line every 30 s, so a long ``make repro`` is never silent. The executed copies go to
@@ -111,7 +111,7 @@ def run(path: Path, params: dict, out: Path, timeout: int) -> float:
     import nbclient
     import nbformat
 
-    from paper_repro import provenance
+    from paper_repro.core import provenance
 
     nb = nbformat.read(path, as_version=4)
     inject_parameters(nb, params)
@@ -170,7 +170,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None) -> int:
-    from paper_repro import io
+    from paper_repro.core import io
 
     args = parse_args(argv)
     out = (args.out or Path(os.environ.get("PAPER_REPRO_OUT")
@@ -200,7 +200,8 @@ def main(argv=None) -> int:
 def _record(profile: str, out: Path, name: str, ok: bool, started: float,
             seconds: float) -> None:
     """One ``pipeline.record_phase`` row for a notebook run (stage ``notebooks``)."""
-    from paper_repro import io, pipeline, profiles
+    from paper_repro.core import io
+    from paper_repro.experiments import pipeline, profiles
 
     with io.roots(profile, out):
         pipeline.record_phase(profiles.get_profile(profile), "notebooks", name, 1, int(ok), 1,

@@ -26,15 +26,16 @@ from pathlib import Path
 
 # subcommand -> (module of paper_repro that registers it, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demos": ("demos", "generate scripted demonstrations (robomimic HDF5)"),
-    "train": ("train", "train a policy (resumable; torchrun for DDP)"),
-    "eval": ("evaluate", "closed-loop evaluation of a trained policy (CSV, optional videos)"),
-    "bench": ("bench", "per-call latency of every sampler (p50/p95)"),
-    "repro": ("pipeline", "run the reproduction stage by stage (cached)"),
-    "claims": ("claims", "build the claims table from results/"),
-    "release": ("release", "start, check or finish the release run (results/RELEASE.json)"),
+    "demos": ("robot.demos", "generate scripted demonstrations (robomimic HDF5)"),
+    "train": ("runs.train", "train a policy (resumable; torchrun for DDP)"),
+    "eval": ("runs.evaluate", "closed-loop evaluation of a trained policy (CSV, optional videos)"),
+    "bench": ("runs.bench", "per-call latency of every sampler (p50/p95)"),
+    "repro": ("experiments.pipeline", "run the reproduction stage by stage (cached)"),
+    "claims": ("experiments.claims", "build the claims table from results/"),
+    "release": ("experiments.release",
+                "start, check or finish the release run (results/RELEASE.json)"),
     "config": ("cli", "list the config fields that --set accepts (type, default, doc)"),
-    "gallery": ("viz.video", "film one scripted-expert episode per task (GIF + JSON provenance)"),
+    "gallery": ("runs.video", "film one scripted-expert episode per task (GIF + JSON provenance)"),
     "viz-rollout": ("viz.rerun", "record one policy rollout to a .rrd file"),
     "viz-dataset": ("viz.rerun", "record one demonstration to a .rrd file"),
 }
@@ -177,7 +178,7 @@ def config_fields(cls, prefix: str = "") -> list[tuple[str, str, str, str]]:
 
 def _config_classes() -> dict:
     """``{name: (config class, its presets)}``."""
-    from paper_repro import config
+    from paper_repro.core import config
 
     return {"train": (config.TrainConfig, config.TRAIN), "eval": (config.EvalConfig, config.EVAL),
             "bench": (config.BenchConfig, config.BENCH)}
@@ -185,7 +186,7 @@ def _config_classes() -> dict:
 
 def _preset_changes(cls, presets: dict) -> dict[str, str]:
     """``{preset: "field=value, ..."}``: where each preset departs from the defaults."""
-    from paper_repro import config
+    from paper_repro.core import config
 
     base = {n: d for n, _, d, _ in config_fields(cls)}
     out = {}

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from paper_repro.provenance import VOLATILE
+from paper_repro.core.provenance import VOLATILE
 
 ROOT = Path(__file__).resolve().parents[1]
 KINDS = ("metrics", "val", "evals")

@@ -1,4 +1,4 @@
-"""Tests of paper_repro.bench: the cases timed, interleaved measurement, CSV and table."""
+"""Tests of paper_repro.runs.bench: the cases timed, interleaved measurement, CSV and table."""
 
 import csv
 import time
@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from paper_repro import bench as B
-from paper_repro import cli, demos, losses, samplers
-from paper_repro.config import BenchConfig, NetConfig, TrainConfig
+from paper_repro import cli
+from paper_repro.core import losses, samplers
+from paper_repro.core.config import BenchConfig, NetConfig, TrainConfig
+from paper_repro.robot import demos
+from paper_repro.runs import bench as B
 
 
 @pytest.fixture(scope="module")

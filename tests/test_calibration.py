@@ -6,12 +6,13 @@ import csv
 import numpy as np
 import pytest
 
-from paper_repro import calibration, demos, envs
-from paper_repro import evaluate as E
-from paper_repro import train as T
-from paper_repro.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
-from paper_repro.envs.diagnostics import FAILURE_MODES, check_mode, out_of_reach
-from paper_repro.policy import Policy
+from paper_repro.core.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import calibration
+from paper_repro.robot import demos, envs
+from paper_repro.robot.envs.diagnostics import FAILURE_MODES, check_mode, out_of_reach
+from paper_repro.runs import evaluate as E
+from paper_repro.runs import train as T
 
 SIM = ("lift", "can", "square", "transport")
 ALL = (*SIM, "pick_place_color", "fabric_fold")
@@ -163,7 +164,7 @@ def test_modes_and_reach():
 def test_rollout_modes_match_the_evaluation(policy_dir, tmp_path):
     """The failure rollouts replay the evaluation: the same seeds and noise, the same
     outcomes and lengths; every episode gets one mode."""
-    from paper_repro import rng
+    from paper_repro.core import rng
 
     cfg = EvalConfig(episodes=3, batch_size=3, sampling=SamplingConfig("ddim", 2),
                      knobs={"time_limit": 1.0}, seed_block="calibration")

@@ -7,7 +7,8 @@ import json
 import pandas as pd
 import pytest
 
-from paper_repro import claims, config, evidence, profiles, stats
+from paper_repro.core import config, stats
+from paper_repro.experiments import claims, evidence, profiles
 
 R, NR, INC, EXC = claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED
 
@@ -137,9 +138,9 @@ def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
 
 def test_sim_tasks_are_the_profiles():
     try:
-        from paper_repro import profiles
+        from paper_repro.experiments import profiles
     except ImportError:  # before the profiles moved out of repro
-        from paper_repro import repro as profiles
+        from paper_repro.experiments import repro as profiles
     assert evidence.SIM_TASKS == profiles.SIM_TASKS
     assert evidence.REAL_TASKS == profiles.REAL_TASKS
     assert set(evidence.TABLE1_TASK.values()) == set(profiles.REAL_TASKS)

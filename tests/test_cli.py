@@ -11,7 +11,9 @@ import time
 
 import pytest
 
-from paper_repro import __version__, cli, demos, envs, io
+from paper_repro import __version__, cli
+from paper_repro.core import io
+from paper_repro.robot import demos, envs
 
 HEAVY = ("torch", "mujoco", "pandas", "matplotlib", "h5py", "rerun")
 
@@ -89,7 +91,7 @@ def test_config_list_prints_every_field(capsys):
     out = capsys.readouterr().out
     assert "net.width: int = 256\n      MLP hidden width." in out
     assert "smoke: net.width=64" in out and "full: lr=0.001" in out
-    from paper_repro import config
+    from paper_repro.core import config
 
     names = [f for f, *_ in cli.config_fields(config.TrainConfig)]
     assert "chunk_horizon" in names and "net.down_dims" in names
@@ -164,8 +166,8 @@ def test_claims_readme_is_for_the_full_profile_only(capsys):
 
 def test_run_and_policy_folders_are_accepted_alike(tmp_path, capsys):
     pytest.importorskip("rerun")
-    from paper_repro import train
-    from paper_repro.config import NetConfig, TrainConfig
+    from paper_repro.core.config import NetConfig, TrainConfig
+    from paper_repro.runs import train
 
     data = demos.collect("lift", 2, tmp_path / "lift.hdf5")["path"]
     cfg = TrainConfig(dataset=data, net=NetConfig(width=16, depth=1, time_dim=8),

@@ -1,4 +1,4 @@
-"""Tests of paper_repro.data: robomimic-layout reading, DP-style windows, normalisation."""
+"""Tests of paper_repro.core.data: robomimic-layout reading, DP-style windows, normalisation."""
 
 import json
 
@@ -8,7 +8,7 @@ import pytest
 import safetensors.torch
 import torch
 
-from paper_repro.data import Normalizer, SequenceDataset, read_episodes
+from paper_repro.core.data import Normalizer, SequenceDataset, read_episodes
 
 LENGTHS = {"demo_0": 5, "demo_1": 6, "demo_2": 7, "demo_10": 8}
 

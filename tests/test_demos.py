@@ -7,7 +7,8 @@ import h5py
 import numpy as np
 import pytest
 
-from paper_repro import cli, demos, envs
+from paper_repro import cli
+from paper_repro.robot import demos, envs
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_states_replay_observations(demo_file):
 
 
 def test_round_trip_with_reader(demo_file):
-    data = pytest.importorskip("paper_repro.data")
+    data = pytest.importorskip("paper_repro.core.data")
     path, _ = demo_file
     episodes = data.read_episodes(path)
     assert len(episodes) == 2

@@ -1,11 +1,11 @@
-"""Tests of paper_repro.encoders: shapes, crops in train vs eval, config round trips."""
+"""Tests of paper_repro.core.encoders: shapes, crops in train vs eval, config round trips."""
 
 import json
 
 import pytest
 import torch
 
-from paper_repro.encoders import (
+from paper_repro.core.encoders import (
     ImageEncoder,
     ImageEncoderConfig,
     LowDimEncoder,
@@ -117,7 +117,7 @@ TINY_KP = dict(channels=(4, 8), kernels=(5, 3), strides=(2, 2), num_keypoints=3)
 
 
 def test_keypoint_net_shape_range_and_determinism():
-    from paper_repro.encoders import KeypointNet, KeypointNetConfig
+    from paper_repro.core.encoders import KeypointNet, KeypointNetConfig
 
     net = KeypointNet(KeypointNetConfig(**TINY_KP)).eval()
     x = torch.rand(5, 20, 24, 3)
@@ -135,7 +135,7 @@ def test_keypoint_net_shape_range_and_determinism():
 def test_keypoints_follow_a_bright_spot():
     """A spatial-softmax keypoint is an expected pixel position: with a heat map that
     grows with brightness it moves with the bright spot."""
-    from paper_repro.encoders import SpatialSoftmax
+    from paper_repro.core.encoders import SpatialSoftmax
 
     ss = SpatialSoftmax(1, 1)
     with torch.no_grad():
@@ -150,7 +150,7 @@ def test_keypoints_follow_a_bright_spot():
 
 
 def test_keypoint_head_reads_each_camera_and_keeps_the_order():
-    from paper_repro.encoders import KeypointHead, KeypointHeadConfig, SpatialSoftmax
+    from paper_repro.core.encoders import KeypointHead, KeypointHeadConfig, SpatialSoftmax
 
     shapes = {"agentview_featmap": (5, 7, 8), "robot0_eef_pos": (3,), "wrist_featmap": (5, 7, 8)}
     head = KeypointHead(KeypointHeadConfig(shapes, n_obs_steps=2, num_keypoints=3))
@@ -182,7 +182,7 @@ def test_keypoint_head_reads_each_camera_and_keeps_the_order():
 def test_random_shift_is_a_crop_of_the_edge_padded_map():
     import torch.nn.functional as F
 
-    from paper_repro.encoders import random_shift
+    from paper_repro.core.encoders import random_shift
 
     maps = torch.rand(64, 5, 7, 3, generator=torch.Generator().manual_seed(0))
     torch.manual_seed(0)
@@ -201,7 +201,7 @@ def test_random_shift_is_a_crop_of_the_edge_padded_map():
 
 
 def test_keypoint_head_shift_moves_keypoints_in_training_only():
-    from paper_repro.encoders import KeypointHead, KeypointHeadConfig
+    from paper_repro.core.encoders import KeypointHead, KeypointHeadConfig
 
     shapes = {"agentview_featmap": (9, 9, 1)}
     head = KeypointHead(KeypointHeadConfig(shapes, n_obs_steps=1, num_keypoints=1, shift=1))
@@ -225,8 +225,8 @@ def test_keypoint_head_shift_moves_keypoints_in_training_only():
 
 
 def test_frozen_encoder_is_the_head_on_the_trunk_maps():
-    from paper_repro.data import feature_map_key
-    from paper_repro.encoders import FrozenEncoder, FrozenEncoderConfig
+    from paper_repro.core.data import feature_map_key
+    from paper_repro.core.encoders import FrozenEncoder, FrozenEncoderConfig
 
     shapes = {"agentview_image": (20, 20, 3), "robot0_eef_pos": (3,), "wrist_image": (20, 20, 3)}
     enc = FrozenEncoder(FrozenEncoderConfig(shapes, n_obs_steps=2, net=TINY_KP,

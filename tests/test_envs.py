@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from paper_repro import envs
+from paper_repro.robot import envs
 
 EXPERT_SEEDS = (0, 1, 2, 3, 4)
 
@@ -153,7 +153,7 @@ def test_square_clearance_punishes_error(offset, succeeds, direction):
     """A nut released just above the peg drops on only when centred to within ~1 mm."""
     import mujoco
 
-    from paper_repro.envs import geometry, square
+    from paper_repro.robot.envs import geometry, square
 
     env = envs.make("square", seed=0)
     env.reset()
@@ -170,7 +170,7 @@ def test_square_clearance_punishes_error(offset, succeeds, direction):
 
 def test_transport_needs_both_grippers():
     """robot1 cannot reach the bar's start, robot0 cannot get the bar's centre into the bin."""
-    from paper_repro.envs import scene, transport
+    from paper_repro.robot.envs import scene, transport
 
     spec = envs.make("transport").action_spec()
     reach = scene.PALM_HALF[1]  # farthest any part of a gripper sticks out from its eef
@@ -181,7 +181,7 @@ def test_transport_needs_both_grippers():
 
 def test_lift_expert_is_multimodal():
     """The expert grasps across either face axis: wrist-vs-cube yaw (mod pi) takes two values."""
-    from paper_repro.envs import geometry
+    from paper_repro.robot.envs import geometry
 
     env = envs.make("lift")
     modes = set()
@@ -212,7 +212,7 @@ def test_can_upside_down_with_a_drifted_quaternion_is_a_failure_not_a_crash():
 def test_binary_grip_never_half_closes_the_fingers():
     """With ``binary_grip`` a command under 0.5 keeps the fingers open, 0.5 and above closes
     them fully; without it the finger target moves linearly with the command."""
-    from paper_repro.envs import scene
+    from paper_repro.robot.envs import scene
 
     for binary, grip, expected in ((True, 0.45, scene.FINGER_OPEN),
                                    (True, 0.5, scene.FINGER_CLOSED),
@@ -245,7 +245,7 @@ def test_velocity_limits_clamp_the_servo_targets(task):
 
 
 def test_grip_force_scales_the_finger_servo():
-    from paper_repro.envs import scene
+    from paper_repro.robot.envs import scene
 
     base, strong = envs.make("square"), envs.make("square", grip_force=3 * scene.FINGER_FORCE)
     a = base.model.actuator("robot0_left_finger").id
@@ -285,7 +285,7 @@ def test_square_handle_taller_than_the_nut_stands_on_the_nut_bottom():
 def test_the_calibrated_experts_stay_at_least_95_percent_successful(task):
     """On 20 unseen episode seeds (outside the demo, test and calibration episodes) at the
     ``full`` profile's knobs: the calibration never made a task its expert cannot solve."""
-    from paper_repro import profiles
+    from paper_repro.experiments import profiles
 
     env = envs.make(task, **profiles.PROFILES["full"].knobs_of(task))
     seeds = [envs.CALIBRATION_SEED_OFFSET + 500_000 + i for i in range(20)]
@@ -295,7 +295,7 @@ def test_the_calibrated_experts_stay_at_least_95_percent_successful(task):
 def test_rate_limited_binary_grip_moves_the_target_step_by_step_and_replays_exactly():
     """``grip_steps = n``: the finger target travels open <-> closed in n control steps, from
     the last target stored in the physics state, so a restored state replays exactly."""
-    from paper_repro.envs import scene
+    from paper_repro.robot.envs import scene
 
     env = envs.make("transport", binary_grip=True, grip_steps=4)
     ts = env.reset(seed=0)
@@ -324,7 +324,7 @@ def test_square_place_modes_keeps_the_orientations_needing_the_least_wrist_turn(
     """``place_modes=1``: from the same grasp (same episode seed) the expert turns the nut
     to the reachable fitting orientation needing the least wrist turn, never further than
     with the default four modes and, over the episodes, less. A bad count is refused."""
-    from paper_repro.envs import geometry
+    from paper_repro.robot.envs import geometry
 
     turns = {}
     for modes in (1, 4):
@@ -352,13 +352,14 @@ def test_every_task_takes_the_gripper_knobs(task):
 
 
 def test_headless_rendering_whatever_imports_mujoco_first():
-    """``provenance.collect()`` imports mujoco before ``paper_repro.envs`` does; rendering
+    """``provenance.collect()`` imports mujoco before ``paper_repro.robot.envs`` does; rendering
     must still work without a display (the package sets MUJOCO_GL=egl on import)."""
     import os
     import subprocess
     import sys
 
-    code = ("from paper_repro import pretrain, provenance\n"
+    code = ("from paper_repro.core import provenance\n"
+            "from paper_repro.robot import pretrain\n"
             "provenance.collect()\n"
             "img, _, _ = pretrain.render_scenes('lift', 1, seed=0)\n"
             "print(img.shape)\n")

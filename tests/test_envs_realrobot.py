@@ -13,8 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from paper_repro import demos, envs
-from paper_repro.envs import fabric_fold, filmstrip, pick_place_color
+from paper_repro.robot import demos, envs
+from paper_repro.robot.envs import fabric_fold, filmstrip, pick_place_color
 
 PROPRIO = {"robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"}
 
@@ -148,7 +148,7 @@ def test_pick_place_clearance_none_drops_only_the_withdrawal_test():
 
 def test_pick_place_expert_is_multimodal():
     """The expert closes across either face axis: wrist-vs-block yaw (mod pi) takes 2 values."""
-    from paper_repro.envs import geometry
+    from paper_repro.robot.envs import geometry
 
     env = envs.make("pick_place_color")
     modes = set()

@@ -1,4 +1,4 @@
-"""Tests of paper_repro.evaluate: Wilson interval, batched deterministic rollouts (episode
+"""Tests of paper_repro.runs.evaluate: Wilson interval, batched deterministic rollouts (episode
 info, per-step callback, early stop), the per-episode CSV and its cache, bad input."""
 
 import csv
@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from paper_repro import cli, demos, envs, nets, stats
-from paper_repro import evaluate as E
-from paper_repro import train as T
-from paper_repro.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
-from paper_repro.policy import Policy
+from paper_repro import cli
+from paper_repro.core import nets, stats
+from paper_repro.core.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos, envs
+from paper_repro.runs import evaluate as E
+from paper_repro.runs import train as T
 
 TINY_NET = NetConfig(kind="mlp", width=32, depth=1, time_dim=8)
 
@@ -230,7 +232,8 @@ def test_knobs_reach_the_environments_and_cameras_follow_the_policy(tmp_path):
     assert summary["env_steps"] == 20 and {r["episode_length"] for r in rows} == {"10"}
     assert rows[0]["knobs"] == '{"time_limit": 0.5}'
     with pytest.raises(ValueError, match=r"unknown knob\(s\) \['speed'\]"):
-        EvalConfig(knobs={"speed": 2})
+        E.evaluate(run / "policy", EvalConfig(knobs={"speed": 2}), tmp_path / "f.csv")
+    assert not (tmp_path / "f.csv").exists()
 
 
 # --------------------------------------------------------------------------- bad input
@@ -328,7 +331,7 @@ def test_rendering_only_the_frames_the_policy_reads_changes_nothing(tmp_path):
     demos.collect("lift", episodes=2, out=tmp_path / "img.hdf5", obs="image")
     keys = ["agentview_image", "robot0_eye_in_hand_image", "robot0_eef_pos"]
     torch.manual_seed(0)
-    from paper_repro.data import read_episodes
+    from paper_repro.core.data import read_episodes
 
     policy = Policy.from_dataset(
         read_episodes(tmp_path / "img.hdf5"), keys, "ddpm", chunk_horizon=8, n_action_steps=4,

@@ -12,8 +12,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from paper_repro import demos, envs, films, pipeline, profiles, raw, repro, train
-from paper_repro.envs import filmstrip
+from paper_repro.experiments import films, pipeline, profiles, raw, repro
+from paper_repro.robot import demos, envs
+from paper_repro.robot.envs import filmstrip
+from paper_repro.runs import train
 
 
 def tiny(**changes) -> profiles.ReproProfile:

@@ -9,8 +9,8 @@ import pytest
 gymnasium = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-from paper_repro import envs  # noqa: E402
-from paper_repro.envs import gym as pr_gym  # noqa: E402
+from paper_repro.robot import envs  # noqa: E402
+from paper_repro.robot.envs import gym as pr_gym  # noqa: E402
 
 
 @pytest.mark.parametrize("task", envs.TASKS)

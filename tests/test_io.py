@@ -1,4 +1,4 @@
-"""Tests of paper_repro.io: atomic writes, CSV tables, the output root, NAME=VALUE values."""
+"""Tests of paper_repro.core.io: atomic writes, CSV tables, the output root, NAME=VALUE values."""
 
 import csv
 import hashlib
@@ -8,7 +8,7 @@ import os
 import pandas as pd
 import pytest
 
-from paper_repro import checkpoint, io
+from paper_repro.core import checkpoint, io
 
 
 def test_atomic_write_replaces_the_file_and_leaves_no_temporary(tmp_path):
@@ -60,7 +60,7 @@ def test_out_root_and_save_table(tmp_path, monkeypatch):
     assert list(back["seeds"]) == ["[0, 1]"] * 2 and list(back["profile"]) == ["smoke"] * 2
     assert "seeds" not in df  # the caller's frame is not changed
     monkeypatch.delenv("PAPER_REPRO_OUT")
-    assert (io.out_root() / "paper_repro" / "io.py").is_file()  # the repository root
+    assert (io.out_root() / "paper_repro" / "core" / "io.py").is_file()  # the repo root
 
 
 @pytest.mark.parametrize("raw, value", [("3", 3), ("0.5", 0.5), ("[64, 64]", [64, 64]),

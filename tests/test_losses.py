@@ -8,7 +8,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from paper_repro import losses, nets, samplers, toy
+from paper_repro.core import losses, nets, samplers, toy
 
 
 def small_mlp(cond_dim=0, dtype=torch.float64):

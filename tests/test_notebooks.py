@@ -98,7 +98,7 @@ def test_notebook_runs_in_smoke_profile(nb, out):
 def test_claims_build_from_the_smoke_outputs(out):
     """``make repro``'s last step, ``paper-repro claims``, on the notebooks' smoke outputs
     (one held-out episode, two seeds: degenerate intervals must not crash it)."""
-    from paper_repro import claims
+    from paper_repro.experiments import claims
 
     table = claims.build(out / "results")
     assert len(table) and set(table["verdict"]) <= {

@@ -15,10 +15,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from paper_repro import features, losses, nets, samplers
-from paper_repro.config import SamplingConfig
-from paper_repro.encoders import KeypointNet, KeypointNetConfig
-from paper_repro.policy import Policy
+from paper_repro.core import losses, nets, samplers
+from paper_repro.core.config import SamplingConfig
+from paper_repro.core.encoders import KeypointNet, KeypointNetConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import features
 
 H, DA, COND = 8, 3, 5
 

@@ -1,4 +1,4 @@
-"""Tests of paper_repro.policy: losses, sampling, receding horizon, checkpoints."""
+"""Tests of paper_repro.core.policy: losses, sampling, receding horizon, checkpoints."""
 
 import hashlib
 import json
@@ -9,11 +9,11 @@ import pytest
 import torch
 from torch import nn
 
-from paper_repro import losses, nets, samplers
-from paper_repro.config import SamplingConfig
-from paper_repro.data import Normalizer, SequenceDataset
-from paper_repro.encoders import default_encoder
-from paper_repro.policy import Policy
+from paper_repro.core import losses, nets, samplers
+from paper_repro.core.config import SamplingConfig
+from paper_repro.core.data import Normalizer, SequenceDataset
+from paper_repro.core.encoders import default_encoder
+from paper_repro.core.policy import Policy
 
 H, TO, TA, DA = 8, 2, 4, 2
 SMALL_CNN = dict(channels=(8, 8), strides=(2, 2), groups=4, num_keypoints=4, feature_dim=8)
@@ -447,7 +447,7 @@ def test_corrupted_and_mismatched_checkpoints(tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         Policy.load(tmp_path)
     config.write_text(json.dumps({"format": "something else"}))
-    with pytest.raises(ValueError, match="not a paper_repro.policy"):
+    with pytest.raises(ValueError, match="not a paper_repro.core.policy"):
         Policy.load(tmp_path)
     weights.unlink()
     with pytest.raises(FileNotFoundError, match="model.safetensors"):

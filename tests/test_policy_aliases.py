@@ -4,10 +4,11 @@ folders (a training run folder loads too)."""
 
 import torch
 
-from paper_repro import demos, train
-from paper_repro.config import NetConfig, TrainConfig
-from paper_repro.data import SequenceDataset, gather_windows, load_splits
-from paper_repro.policy import Policy
+from paper_repro.core.config import NetConfig, TrainConfig
+from paper_repro.core.data import SequenceDataset, gather_windows, load_splits
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos
+from paper_repro.runs import train
 
 
 def test_forward_save_pretrained_from_pretrained(tmp_path):

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from paper_repro import demos, features, pretrain
-from paper_repro.data import feature_map_key, read_episodes
-from paper_repro.encoders import FrozenEncoder, KeypointNetConfig
-from paper_repro.policy import Policy
+from paper_repro.core.data import feature_map_key, read_episodes
+from paper_repro.core.encoders import FrozenEncoder, KeypointNetConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos, features, pretrain
 
 TINY_NET = KeypointNetConfig(channels=(4, 8), kernels=(5, 3), strides=(4, 2), num_keypoints=4)
 TINY = pretrain.PretrainConfig(scenes=8, val_scenes=4, steps=3, batch_size=4, net=TINY_NET)
@@ -157,8 +157,8 @@ def test_composed_policy_matches_the_feature_policy(encoder, demo_file, tmp_path
 
 
 def test_feature_shift_reaches_the_head_and_needs_feature_maps(encoder, demo_file, tmp_path):
-    from paper_repro import train
-    from paper_repro.config import TrainConfig
+    from paper_repro.core.config import TrainConfig
+    from paper_repro.runs import train
 
     path = features.ensure_features(demo_file, encoder, tmp_path / "f.hdf5")
     feats = read_episodes(path)
@@ -247,8 +247,8 @@ def test_pretraining_scenes_are_built_with_the_task_knobs():
 def test_encoder_dir_is_keyed_by_the_task_knobs():
     import dataclasses
 
-    from paper_repro import repro
-    from paper_repro.profiles import PROFILES
+    from paper_repro.experiments import repro
+    from paper_repro.experiments.profiles import PROFILES
 
     smoke = dataclasses.replace(PROFILES["smoke"], real_encoder=pretrain.PretrainConfig(),
                                 real_train_overrides=())

@@ -5,7 +5,7 @@ import io as _io
 import re
 import sys
 
-from paper_repro import progress
+from paper_repro.core import progress
 
 
 def test_headless_bar_prints_done_total_rate_and_eta():

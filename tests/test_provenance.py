@@ -4,7 +4,7 @@ import os
 import subprocess
 import sys
 
-from paper_repro import provenance
+from paper_repro.core import provenance
 
 
 def test_collect_has_the_basics_and_the_extras():
@@ -17,7 +17,7 @@ def test_collect_has_the_basics_and_the_extras():
 def test_cpu_capability_is_the_kernels_aten_runs_not_the_cpus_flags():
     """Conv trainings differ in their last bits between AVX2 and AVX-512 kernels; the row
     must say which ran, also when ``ATEN_CPU_CAPABILITY`` forced a lower one."""
-    code = "from paper_repro import provenance; print(provenance.collect()['cpu_capability'])"
+    code = "from paper_repro.core import provenance; print(provenance.collect()['cpu_capability'])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env=os.environ | {"ATEN_CPU_CAPABILITY": "default"})
     assert out.stdout.strip() == "DEFAULT"

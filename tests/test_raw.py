@@ -8,7 +8,9 @@ import shutil
 import pandas as pd
 import pytest
 
-from paper_repro import demos, pipeline, profiles, raw, repro, train
+from paper_repro.experiments import pipeline, profiles, raw, repro
+from paper_repro.robot import demos
+from paper_repro.runs import train
 
 POINT = ("lift", "meanflow", "hybridflow", 2)
 CONDITION = dict(condition="short", knobs={"time_limit": 2.0}, episodes=3)

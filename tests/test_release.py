@@ -6,7 +6,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from paper_repro import claims, cli, provenance, release
+from paper_repro import cli
+from paper_repro.core import provenance
+from paper_repro.experiments import claims, release
 
 SHA, OTHER = "a" * 40, "b" * 40
 RESULTS = Path(__file__).resolve().parents[1] / "results"

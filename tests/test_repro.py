@@ -10,21 +10,11 @@ import h5py
 import pandas as pd
 import pytest
 
-from paper_repro import (
-    cli,
-    data,
-    demos,
-    envs,
-    evaluate,
-    losses,
-    pipeline,
-    profiles,
-    provenance,
-    raw,
-    repro,
-    samplers,
-    train,
-)
+from paper_repro import cli
+from paper_repro.core import data, losses, provenance, samplers
+from paper_repro.experiments import pipeline, profiles, raw, repro
+from paper_repro.robot import demos, envs
+from paper_repro.runs import evaluate, train
 
 
 def tiny(**changes) -> profiles.ReproProfile:
@@ -450,7 +440,8 @@ def test_appended_rows_replace_their_key_and_keep_rows_of_an_older_schema(tmp_pa
 
 def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path, monkeypatch):
     """A cached probe written into results/ again by later code keeps its own git sha."""
-    from paper_repro import pretrain, provenance
+    from paper_repro.core import provenance
+    from paper_repro.robot import pretrain
 
     enc = tmp_path / "encoder"
     enc.mkdir()
@@ -478,7 +469,7 @@ def test_frozen_encoder_design_runs_every_stage():
     """The frozen-encoder design of Table 1 (no profile uses it now, so no notebook runs it):
     pretraining, cached features, training on them and evaluation through the composed
     cameras-in policy, each stage reused from the cache the second time."""
-    from paper_repro import features, pretrain
+    from paper_repro.robot import features, pretrain
 
     small = pretrain.PretrainConfig(scenes=8, val_scenes=4, steps=2, batch_size=4)
     with pytest.raises(ValueError, match="two designs"):  # the profiles' end-to-end CNN
@@ -510,7 +501,7 @@ def test_workers_end_with_a_killed_parent():
     parent = subprocess.Popen([sys.executable, "-c", (
         "import multiprocessing, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
-        "from paper_repro import pipeline\n"
+        "from paper_repro.experiments import pipeline\n"
         "if __name__ == '__main__':\n"
         "    ctx = multiprocessing.get_context('spawn')\n"
         "    pool = ProcessPoolExecutor(2, mp_context=ctx, initializer=pipeline._init_worker)\n"

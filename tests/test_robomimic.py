@@ -11,8 +11,9 @@ import h5py
 import numpy as np
 import pytest
 
-from paper_repro import data, demos
-from paper_repro.config import TrainConfig
+from paper_repro.core import data
+from paper_repro.core.config import TrainConfig
+from paper_repro.robot import demos
 
 
 @pytest.fixture(scope="module")

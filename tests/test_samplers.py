@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from paper_repro import samplers, toy
+from paper_repro.core import samplers, toy
 
 G = toy.four_modes()
 

@@ -1,4 +1,4 @@
-"""paper_repro.stats: the closed-form intervals against published values, the bootstraps on
+"""paper_repro.core.stats: the closed-form intervals against published values, the bootstraps on
 constructed cases whose answer is known, determinism, and bad input."""
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from paper_repro import stats
+from paper_repro.core import stats
 
 
 @pytest.mark.parametrize("k, n, low, high", [

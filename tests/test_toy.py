@@ -4,7 +4,7 @@ import math
 
 import torch
 
-from paper_repro import toy
+from paper_repro.core import toy
 
 
 def single_gaussian(mu=0.5, s=0.2):

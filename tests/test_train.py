@@ -1,4 +1,4 @@
-"""Tests of paper_repro.config and paper_repro.train: schedules, data order, checkpoints,
+"""Tests of paper_repro.core.config and paper_repro.runs.train: schedules, data order, checkpoints,
 caching, exact resume after SIGKILL, DDP equivalence, bad input."""
 
 import dataclasses
@@ -17,13 +17,15 @@ import safetensors.torch
 import torch
 from torch.utils.data import default_collate
 
-from paper_repro import checkpoint as C
-from paper_repro import cli, data, demos, losses, rng, samplers
-from paper_repro import config as cfgs
-from paper_repro import train as T
-from paper_repro.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
-from paper_repro.data import SequenceDataset
-from paper_repro.policy import Policy
+from paper_repro import cli
+from paper_repro.core import checkpoint as C
+from paper_repro.core import config as cfgs
+from paper_repro.core import data, losses, rng, samplers
+from paper_repro.core.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
+from paper_repro.core.data import SequenceDataset
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos
+from paper_repro.runs import train as T
 
 TINY_NET = NetConfig(kind="mlp", width=32, depth=1, time_dim=8)
 
@@ -485,7 +487,7 @@ def test_a_new_objective_is_one_entry_in_the_registry(dataset, tmp_path, monkeyp
                                  if k.startswith("val_")}, rel=1e-5)
 
     # closed-loop evaluation and the latency benchmark take it like any other objective
-    from paper_repro import bench, evaluate
+    from paper_repro.runs import bench, evaluate
 
     ev = EvalConfig(episodes=2, batch_size=2, sampling=SamplingConfig(steps=2),
                     knobs={"time_limit": 0.5})
@@ -533,7 +535,7 @@ def test_sigkill_and_resume_gives_the_same_weights_as_an_uninterrupted_run(datas
     cfg = cfgs.override(cfgs.TRAIN["smoke"], [f"dataset={json.dumps(dataset)}", *sets])
     out = tmp_path / "killed"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "paper_repro.train", "--preset", "smoke", "--dataset", dataset,
+        [sys.executable, "-m", "paper_repro.runs.train", "--preset", "smoke", "--dataset", dataset,
          "--out", str(out), "--threads", "1", "--quiet", *[a for x in sets for a in ("--set", x)]],
         env=os.environ | {"MUJOCO_GL": "egl"})
     deadline = time.monotonic() + 120
@@ -566,7 +568,7 @@ def test_two_process_ddp_matches_one_process_on_the_same_global_batch(dataset, t
     T.train(cfg, tmp_path / "single", quiet=True)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
            "--master_addr=127.0.0.1", f"--master_port={_free_port()}",
-           "-m", "paper_repro.train", "--preset", "smoke", "--dataset", dataset,
+           "-m", "paper_repro.runs.train", "--preset", "smoke", "--dataset", dataset,
            "--objective", "meanflow", "--out", str(tmp_path / "ddp"), "--quiet",
            *[a for s in sets[1:] for a in ("--set", s)]]
     done = subprocess.run(cmd, capture_output=True, text=True,

@@ -1,4 +1,4 @@
-"""Tests of paper_repro.viz.video: frames, GIF/MP4 writers, scripted-expert and policy videos
+"""Tests of paper_repro.runs.video: frames, GIF/MP4 writers, scripted-expert and policy videos
 (built on evaluate.rollout_batch: filming changes no outcome), eval --videos and the gallery."""
 
 import csv
@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from paper_repro import cli, demos, envs
-from paper_repro import evaluate as E
-from paper_repro import train as T
-from paper_repro.config import EvalConfig, NetConfig, TrainConfig
-from paper_repro.policy import Policy
-from paper_repro.viz import video
+from paper_repro import cli
+from paper_repro.core.config import EvalConfig, NetConfig, TrainConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos, envs
+from paper_repro.runs import evaluate as E
+from paper_repro.runs import train as T
+from paper_repro.runs import video
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,11 @@ import pyarrow as pa
 import pytest
 import torch
 
-from paper_repro import cli, data, demos, nets
-from paper_repro.config import SamplingConfig
-from paper_repro.policy import Policy
+from paper_repro import cli
+from paper_repro.core import data, nets
+from paper_repro.core.config import SamplingConfig
+from paper_repro.core.policy import Policy
+from paper_repro.robot import demos
 from paper_repro.viz import rerun as viz
 
 rerun_chunk = pytest.importorskip("rerun.chunk")
@@ -136,8 +138,8 @@ def test_record_rollout_other_sampler_logs_every_step(policy_dir, tmp_path):
 
 def test_record_rollout_is_the_evaluation_rollout(policy_dir, tmp_path):
     # the recorded episode is evaluate.rollout_batch's: the same actions for the same seed
-    from paper_repro import envs
-    from paper_repro.evaluate import rollout_batch
+    from paper_repro.robot import envs
+    from paper_repro.runs.evaluate import rollout_batch
 
     policy = Policy.load(policy_dir)
     info = viz.record_rollout(policy, "lift", 2, tmp_path / "r.rrd", max_steps=6)
@@ -243,7 +245,7 @@ def test_an_error_mid_recording_leaves_no_partial_file(policy_dir, tmp_path, mon
 
 
 def test_rerun_is_optional(monkeypatch):
-    code = ("import sys, paper_repro.policy, paper_repro.data, paper_repro.viz.rerun, "
+    code = ("import sys, paper_repro.core.policy, paper_repro.core.data, paper_repro.viz.rerun, "
             "paper_repro.cli as c; c.build_parser(); assert 'rerun' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
     monkeypatch.setitem(sys.modules, "rerun", None)  # makes `import rerun` fail

@@ -16,7 +16,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from paper_repro.io import atomic_write, out_root  # noqa: E402
+from paper_repro.core.io import atomic_write, out_root  # noqa: E402
 
 # One colour per method, shared by every figure (the paper's: DP gray, ReFlow blue,
 # ShortCut orange, HybridFlow red; MeanFlow purple).

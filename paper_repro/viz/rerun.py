@@ -200,7 +200,7 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     docstring).
 
     Args:
-        policy: a ``paper_repro.policy.Policy`` whose ``action_dim`` and observation keys fit
+        policy: a ``paper_repro.core.policy.Policy`` whose ``action_dim`` and observation keys fit
             ``task``.
         task: one of ``envs.TASKS``.
         seed: evaluation episode index: the episode seed is ``envs.EVAL_SEED_OFFSET + seed``,
@@ -218,8 +218,8 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     """
     import torch
 
-    from paper_repro import envs
-    from paper_repro.evaluate import rollout_batch
+    from paper_repro.robot import envs
+    from paper_repro.runs.evaluate import rollout_batch
 
     rr, rrb = _import_rerun()
     _check_int("seed", seed, 0)
@@ -317,7 +317,7 @@ def record_dataset_episode(path: str | os.PathLike, episode: int,
     """
     import h5py
 
-    from paper_repro.data import _read_demo
+    from paper_repro.core.data import _read_demo
 
     rr, rrb = _import_rerun()
     path = os.fspath(path)
@@ -355,8 +355,9 @@ def record_dataset_episode(path: str | os.PathLike, episode: int,
 
 def add_parser(subparsers) -> None:
     """Register ``paper-repro viz-rollout`` and ``paper-repro viz-dataset``."""
-    from paper_repro import cli, samplers
-    from paper_repro.demos import TASK_NAMES
+    from paper_repro import cli
+    from paper_repro.core import samplers
+    from paper_repro.robot.demos import TASK_NAMES
 
     p = subparsers.add_parser(
         "viz-rollout", help=cli.COMMANDS["viz-rollout"][1], formatter_class=cli.FORMATTER,
@@ -398,9 +399,9 @@ def add_parser(subparsers) -> None:
 
 
 def _main_rollout(args: argparse.Namespace) -> int:
-    from paper_repro.config import SamplingConfig
-    from paper_repro.evaluate import resolve_policy
-    from paper_repro.policy import Policy
+    from paper_repro.core.config import SamplingConfig
+    from paper_repro.core.policy import Policy
+    from paper_repro.runs.evaluate import resolve_policy
 
     policy_dir, task = resolve_policy(args.policy, args.task)  # run or policy directory
     policy = Policy.load(policy_dir, device=args.device)

@@ -1,0 +1,1 @@
+"""The core: nets, objectives, samplers, the policy, data and configs (no MuJoCo)."""

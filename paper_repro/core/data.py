@@ -1,0 +1,466 @@
+"""Demonstrations: reading robomimic-layout HDF5, sequence windows, min/max normalisation.
+
+File layout (ours and robomimic's ``low_dim.hdf5`` / ``image.hdf5``)::
+
+    data/                 attrs: total, env_args (JSON)
+      demo_<i>/           attrs: num_samples
+        obs/<key>         (T, ...)   low-dim float, ``*_image`` uint8 (T, H, W, 3), or
+                                     ``*_featmap`` float16 (T, h, w, C) (a frozen encoder's
+                                     feature maps of a camera, ``paper_repro.robot.features``)
+        actions           (T, Da)
+        rewards, dones    (T,)       optional
+        states            (T, Ds)    optional
+    mask/<split>          array of demo names as bytes, e.g. mask/train, mask/valid
+
+Windows follow Diffusion Policy's ``SequenceSampler``: a window is ``horizon`` consecutive
+steps starting at ``s`` with ``-pad_before <= s <= T - horizon + pad_after``; steps outside the
+episode repeat its first / last frame. The observations of a window are its first
+``n_obs_steps`` steps and the actions all ``horizon`` steps, so the action chunk starts at the
+first observed step (the current step is ``n_obs_steps - 1`` into the chunk).
+
+Normalisation follows Diffusion Policy's ``LinearNormalizer`` in ``limits`` mode: per dimension
+``y = x * scale + offset`` maps ``[min, max]`` to ``[-1, 1]``; a dimension whose range is below
+``1e-4`` keeps ``scale = 1`` and is shifted so its value maps to 0. Images map ``uint8`` to
+float ``[0, 1]`` (``scale = 1/255``); the image encoder standardises further. Feature maps
+keep their values (``scale = 1``, ``offset = 0``): the encoder reading them learns its scale.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch import nn
+
+IMAGE_SUFFIX = "_image"
+FEATURE_MAP_SUFFIX = "_featmap"
+RANGE_EPS = 1e-4
+
+
+def is_image_key(key: str) -> bool:
+    """Whether an observation key holds camera images (``uint8`` ``(H, W, 3)`` per step)."""
+    return key.endswith(IMAGE_SUFFIX)
+
+
+def is_feature_map_key(key: str) -> bool:
+    """Whether an observation key holds a camera's feature maps (``(h, w, C)`` per step)."""
+    return key.endswith(FEATURE_MAP_SUFFIX)
+
+
+def feature_map_key(image_key: str) -> str:
+    """``agentview_image`` -> ``agentview_featmap``."""
+    if not is_image_key(image_key):
+        raise ValueError(f"{image_key!r} is not a camera key (*{IMAGE_SUFFIX})")
+    return image_key[: -len(IMAGE_SUFFIX)] + FEATURE_MAP_SUFFIX
+
+
+def camera_key(feature_key: str) -> str:
+    """``agentview_featmap`` -> ``agentview_image``."""
+    if not is_feature_map_key(feature_key):
+        raise ValueError(f"{feature_key!r} is not a feature-map key (*{FEATURE_MAP_SUFFIX})")
+    return feature_key[: -len(FEATURE_MAP_SUFFIX)] + IMAGE_SUFFIX
+
+
+# robomimic's env names of its simulated tasks -> our stand-ins of them
+ROBOMIMIC_ENV_NAMES = {"Lift": "lift", "PickPlaceCan": "can", "NutAssemblySquare": "square",
+                       "TwoArmTransport": "transport"}
+
+
+def task_name(env_name: str) -> str:
+    """Our task for an ``env_args["env_name"]``: robomimic's names (``ROBOMIMIC_ENV_NAMES``,
+    e.g. ``"PickPlaceCan"`` -> ``"can"``) are mapped, ours are returned as they are."""
+    return ROBOMIMIC_ENV_NAMES.get(env_name, env_name)
+
+
+def dataset_task(path: str | os.PathLike) -> str | None:
+    """The task of a robomimic-layout file (``data.attrs["env_args"]["env_name"]`` through
+    ``task_name``), ``None`` when it records none; ``ValueError`` naming the file when its
+    ``env_args`` is not JSON."""
+    try:
+        with h5py.File(path, "r") as f:
+            raw = f["data"].attrs.get("env_args") if "data" in f else None
+    except FileNotFoundError:
+        raise
+    except OSError as err:  # h5py: not an HDF5 file, truncated
+        raise ValueError(f"cannot read dataset {path}: {err}") from None
+    if raw is None:
+        return None
+    try:
+        name = json.loads(raw).get("env_name")
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise ValueError(f"{path}: data.attrs['env_args'] is not a JSON object: {err}") from None
+    return None if name is None else task_name(name)
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _demo_index(name: str) -> int:
+    try:
+        return int(name.split("_", 1)[1])
+    except (IndexError, ValueError):
+        raise ValueError(f"demo group {name!r} is not named demo_<integer>") from None
+
+
+def read_episodes(
+    path: str | os.PathLike,
+    obs_keys: Sequence[str] | None = None,
+    split: str | None = None,
+) -> list[dict]:
+    """Read demonstrations from a robomimic-layout HDF5 file.
+
+    Args:
+        path: the ``.hdf5`` file.
+        obs_keys: observation keys to read; ``None`` reads every key of the first demo.
+        split: name of a filter key under ``mask/`` (``"train"``, ``"valid"``, ...);
+            ``None`` reads all demos.
+
+    Returns:
+        Episodes sorted by demo index, each
+        ``{"name": str, "obs": {key: (T, ...)}, "actions": (T, Da) float32}`` plus
+        ``"rewards"``, ``"dones"`` (``(T,)``) and ``"states"`` ``(T, Ds)`` where the file has
+        them. Low-dim observations are float32; images and feature maps keep their stored
+        dtype (uint8, float16).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: not an HDF5 file, no ``data`` group, no demos, inconsistent lengths.
+        KeyError: unknown observation key or split (the message lists the available ones).
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"demonstration file not found: {path}")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"not an HDF5 file: {path}")
+    with h5py.File(path, "r") as f:
+        if "data" not in f or not isinstance(f["data"], h5py.Group):
+            raise ValueError(f"{path} has no 'data' group (not a robomimic-layout file)")
+        data = f["data"]
+        names = sorted((n for n in data if n.startswith("demo_")), key=_demo_index)
+        if split is not None:
+            masks = sorted(f["mask"]) if "mask" in f else []
+            if split not in masks:
+                raise KeyError(f"unknown split {split!r} in {path}; available masks: {masks}")
+            selected = {
+                n.decode() if isinstance(n, bytes) else str(n) for n in f["mask"][split][()]
+            }
+            unknown = selected.difference(names)
+            if unknown:
+                raise ValueError(f"mask/{split} names demos not in the file: {sorted(unknown)}")
+            names = [n for n in names if n in selected]
+        if not names:
+            raise ValueError(f"{path} has no demos" + (f" in split {split!r}" if split else ""))
+        if obs_keys is None:
+            obs_keys = sorted(data[names[0]]["obs"])
+        return [_read_demo(data[n], n, list(obs_keys), path) for n in names]
+
+
+def _read_demo(group: h5py.Group, name: str, obs_keys: list[str], path: str) -> dict:
+    available = sorted(group["obs"]) if "obs" in group else []
+    missing = [k for k in obs_keys if k not in available]
+    if missing:
+        raise KeyError(f"{path}:{name} has no obs key(s) {missing}; available: {available}")
+    actions = np.asarray(group["actions"][()], dtype=np.float32)
+    if actions.ndim != 2:
+        raise ValueError(f"{path}:{name}/actions must be (T, Da), got shape {actions.shape}")
+    episode = {"name": name, "obs": {}, "actions": actions}
+    for key in obs_keys:
+        value = group["obs"][key][()]
+        if is_feature_map_key(key):
+            if value.ndim != 4:
+                raise ValueError(f"{path}:{name}/obs/{key} must be (T, h, w, C), got "
+                                 f"{value.shape}")
+        elif not is_image_key(key):
+            value = np.asarray(value, dtype=np.float32)
+            value = value[:, None] if value.ndim == 1 else value
+            if value.ndim != 2:
+                raise ValueError(f"{path}:{name}/obs/{key} must be (T, D), got {value.shape}")
+        if len(value) != len(actions):
+            raise ValueError(
+                f"{path}:{name}/obs/{key} has {len(value)} steps but actions has {len(actions)}"
+            )
+        episode["obs"][key] = value
+    for extra in ("rewards", "dones", "states"):
+        if extra in group:
+            episode[extra] = group[extra][()]
+    return episode
+
+
+# --------------------------------------------------------------------------- windows
+
+
+class SequenceDataset(torch.utils.data.Dataset):
+    """Fixed-length windows over episodes, padded at the edges as Diffusion Policy does.
+
+    Item ``i`` is ``{"obs": {key: (n_obs_steps, ...)}, "action": (horizon, Da)}``: low-dim
+    observations and actions as float32 tensors, images as uint8 tensors ``(n_obs_steps, H,
+    W, 3)`` exactly as stored (``Normalizer`` maps them to float ``[0, 1]``).
+
+    Args:
+        episodes: output of ``read_episodes``.
+        obs_keys: observation keys to return.
+        n_obs_steps: observation steps per window.
+        horizon: action steps per window (``>= n_obs_steps``).
+        n_action_steps: actions executed per chunk; only sets the default ``pad_after``.
+        pad_before: window starts allowed before the episode; default ``n_obs_steps - 1``.
+        pad_after: window steps allowed past the end; default ``n_action_steps - 1``.
+            Both are clipped to ``[0, horizon - 1]`` as in ``SequenceSampler``.
+    """
+
+    def __init__(
+        self,
+        episodes: Sequence[dict],
+        obs_keys: Sequence[str],
+        n_obs_steps: int = 2,
+        horizon: int = 16,
+        n_action_steps: int = 8,
+        pad_before: int | None = None,
+        pad_after: int | None = None,
+    ):
+        if not 1 <= n_obs_steps <= horizon:
+            raise ValueError(f"need 1 <= n_obs_steps <= horizon, got {n_obs_steps}, {horizon}")
+        if not episodes:
+            raise ValueError("episodes is empty")
+        pad_before = n_obs_steps - 1 if pad_before is None else pad_before
+        pad_after = n_action_steps - 1 if pad_after is None else pad_after
+        pad_before = min(max(pad_before, 0), horizon - 1)
+        pad_after = min(max(pad_after, 0), horizon - 1)
+        self.obs_keys = list(obs_keys)
+        self.n_obs_steps, self.horizon = n_obs_steps, horizon
+
+        # one flat buffer per key; a window is (episode start, episode length, window start)
+        self.obs = {k: np.concatenate([ep["obs"][k] for ep in episodes]) for k in self.obs_keys}
+        self.actions = np.concatenate([ep["actions"] for ep in episodes]).astype(np.float32)
+        windows, begin = [], 0
+        for ep in episodes:
+            length = len(ep["actions"])
+            for s in range(-pad_before, length - horizon + pad_after + 1):
+                windows.append((begin, length, s))
+            begin += length
+        if not windows:
+            raise ValueError(f"no episode is long enough for horizon {horizon}")
+        self.windows = np.asarray(windows, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict:
+        begin, length, start = self.windows[i]
+        steps = begin + np.clip(np.arange(start, start + self.horizon), 0, length - 1)
+        obs_steps = steps[: self.n_obs_steps]
+        return {
+            "obs": {k: torch.from_numpy(v[obs_steps]) for k, v in self.obs.items()},
+            "action": torch.from_numpy(self.actions[steps]),
+        }
+
+
+# --------------------------------------------------------------------------- normalisation
+
+
+class Normalizer(nn.Module):
+    """Per-key affine map ``y = x * scale + offset`` over the last dimension.
+
+    Fields: ``"action"`` and each observation key. Low-dim fields map the fitted ``[min, max]``
+    to ``[-1, 1]``; image fields map ``[0, 255]`` to ``[0, 1]``; feature-map fields are the
+    identity (``min`` / ``max`` unused). All parameters are buffers
+    (``fields.<key>.{scale,offset,min,max}``), so the normalizer travels inside a model's
+    ``state_dict`` and rebuilds from it with ``from_state_dict`` alone.
+    """
+
+    _NAMES = ("scale", "offset", "min", "max")
+
+    def __init__(self, params: Mapping[str, Mapping[str, torch.Tensor]]):
+        """Args: params: ``{field: {"scale", "offset", "min", "max": (D,) float32}}``."""
+        super().__init__()
+        self.fields = nn.ModuleDict()
+        for key, p in params.items():
+            if "." in key:
+                raise ValueError(f"normalizer field names may not contain '.': {key!r}")
+            module = nn.Module()
+            shapes = {n: tuple(torch.as_tensor(p[n]).shape) for n in self._NAMES}
+            if len(set(shapes.values())) != 1 or len(shapes["scale"]) != 1:
+                raise ValueError(f"normalizer field {key!r}: inconsistent shapes {shapes}")
+            for n in self._NAMES:
+                module.register_buffer(n, torch.as_tensor(p[n], dtype=torch.float32).clone())
+            self.fields[key] = module
+        self._affine_cache: dict[tuple[str, ...], tuple] = {}  # see ``affine``
+
+    @classmethod
+    def fit(cls, episodes: Sequence[dict], obs_keys: Sequence[str]) -> Normalizer:
+        """Fit on every frame of ``episodes`` (pass the training split)."""
+        params = {"action": _limits(np.concatenate([ep["actions"] for ep in episodes]))}
+        for key in obs_keys:
+            one, zero = torch.ones(1), torch.zeros(1)
+            if is_image_key(key):
+                params[key] = {"scale": one / 255, "offset": zero, "min": zero, "max": one * 255}
+            elif is_feature_map_key(key):
+                params[key] = {"scale": one, "offset": zero, "min": zero, "max": one}
+            else:
+                params[key] = _limits(np.concatenate([ep["obs"][key] for ep in episodes]))
+        return cls(params)
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, torch.Tensor]) -> Normalizer:
+        """Rebuild from ``state_dict()`` (keys ``fields.<key>.<name>``)."""
+        params: dict[str, dict[str, torch.Tensor]] = {}
+        for name, value in state.items():
+            parts = name.split(".")
+            if len(parts) != 3 or parts[0] != "fields" or parts[2] not in cls._NAMES:
+                raise ValueError(f"unexpected normalizer tensor {name!r}")
+            params.setdefault(parts[1], {})[parts[2]] = value
+        for key, p in params.items():
+            missing = [n for n in cls._NAMES if n not in p]
+            if missing:
+                raise ValueError(f"normalizer field {key!r} lacks tensors {missing}")
+        return cls(params)
+
+    @property
+    def keys(self) -> list[str]:
+        return list(self.fields)
+
+    def _field(self, key: str) -> nn.Module:
+        if key not in self.fields:
+            raise KeyError(f"normalizer has no field {key!r}; fields: {self.keys}")
+        return self.fields[key]
+
+    def normalize(self, key: str, x: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """``(..., D)`` raw -> ``(..., D)`` float32 normalised, on the normalizer's device."""
+        f = self._field(key)
+        raw = torch.as_tensor(x)
+        x = raw.to(device=f.scale.device, dtype=torch.float32)
+        if is_feature_map_key(key):  # the identity: no pass over ~7M values a batch
+            return x
+        if x.data_ptr() == raw.data_ptr():  # the caller's memory: never written
+            return x * f.scale + f.offset
+        return x.mul_(f.scale).add_(f.offset)  # a fresh copy (uint8 images): no temporaries
+
+    def unnormalize(self, key: str, y: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Inverse of ``normalize``: ``(..., D)`` normalised -> raw units."""
+        f = self._field(key)
+        y = torch.as_tensor(y).to(device=f.scale.device, dtype=torch.float32)
+        return (y - f.offset) / f.scale
+
+    def normalize_obs(self, obs: Mapping[str, torch.Tensor | np.ndarray]) -> dict:
+        """Normalise every key of an observation dict."""
+        return {k: self.normalize(k, v) for k, v in obs.items()}
+
+    def affine(self, keys: tuple[str, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scale, offset)`` of the fields ``keys`` concatenated over their last dimension:
+        ``x * scale + offset`` normalises the concatenation of those fields in one op, with the
+        values ``normalize`` gives each part (elementwise, so bit for bit). One key: its own
+        buffers. Several: the concatenation is cached and rebuilt whenever one of its buffers
+        was replaced (``.to``, assignment) or changed in place (``load_state_dict``,
+        ``copy_``): every call compares their identities and version counters (~1 us, where
+        fetching and concatenating them costs ~10 us)."""
+        mods = self._modules["fields"]._modules  # without nn.Module.__getattr__ (~1 us each)
+        try:
+            bufs = [(mods[k]._buffers["scale"], mods[k]._buffers["offset"]) for k in keys]
+        except KeyError:
+            bufs = [(self._field(k).scale, self._field(k).offset) for k in keys]
+        if len(bufs) == 1:
+            return bufs[0]
+        hit = self._affine_cache.get(keys)
+        if hit is not None:
+            sources, versions, value = hit
+            if all(a is s and b is o for (a, b), (s, o) in zip(bufs, sources, strict=True)) and (
+                    versions == [(s._version, o._version) for s, o in bufs]):
+                return value
+        with torch.inference_mode(False):  # normal tensors, even when first asked in inference
+            value = (torch.cat([s for s, _ in bufs]), torch.cat([o for _, o in bufs]))
+        if not any(s.is_inference() or o.is_inference() for s, o in bufs):  # else: no versions
+            self._affine_cache[keys] = (bufs, [(s._version, o._version) for s, o in bufs], value)
+        return value
+
+
+def _limits(x: np.ndarray) -> dict[str, torch.Tensor]:
+    x = torch.as_tensor(x, dtype=torch.float32).reshape(len(x), -1)
+    lo, hi = x.min(dim=0).values, x.max(dim=0).values
+    span = hi - lo
+    constant = span < RANGE_EPS
+    scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(RANGE_EPS))
+    offset = torch.where(constant, -lo, -1.0 - scale * lo)
+    return {"scale": scale, "offset": offset, "min": lo, "max": hi}
+
+
+# --------------------------------------------------------------------------- training data
+
+
+def _keys_without(path: str, exclude: Sequence[str]) -> list[str] | None:
+    """The observation keys of ``path``'s first demo, sorted, less ``exclude``."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"demonstration file not found: {path}")
+    with h5py.File(path, "r") as f:
+        names = sorted((n for n in f.get("data", {}) if n.startswith("demo_")), key=_demo_index)
+        if not names:
+            return None  # read_episodes says what is wrong with the file
+        available = sorted(f["data"][names[0]]["obs"])
+    missing = sorted(set(exclude) - set(available))
+    if missing:
+        raise KeyError(f"obs_exclude names key(s) {missing} not in {path}; available: "
+                       f"{available}")
+    return [k for k in available if k not in exclude]
+
+
+def load_splits(cfg) -> tuple[list[dict], list[dict], list[str]]:
+    """Training and held-out episodes of ``cfg.dataset`` and the observation keys.
+
+    ``cfg`` is a ``config.TrainConfig`` (fields ``dataset``, ``task``, ``obs_keys``,
+    ``obs_exclude``, ``train_split``, ``val_split``).
+
+    Raises:
+        FileNotFoundError: no such file; ValueError: not a readable robomimic file, a split
+        without demos, NaN/inf in the data, demos recorded on another task than
+        ``cfg.task``; KeyError: unknown obs key or split.
+    """
+    try:
+        keys = list(cfg.obs_keys) or None
+        if cfg.obs_exclude:
+            keys = _keys_without(cfg.dataset, cfg.obs_exclude)
+        train_eps = read_episodes(cfg.dataset, keys, split=cfg.train_split)
+        keys = list(train_eps[0]["obs"])
+        valid_eps = read_episodes(cfg.dataset, keys, split=cfg.val_split)
+    except (FileNotFoundError, KeyError, ValueError):
+        raise
+    except OSError as err:  # h5py: truncated or corrupted file
+        raise ValueError(f"cannot read dataset {cfg.dataset}: {err}") from None
+    with h5py.File(cfg.dataset, "r") as f:
+        env_args = json.loads(f["data"].attrs.get("env_args", "{}"))
+    recorded = task_name(env_args.get("env_name", cfg.task))
+    if recorded != cfg.task:
+        ours = "" if recorded == env_args["env_name"] else f" (our {recorded!r})"
+        raise ValueError(f"{cfg.dataset} holds {env_args['env_name']!r} demos{ours} but the "
+                         f"config's task is {cfg.task!r} (pass --task {recorded})")
+    for ep in (*train_eps, *valid_eps):
+        arrays = {"actions": ep["actions"]} | {
+            f"obs/{k}": v for k, v in ep["obs"].items() if not is_image_key(k)}
+        for name, value in arrays.items():
+            if not np.isfinite(value).all():
+                raise ValueError(f"{cfg.dataset}:{ep['name']}/{name} contains NaN or inf")
+    return train_eps, valid_eps, keys
+
+
+def gather_windows(ds: SequenceDataset, indices) -> dict:
+    """The collated batch ``{"obs": {key: (B, To, ...)}, "action": (B, H, Da)}`` of windows
+    ``indices``: ``default_collate([ds[i] for i in indices])`` in one vectorised gather."""
+    begin, length, start = ds.windows[np.asarray(indices)].T
+    offsets = np.clip(start[:, None] + np.arange(ds.horizon), 0, length[:, None] - 1)
+    steps = begin[:, None] + offsets  # (B, H) rows of the flat buffers
+    return {"obs": {k: torch.from_numpy(v[steps[:, :ds.n_obs_steps]]) for k, v in ds.obs.items()},
+            "action": torch.from_numpy(ds.actions[steps])}
+
+
+def validation_batch(episodes: list[dict], keys: list[str], cfg) -> dict:
+    """``val_windows`` evenly spaced windows of the held-out episodes, collated (``cfg`` a
+    ``config.TrainConfig``), plus ``"episode": (W,)`` the held-out episode each window comes
+    from (its index among the episodes that have windows): windows of one episode overlap
+    and are correlated, so intervals resample episodes (``stats.clustered_bootstrap``)."""
+    ds = SequenceDataset(episodes, keys, cfg.n_obs_steps, cfg.chunk_horizon,
+                         cfg.n_action_steps)
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(cfg.val_windows, len(ds))).round())
+    idx = idx.astype(np.int64)
+    episode = np.searchsorted(np.unique(ds.windows[:, 0]), ds.windows[idx, 0])
+    return gather_windows(ds, idx) | {"episode": torch.from_numpy(episode)}

@@ -1,0 +1,2 @@
+"""Experiments: the staged reproduction (profiles, pipeline, cache, raw results, films,
+calibration), the evidence, claims and release (imports every layer below)."""

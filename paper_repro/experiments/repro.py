@@ -1,0 +1,564 @@
+"""The reproduction's artefacts: demos, trainings and evaluations of a profile, cached.
+
+A ``profiles.ReproProfile`` fixes everything a result depends on; this module turns a
+profile and a (task, objective, seed, sampling) into the artefact, building it if needed.
+``pipeline`` runs them stage by stage (``paper-repro repro``). Every objective gets the same
+backbone, data, training budget, evaluation episodes and episode seeds (``envs`` seeds them
+from ``EVAL_SEED_OFFSET``); the evaluation noise seed is the training seed.
+
+Cache (``<root>/<profile>/``, ``<root>`` = ``io.cache_base()``)::
+
+    demos/<task>.hdf5                                       ensure_demos
+    runs/<task>/<objective>/seed<k>/                        ensure_run (train's out_dir)
+    evals/<task>/<objective>/<sampler>-<steps>-a<alpha>-<refine>-seed<k>.csv   ensure_eval
+    evals/<task>/meanflow/val-alpha-<refine>-seed<k>.csv    ensure_alpha_validation
+    evals/<task>/<objective>/val-windows-seed<k>.csv        ensure_final_validation
+    encoders/<task>-<8 hex>/    the frozen camera encoder    ensure_encoder (real tasks)
+    features/<task>.hdf5        its features of the demos    ensure_features
+    runs/.../seed<k>/image_policy/   the run composed with it   policy_dir (evaluated)
+    evals/<task>/encoder-probe.csv   linear probe (diagnosis)  ensure_probe
+
+``<task>`` is the task name, or ``<task>-<8 hex>`` (a hash of the knobs) when the profile sets
+non-default knobs for it, so a knob change never reuses demos, runs or evaluations; runs and
+evaluations of a profile with extra training overrides (a calibration attempt at another
+budget) also hash those, so they never mix with the profile's own. Each
+``ensure_*`` returns its path and does nothing when the artefact is there: ``train`` caches by
+config and dataset hash and resumes from its last checkpoint after a kill, ``evaluate``
+returns a CSV whose config columns and episode count match, a demo file is reused when its
+recorded task, knobs, seed and demo count match. A killed stage therefore resumes where it
+stopped (an evaluation or demo file interrupted half-way is redone whole).
+
+Committed evidence (``raw``): while a run's weights are not in the cache (a new machine),
+``ensure_eval``, ``ensure_final_validation`` and ``ensure_alpha_validation`` take the CSV
+from the run's raw files under ``results/raw/`` when its rows fit the request (the same
+config columns, episode count and seed block as ``evaluate``'s cache check, with the raw
+file's one ``policy_sha256`` for the weights; the same alphas), without training; a request
+they do not cover trains the run as before, and from then on the cached weights decide.
+``run_record`` and ``run_metrics`` read the run's committed ``run.json`` and training log the
+same way, and ``films.ensure_film`` its committed films.
+
+``recompute=True`` (a keyword of every ``ensure_*``, passed on to the ``ensure_*`` calls it
+makes; the notebooks' ``RECOMPUTE`` parameter, ``paper-repro repro --recompute``): every
+artefact the call needs is deleted and rebuilt the first time it is asked for in the process
+(demos re-collected, the run retrained from step 0, the evaluation rolled out again, the alpha
+sweep re-sampled); later calls in the same process reuse the rebuilt artefact. By default
+cached artefacts are read.
+
+Cost of ``full`` on the dev machine (2 shared cores, one torch thread per process, three to
+five processes at once): 200 low-dim demos 20-30 s per task; a 5,000-step run of batch 256
+9-16 min (lift 542-667 s, square 625-667 s, transport 951 s for MeanFlow); the lift eval
+stage (32 points of 100 episodes) 679 s, one square or transport point 1-3 min. The 16
+simulated runs plus every eval point take ~2.5 h of the two cores. End-to-end image runs
+cost ~7.4 s a step (~10 h a run), so the real-robot stand-ins train on the frozen encoder's
+cached features instead (``profiles.ReproProfile.real_encoder``; costs in ``pretrain``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from pathlib import Path
+
+import h5py
+import pandas as pd
+import torch
+
+from paper_repro.core import checkpoint, data, losses, provenance, samplers, stats
+from paper_repro.core import config as cfgs
+from paper_repro.core.config import SamplingConfig
+from paper_repro.core.io import atomic_write, cache_base
+from paper_repro.experiments.profiles import ReproProfile, get_profile
+
+# --------------------------------------------------------------------------- cache
+
+
+def cache_root(profile: str | ReproProfile) -> Path:
+    """``<cache base>/<profile>``: ``io.cache_base()`` (the notebooks' ``CACHE_ROOT``,
+    ``$PAPER_REPRO_CACHE`` or ``<out_root>/cache``)."""
+    return cache_base() / get_profile(profile).name
+
+
+def task_dir(profile: ReproProfile, task: str, budget: bool = True) -> str:
+    """The task's cache name: ``task``, or ``task-<8 hex>`` (a hash of its non-default knobs
+    and, with ``budget``, of the profile's ``budget_overrides`` and, on a real-robot
+    stand-in, its ``real_train_overrides``: runs of another design never share a directory);
+    demos, features and the encoder depend on the knobs only (``budget=False``)."""
+    kn, extra = profile.knobs_of(task), ()
+    if budget:
+        real = profile.real_train_overrides if task in profile.real_tasks else ()
+        extra = real + profile.budget_overrides
+    if not kn and not extra:
+        return task
+    key = {"knobs": kn, "train_overrides": list(extra)} if extra else kn
+    return f"{task}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]}"
+
+
+_REBUILT: set[Path] = set()
+
+
+def _recompute(path: Path, recompute: bool) -> None:
+    """With ``recompute``, delete ``path`` the first time this process asks for it."""
+    if not isinstance(recompute, bool):
+        raise TypeError(f"recompute must be True or False, got {recompute!r}")
+    if not recompute or path in _REBUILT:
+        return
+    _REBUILT.add(path)
+    if path.is_dir():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _demos_match(path: Path, task: str, episodes: int, obs: str, knobs: dict) -> bool:
+    from paper_repro.robot import envs
+
+    if not path.is_file():
+        return False
+    with h5py.File(path, "r") as f:
+        args = json.loads(f["data"].attrs["env_args"])
+        n = int(f["data"].attrs["successes"])
+    expected = envs.make(task, **knobs).env_args()
+    expected["env_kwargs"]["obs"] = obs
+    return (n == episodes and args.get("seed") == 0 and args["env_name"] == task
+            and args["env_kwargs"] == json.loads(json.dumps(expected["env_kwargs"])))
+
+
+def demos_path(profile: str | ReproProfile, task: str) -> Path:
+    """``demos/<task>.hdf5`` of the profile (keyed by the task's knobs only)."""
+    profile = get_profile(profile)
+    return cache_root(profile) / "demos" / f"{task_dir(profile, task, budget=False)}.hdf5"
+
+
+def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                 recompute: bool = False) -> Path:
+    """``demos/<task>.hdf5``: the profile's number of scripted demos of ``task`` (seed 0)."""
+    from paper_repro.robot import demos
+
+    profile = get_profile(profile)
+    profile.check_task(task)
+    path = demos_path(profile, task)
+    _recompute(path, recompute)
+    n, obs, kn = profile.demos_of(task), profile.obs_of(task), profile.knobs_of(task)
+    if not _demos_match(path, task, n, obs, kn):
+        demos.collect(task, n, path, seed=0, obs=obs, progress=progress, **kn)
+    return path
+
+
+def train_config(profile: str | ReproProfile, task: str, objective: str,
+                 seed: int) -> cfgs.TrainConfig:
+    """The training config of one run (the preset, the overrides, the run's fields)."""
+    profile = get_profile(profile)
+    profile.check_task(task)
+    if objective not in profile.objectives_of(task):
+        raise ValueError(f"objective {objective!r} is not trained on {task!r} in profile "
+                         f"{profile.name!r}; known: {', '.join(profile.objectives_of(task))}")
+    if seed not in profile.seeds:
+        raise ValueError(f"seed {seed!r} is not a seed of profile {profile.name!r}: "
+                         f"{profile.seeds}")
+    dataset = demos_path(profile, task)
+    if profile.uses_encoder(task):  # policies train on the frozen encoder's cached features
+        dataset = features_path(profile, task)
+    fields = {"task": task, "dataset": str(dataset), "objective": objective, "seed": seed}
+    return cfgs.override(cfgs.TRAIN[profile.train_preset],
+                         [f"{k}={json.dumps(v)}" for k, v in fields.items()]
+                         + list(profile.train_overrides_of(task)))
+
+
+def run_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
+    profile = get_profile(profile)
+    return cache_root(profile) / "runs" / task_dir(profile, task) / objective / f"seed{seed}"
+
+
+def ensure_run(profile: str | ReproProfile, task: str, objective: str, seed: int,
+               quiet: bool = True, *, recompute: bool = False) -> Path:
+    """``runs/<task>/<objective>/seed<k>/``: a finished training run (demos made first)."""
+    from paper_repro.runs import train
+
+    profile = get_profile(profile)
+    cfg = train_config(profile, task, objective, seed)
+    if profile.uses_encoder(task):
+        ensure_features(profile, task, recompute=recompute)
+    else:
+        ensure_demos(profile, task, recompute=recompute)
+    out = run_dir(profile, task, objective, seed)
+    _recompute(out, recompute)
+    train.train(cfg, out, quiet=quiet)
+    return out
+
+
+def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int) -> dict:
+    """The finished run's ``run.json`` record: the committed raw one (``raw.run_record``)
+    while the run is not in the cache, so it is not retrained for its record; else
+    ``ensure_run``'s (trained now if need be)."""
+    from paper_repro.experiments import raw
+
+    committed = raw.run_record(profile, task, objective, seed)
+    cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
+    path = (committed if committed is not None and not cached.is_file()
+            else ensure_run(profile, task, objective, seed) / checkpoint.RUN_FILE)
+    return checkpoint.migrate_key(json.loads(path.read_text()))
+
+
+def run_metrics(profile: str | ReproProfile, task: str, objective: str, seed: int, *,
+                recompute: bool = False) -> Path:
+    """The finished run's training log (``metrics.csv``: one row per logged step, Fig. 1's
+    curves), as ``run_record``: the committed raw ``metrics.csv.gz`` while the run is not
+    in the cache (unless ``recompute``), else the cached run's (trained now if need be).
+    Either reads with ``pandas.read_csv``."""
+    from paper_repro.experiments import raw
+
+    committed = raw.run_record(profile, task, objective, seed, raw.METRICS)
+    cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
+    if committed is not None and not cached.is_file() and not recompute:
+        return committed
+    return ensure_run(profile, task, objective, seed, recompute=recompute) / "metrics.csv"
+
+
+def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
+    """The directory of the policy evaluation loads: the run's ``policy/``, or for a task on
+    the frozen encoder ``image_policy/`` (``features.ensure_image_policy``: cameras in)."""
+    profile = get_profile(profile)
+    run = run_dir(profile, task, objective, seed)
+    if not profile.uses_encoder(task):
+        return run / checkpoint.POLICY_DIR
+    from paper_repro.robot import features
+
+    return features.ensure_image_policy(run, encoder_dir(profile, task))
+
+
+# --------------------------------------------------------------------------- frozen encoder
+
+
+def encoder_dir(profile: str | ReproProfile, task: str) -> Path:
+    """``encoders/<task>-<8 hex of the profile's PretrainConfig and the task's knobs>/``."""
+    profile = get_profile(profile)
+    cfg, kn = profile.real_encoder.to_dict(), profile.knobs_of(task)
+    key = json.dumps({"pretrain": cfg, "knobs": kn} if kn else cfg, sort_keys=True).encode()
+    return cache_root(profile) / "encoders" / f"{task}-{hashlib.sha256(key).hexdigest()[:8]}"
+
+
+def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                   recompute: bool = False) -> Path:
+    """The task's frozen encoder (``pretrain.pretrain``), pretrained if missing or damaged."""
+    from paper_repro.robot import pretrain
+
+    profile = get_profile(profile)
+    if not profile.uses_encoder(task):
+        raise ValueError(f"profile {profile.name!r} has no frozen encoder for task {task!r}")
+    out = encoder_dir(profile, task)
+    _recompute(out, recompute)
+    kn = profile.knobs_of(task)
+    record = (json.loads((out / pretrain.RECORD_FILE).read_text())
+              if pretrain.is_encoder(out) else {})
+    if (record.get("pretrain") != profile.real_encoder.to_dict()
+            or record.get("knobs", {}) != json.loads(json.dumps(kn))):
+        pretrain.pretrain(task, profile.real_encoder, out, progress, knobs=kn)
+    return out
+
+
+def features_path(profile: str | ReproProfile, task: str) -> Path:
+    """``features/<task>.hdf5``: the frozen encoder's features of the task's demos."""
+    profile = get_profile(profile)
+    return cache_root(profile) / "features" / f"{task_dir(profile, task, budget=False)}.hdf5"
+
+
+def ensure_features(profile: str | ReproProfile, task: str, progress: bool = False, *,
+                    recompute: bool = False) -> Path:
+    """The feature file of the task's demos and encoder (``features.ensure_features``: a
+    stale or corrupt file is rebuilt); demos and encoder are made first if needed."""
+    from paper_repro.robot import features
+
+    demos = ensure_demos(profile, task, progress, recompute=recompute)
+    encoder = ensure_encoder(profile, task, progress, recompute=recompute)
+    path = features_path(profile, task)
+    _recompute(path, recompute)
+    return features.ensure_features(demos, encoder, path, progress)
+
+
+def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = False) -> Path:
+    """``evals/<task>/encoder-probe.csv``: ``features.linear_probe`` of the task's encoder
+    (block / cloth position from the frozen keypoints and from a read-out of its feature
+    maps; diagnosis only), redone when the encoder or the probe changed."""
+    from paper_repro.robot import features, pretrain
+
+    profile = get_profile(profile)
+    encoder = ensure_encoder(profile, task, recompute=recompute)
+    sha = pretrain.encoder_sha256(encoder)
+    path = (cache_root(profile) / "evals" / task_dir(profile, task, budget=False)
+            / "encoder-probe.csv")
+    _recompute(path, recompute)
+    if path.is_file():
+        old = pd.read_csv(path)
+        if "probe" in old and set(old["encoder_sha256"]) == {sha}:
+            return path
+    t0 = time.perf_counter()
+    n_fit, n_test, steps = (1500, 500, 3000) if profile.eval_episodes >= 100 else (40, 20, 20)
+    rows = [r | {"encoder_sha256": sha} for r in features.linear_probe(
+        task, encoder, n_fit, n_test, knobs=profile.knobs_of(task), readout_steps=steps)]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
+    return path
+
+
+def _alpha_tag(alpha: float) -> str:
+    return f"{alpha:g}"
+
+
+def eval_path(profile: str | ReproProfile, task: str, objective: str, sampler: str,
+              steps: int, alpha: float, refine: str, seed: int, condition: str | None = None,
+              episodes: int | None = None, seed_block: str = "test") -> Path:
+    """The cache path of one evaluation point; a named ``condition`` (extra knobs, e.g.
+    Table 1's colours) and a non-default episode count go to ``<objective>/<condition>/``,
+    an episode-seed block other than ``"test"`` (``EvalConfig.seed_block``) to
+    ``<objective>/<seed_block>_seeds/``, apart from the profile's points
+    (``pipeline.aggregate`` reads those only)."""
+    profile = get_profile(profile)
+    name = f"{sampler}-{steps}-a{_alpha_tag(alpha)}-{refine}-seed{seed}"
+    folder = cache_root(profile) / "evals" / task_dir(profile, task) / objective
+    if seed_block != "test":
+        folder = folder / f"{seed_block}_seeds"
+    if condition is None:
+        return folder / f"{name}.csv"
+    return folder / condition / f"{name}-n{episodes or profile.eval_episodes}.csv"
+
+
+def _eval_request(profile: ReproProfile, task: str, objective: str, sampler: str, steps: int,
+                  alpha: float, refine: str, seed: int, condition: str | None,
+                  knobs: dict | None, episodes: int | None,
+                  seed_block: str) -> tuple[cfgs.EvalConfig, Path]:
+    """The ``EvalConfig`` and cache path of one ``ensure_eval`` request."""
+    profile.check_task(task)
+    if (knobs or episodes) and condition is None:
+        raise ValueError("knobs and episodes of an evaluation need a condition name")
+    cfg = cfgs.EvalConfig(task=task, episodes=episodes or profile.eval_episodes,
+                          batch_size=profile.eval_batch,
+                          sampling=SamplingConfig(sampler, steps, alpha, refine), seed=seed,
+                          knobs=profile.knobs_of(task) | (knobs or {}), seed_block=seed_block)
+    return cfg, eval_path(profile, task, objective, sampler, steps, alpha, refine, seed,
+                          condition, episodes, seed_block)
+
+
+def eval_from_raw(profile: str | ReproProfile, task: str, objective: str, sampler: str,
+                  steps: int, alpha: float = samplers.DEFAULT_ALPHA,
+                  refine: str = samplers.DEFAULT_REFINE, seed: int = 0, *,
+                  condition: str | None = None, knobs: dict | None = None,
+                  episodes: int | None = None, seed_block: str = "test") -> Path | None:
+    """``ensure_eval``'s CSV when the run's committed raw evidence answers the request (it
+    is then put in the cache), else ``None``; never trains or rolls out. ``ensure_eval``
+    asks it first; ``pipeline`` trains only the runs of points it does not answer."""
+    from paper_repro.runs import evaluate
+
+    profile = get_profile(profile)
+    cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
+                              condition, knobs, episodes, seed_block)
+    if _from_raw(profile, task, objective, seed, path, lambda rows: evaluate.rows_match(
+            rows, evaluate.expected_columns(cfg, objective, cfg.sampling.resolve(objective),
+                                            rows[0]["policy_sha256"]), cfg)):
+        return path
+    return None
+
+
+def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler: str,
+                steps: int, alpha: float = samplers.DEFAULT_ALPHA,
+                refine: str = samplers.DEFAULT_REFINE, seed: int = 0, quiet: bool = True, *,
+                condition: str | None = None, knobs: dict | None = None,
+                episodes: int | None = None, seed_block: str = "test",
+                recompute: bool = False) -> Path:
+    """The per-episode CSV of one evaluation point (the run is trained first if needed);
+    taken from the run's committed raw evidence (``eval_from_raw``) while the run's weights
+    are not cached, unless ``recompute``.
+
+    ``condition``, ``knobs``, ``episodes``: a named test condition with extra task knobs on
+    top of the profile's (e.g. ``condition="ood_pink", knobs={"color": "pink"}``) and its
+    episode count (default the profile's); cached apart (``eval_path``). ``seed_block``:
+    ``"calibration"`` rolls out on the calibration episode seeds (``pipeline.calibrate``),
+    cached apart too."""
+    from paper_repro.runs import evaluate
+
+    profile = get_profile(profile)
+    request = dict(condition=condition, knobs=knobs, episodes=episodes, seed_block=seed_block)
+    cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
+                              *request.values())
+    if not recompute and eval_from_raw(profile, task, objective, sampler, steps, alpha, refine,
+                                       seed, **request):
+        return path
+    ensure_run(profile, task, objective, seed, recompute=recompute)
+    _recompute(path, recompute)
+    evaluate.evaluate(policy_dir(profile, task, objective, seed), cfg, path, quiet=quiet)
+    return path
+
+
+def _held_out(run: Path):
+    """The run's policy and train.py's held-out validation batch (the logged windows)."""
+    from paper_repro.core.policy import Policy
+
+    record = checkpoint.migrate_key(json.loads((run / checkpoint.RUN_FILE).read_text()))
+    cfg = cfgs.from_dict(cfgs.TrainConfig, record["config"])
+    _, valid_eps, keys = data.load_splits(cfg)
+    return Policy.load(run / checkpoint.POLICY_DIR), data.validation_batch(valid_eps, keys, cfg)
+
+
+def _from_raw(profile: ReproProfile, task: str, objective: str, seed: int, path: Path,
+              valid) -> bool:
+    """Whether the CSV ``path`` comes from the run's committed raw evidence (``raw.lookup``:
+    only while the run's weights are not cached) with rows ``valid(rows)`` for the request
+    (their one ``policy_sha256`` stands in for the weights); if so it is put in the cache."""
+    from paper_repro.experiments import raw
+
+    rows = raw.lookup(profile, task, objective, seed, path)
+    if rows is None or not valid(rows):
+        return False
+    raw.put(path, rows)
+    return True
+
+
+def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
+    atomic_write(path, pd.DataFrame([r | meta for r in rows]).to_csv(index=False).encode())
+
+
+def validation_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
+                    refine: str | None = None) -> Path:
+    """The cache path of the run's per-window validation losses
+    (``ensure_final_validation``), or with ``refine`` of HybridFlow's alpha sweep
+    (``ensure_alpha_validation``)."""
+    profile = get_profile(profile)
+    name = f"val-windows-seed{seed}" if refine is None else f"val-alpha-{refine}-seed{seed}"
+    return cache_root(profile) / "evals" / task_dir(profile, task) / objective / f"{name}.csv"
+
+
+def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
+                            seed: int, *, recompute: bool = False) -> Path:
+    """``val-windows-seed<k>.csv``: the finished run's per-window validation MSE (one row per
+    held-out window and logged sampler column, e.g. ``val_ddim_16``, with the held-out
+    ``episode`` of the window), with train.py's windows and noise, so each column's mean is the
+    run's logged final value. The samples behind the intervals of Fig. 1's claims (windows are
+    the same for every objective of a task; intervals resample episodes)."""
+    from paper_repro.runs import train
+
+    profile = get_profile(profile)
+    path = validation_path(profile, task, objective, seed)
+    if not recompute and _from_raw(profile, task, objective, seed, path, lambda rows: (
+            "episode" in rows[0] and {(r["task"], r["objective"], r["seed"]) for r in rows}
+            == {(task, objective, str(seed))})):
+        return path
+    run = ensure_run(profile, task, objective, seed, recompute=recompute)
+    _recompute(path, recompute)
+    if path.is_file():
+        cached = pd.read_csv(path)
+        if "episode" in cached and set(cached["policy_sha256"]) == {_weights_sha(run)}:
+            return path
+    t0 = time.perf_counter()
+    policy, batch = _held_out(run)
+    losses_ = train.validation_losses(policy, batch, seed, per_window=True)
+    episode = batch["episode"].tolist()
+    rows = [{"task": task, "objective": objective, "seed": seed, "column": col,
+             "window": w, "episode": episode[w], "val_loss": v,
+             "policy_sha256": _weights_sha(run)}
+            for col, per in losses_.items() for w, v in enumerate(per.tolist())]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
+    return path
+
+
+def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
+                            refine: str = samplers.DEFAULT_REFINE, *,
+                            recompute: bool = False) -> Path:
+    """``val-alpha-<refine>-seed<k>.csv``: HybridFlow's validation loss of the trained
+    MeanFlow run at every alpha of the profile (no retraining: alpha is an inference
+    parameter). The held-out windows and the noise are train.py's, so the row
+    ``alpha = 0.15, refine = reflow`` equals the run's logged final ``val_hybridflow_2``.
+
+    Columns per alpha: ``val_loss`` (mean over the W windows), ``val_loss_se`` (its
+    cluster-robust standard error over held-out episodes, ``stats.cluster_se``: windows of one
+    episode overlap), ``minus_best`` (the mean per-window difference to the alpha with the
+    lowest loss: the same windows and noise, so paired), ``minus_best_se`` (likewise over
+    episodes) and ``val_episodes``."""
+    from paper_repro.runs import train
+
+    profile = get_profile(profile)
+    samplers.check_refine(refine)
+    path = validation_path(profile, task, "meanflow", seed, refine)
+    if not recompute and _from_raw(profile, task, "meanflow", seed, path, lambda rows: (
+            "val_episodes" in rows[0] and {r["refine"] for r in rows} == {refine}
+            and sorted(float(r["alpha"]) for r in rows) == sorted(profile.alphas))):
+        return path
+    run = ensure_run(profile, task, "meanflow", seed, recompute=recompute)
+    _recompute(path, recompute)
+    if path.is_file():
+        cached = pd.read_csv(path)
+        if (sorted(cached["alpha"]) == sorted(profile.alphas) and "val_episodes" in cached
+                and set(cached["policy_sha256"]) == {_weights_sha(run)}):
+            return path
+    t0 = time.perf_counter()
+    policy, batch = _held_out(run)
+    per_window = torch.stack([  # (A, W)
+        train.validation_errors(policy, batch, seed, SamplingConfig("hybridflow", 2, a, refine))
+        .double() for a in profile.alphas])
+    diff = per_window - per_window[per_window.mean(dim=1).argmin()]
+    episode = batch["episode"].numpy()
+    rows = [{"task": task, "objective": "meanflow", "sampler": "hybridflow", "alpha": alpha,
+             "refine": refine, "seed": seed, "val_windows": per_window.shape[1],
+             "val_episodes": len(set(episode.tolist())),
+             "val_loss": per_window[i].mean().item(),
+             "val_loss_se": stats.cluster_se(per_window[i].numpy(), episode),
+             "minus_best": diff[i].mean().item(),
+             "minus_best_se": stats.cluster_se(diff[i].numpy(), episode),
+             "policy_sha256": _weights_sha(run)} for i, alpha in enumerate(profile.alphas)]
+    _write_csv(path, rows, provenance.collect(profile=profile.name,
+                                              wall_time_s=time.perf_counter() - t0))
+    return path
+
+
+def _weights_sha(run: Path) -> str:
+    return json.loads((run / "policy" / "config.json").read_text())["weights_sha256"]
+
+
+# --------------------------------------------------------------------------- plans
+
+
+# named test conditions of a task, rolled out at each of its runs' eval points (Table 1's OOD
+# row: the pink block on the in-distribution scenes), ``{task: {condition: extra knobs}}``;
+# the eval stage makes them with the run, so the run's raw files hold them
+CONDITIONS = {"pick_place_color": {"ood_pink": {"color": "pink"}}}
+
+
+def run_requests(profile: str | ReproProfile, task: str, objective: str,
+                 seed: int) -> list[tuple[tuple, dict]]:
+    """Every ``ensure_eval`` request of one run, ``(point, keywords)``: its ``eval_points``
+    (keywords ``{}``) and, at each, the task's ``CONDITIONS`` (``condition``, ``knobs``)."""
+    points = [p for p in eval_points(profile, (task,)) if p[1] == objective and p[6] == seed]
+    return [(p, kw) for p in points for kw in (
+        {}, *({"condition": c, "knobs": k} for c, k in CONDITIONS.get(task, {}).items()))]
+
+
+def eval_points(profile: str | ReproProfile, tasks=None) -> list[tuple]:
+    """Every ``(task, objective, sampler, steps, alpha, refine, seed)`` of the eval stage:
+    each objective's multi-step sampler at every step count, HybridFlow (alpha 0.15) on the
+    MeanFlow runs, DDIM-16 and HybridFlow on the real-robot stand-ins, and the success-rate
+    alpha ablation (plus the ``meanflow``/``printed`` Local Refine variants at 0.15)."""
+    profile = get_profile(profile)
+    alpha, refine = samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE
+    points = []
+    for task in tasks or profile.tasks:
+        profile.check_task(task)
+        for seed in profile.seeds:
+            hybrid = (task, "meanflow", "hybridflow", 2, alpha, refine, seed)
+            if task in profile.real_tasks:
+                points += [(task, "ddpm", "ddim", 16, alpha, refine, seed)]
+                points += [hybrid] if "meanflow" in profile.real_objectives else []
+                continue
+            for objective in profile.objectives:
+                sampler = losses.OBJECTIVES[objective].multi_step_sampler
+                points += [(task, objective, sampler, k, alpha, refine, seed)
+                           for k in profile.step_counts]
+            if "meanflow" not in profile.objectives:
+                continue
+            points.append(hybrid)
+            if task in profile.success_tasks:
+                points += [(task, "meanflow", "hybridflow", 2, a, refine, seed)
+                           for a in profile.success_alphas if a != alpha]
+                points += [(task, "meanflow", "hybridflow", 2, alpha, r, seed)
+                           for r in samplers.REFINE_MODES if r != refine]
+    return points

@@ -1,0 +1,116 @@
+"""Simulated stand-ins for the paper's manipulation tasks (MuJoCo + dm_control).
+
+    env = envs.make("lift", seed=0, obs="low_dim")   # a dm_env.Environment
+    expert = envs.scripted_expert(env, seed=0)
+    ts = env.reset()
+    while not ts.last():
+        ts = env.step(expert(ts))
+    env.is_success()
+
+Modules: ``base`` (:class:`~base.ManipulationEnv`, the task registry, the control rate),
+``scene`` (MJCF builders: table, cameras, free bodies, bins, the floating gripper and its
+physical constants), ``gripper`` (the runtime :class:`~gripper.Gripper` bindings),
+``geometry`` (yaw / quaternion / planar pose helpers, free-body poses), ``primitives``
+(the scripted experts' motion primitives), ``diagnostics`` (failure modes of an episode from
+the tasks' phase signals), one module per task (``lift``, ``can``,
+``square``, ``transport``, ``pick_place_color``, ``fabric_fold``) and ``filmstrip``.
+
+To add a task: write ``envs/<task>.py`` with a :class:`base.ManipulationEnv` subclass decorated
+``@register("<task>")`` (imitate ``lift.py``), and add its module name to ``_TASK_MODULES``.
+
+Seeds: demonstrations use episode seeds in ``[DEMO_SEED_OFFSET, EVAL_SEED_OFFSET)``; test
+evaluations use ``[EVAL_SEED_OFFSET, CALIBRATION_SEED_OFFSET)`` and calibration evaluations
+(choosing a task's knobs) ``[CALIBRATION_SEED_OFFSET, CALIBRATION_SEED_OFFSET + SEED_BLOCK)``.
+The three blocks are disjoint, so no evaluation episode is a training demonstration and the
+knobs are never chosen on a test episode. ``SEED_BLOCKS`` maps a block name to its first seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import dm_env
+import numpy as np
+
+# MUJOCO_GL (headless by default) is set by paper_repro/__init__.py, before any mujoco import
+from paper_repro.core.rng import (  # the episode seed blocks
+    CALIBRATION_SEED_OFFSET,
+    DEMO_SEED_OFFSET,
+    EVAL_SEED_OFFSET,
+    SEED_BLOCK,
+    SEED_BLOCKS,
+)
+from paper_repro.robot.envs.base import CONTROL_HZ, REGISTRY, ManipulationEnv, register
+
+_TASK_MODULES = ("lift", "can", "square", "transport", "pick_place_color", "fabric_fold")
+for _mod in _TASK_MODULES:
+    importlib.import_module(f"{__name__}.{_mod}")
+
+TASKS: tuple[str, ...] = tuple(REGISTRY)
+
+__all__ = ["CALIBRATION_SEED_OFFSET", "CONTROL_HZ", "DEMO_SEED_OFFSET", "EVAL_SEED_OFFSET",
+           "SEED_BLOCK", "SEED_BLOCKS", "TASKS", "ManipulationEnv", "check_knobs", "make",
+           "register", "scripted_expert"]
+
+
+def make(task: str, seed: int | None = None, obs: str = "low_dim", **knobs) -> ManipulationEnv:
+    """Build a task environment.
+
+    Args:
+        task: one of :data:`TASKS`.
+        seed: episode RNG seed (``env.reset(seed=s)`` re-seeds later).
+        obs: ``"low_dim"`` or ``"image"``.
+        **knobs: overrides of the task's difficulty knobs (fields of ``<Task>.Knobs``).
+
+    Raises:
+        ValueError: unknown task, obs mode or knob.
+    """
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
+    return REGISTRY[task](seed=seed, obs=obs, **knobs)
+
+
+def check_knobs(task: str, knobs: Mapping[str, Any]) -> None:
+    """Check ``knobs`` against the fields of the task's ``Knobs`` dataclass, building the
+    dataclass (its own value checks) but no environment.
+
+    Raises:
+        ValueError: unknown task, or knob names that are no fields of ``<Task>.Knobs``.
+    """
+    if task not in REGISTRY:
+        raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(REGISTRY)}")
+    known = [f.name for f in dataclasses.fields(REGISTRY[task].Knobs)]
+    unknown = sorted(set(knobs) - set(known))
+    if unknown:
+        raise ValueError(f"unknown knob(s) {unknown} for task {task!r}; known: {known}")
+    REGISTRY[task].Knobs(**knobs)
+
+
+def scripted_expert(env: ManipulationEnv, seed=None) -> Callable[[dm_env.TimeStep], np.ndarray]:
+    """A privileged scripted expert for ``env``: ``expert(ts) -> action`` (A,) float32.
+
+    It plans from the simulator state at the first timestep of each episode (and re-plans
+    at phase boundaries), with its own RNG (``seed``: int, sequence of ints or None for
+    fresh entropy) for waypoints, speeds and modes. Once its plan is done it holds still.
+    Actions are clipped to the action spec, so they are exactly what the env executes.
+    """
+    rng = np.random.default_rng(seed)
+    spec = env.action_spec()
+    plan = None
+    last = None
+
+    def expert(ts: dm_env.TimeStep) -> np.ndarray:
+        nonlocal plan, last
+        if plan is None or ts.first():
+            plan = env.make_expert(rng)
+            last = None
+        a = next(plan, None)
+        if a is None:  # plan finished: hold the last command
+            a = last
+        last = a
+        return np.clip(a, spec.minimum, spec.maximum).astype(np.float32)
+
+    return expert
