@@ -36,10 +36,10 @@ from safetensors import SafetensorError
 
 from paper_repro.core.io import atomic_write, read_json
 
-CHECKPOINT_FORMAT = "paper_repro.runs.train.checkpoint/1"
-POLICY_FORMAT = "paper_repro.core.policy/1"  # Policy.save: WEIGHTS_FILE + CONFIG_FILE
+CHECKPOINT_FORMAT = "paper_repro.train.checkpoint/1"
+POLICY_FORMAT = "paper_repro.policy/1"  # Policy.save: WEIGHTS_FILE + CONFIG_FILE
 WEIGHTS_FILE, CONFIG_FILE = "model.safetensors", "config.json"
-RUN_FORMAT = "paper_repro.runs.train.run/1"
+RUN_FORMAT = "paper_repro.train.run/1"
 METRICS_FILE, RUN_FILE, POLICY_DIR, CKPT_DIR = "metrics.csv", "run.json", "policy", "checkpoints"
 LEGACY_TRAIN_FIELDS = {"steps": "train_steps", "horizon": "chunk_horizon"}  # old -> new
 

@@ -64,7 +64,7 @@ from paper_repro.core.encoders import FrozenEncoder, FrozenEncoderConfig, Keypoi
 from paper_repro.core.io import atomic_h5, atomic_write, sha256_file
 from paper_repro.robot import pretrain
 
-FEATURE_FORMAT = "paper_repro.robot.features/3"
+FEATURE_FORMAT = "paper_repro.features/3"
 SOURCE_FILE = "source.json"  # next to a composed image policy: what it was composed from
 
 
