@@ -4,7 +4,7 @@ The ``full`` evaluation preset's setting: 100 ``lift`` episodes (seeds from
 ``envs.EVAL_SEED_OFFSET``), 50 environments stepped together. Three ways to run the same
 episodes, batch by batch, compared in env-steps per second:
 
-- ``batched policy``: ``evaluate.rollout_batch`` with HybridFlow, one policy call per chunk
+- ``batched policy``: ``rollout.rollout_batch`` with HybridFlow, one policy call per chunk
   for all 50 environments (what ``paper-repro eval`` does); the actions are recorded;
 - ``bare physics``: the same environments reset to the same seeds and stepped with the
   recorded actions (the same trajectories, contacts and lengths without the policy);
@@ -34,10 +34,11 @@ import torch
 from _timing import write_json
 
 from paper_repro.core import config, data, nets
+from paper_repro.core.checkpoint import find_policy_dir
 from paper_repro.core.config import SamplingConfig
 from paper_repro.core.policy import Policy
 from paper_repro.robot import demos, envs
-from paper_repro.runs.evaluate import find_policy_dir, rollout_batch
+from paper_repro.runs.rollout import rollout_batch
 
 TASK = "lift"
 

@@ -13,7 +13,7 @@ Four interleaved comparisons, each at every requested torch thread count:
    HybridFlow vs DDPM objective with DDIM-16: the same encoder and network architecture);
 4. the whole policy at the ``full`` training preset's shape (issue 17), the residual MLP 256 x 4
    (untrained): a low-dim lift policy; the Table 1 image policy of the ``full`` profile (its
-   ``obs_exclude`` cameras left out, its ``image_encoder`` CNN: ``repro.train_config`` of
+   ``obs_exclude`` cameras left out, its ``image_encoder`` CNN: ``cache.train_config`` of
    ``pick_place_color``); and the frozen-encoder design, a policy trained on cached keypoint
    features (``paper_repro.robot.features``) composed with a frozen ``encoders.KeypointNet`` of the
    ``PretrainConfig()`` defaults (randomly initialised: the latency does not depend on the
@@ -43,7 +43,7 @@ from paper_repro.core import data, nets, samplers
 from paper_repro.core.config import TRAIN, SamplingConfig
 from paper_repro.core.encoders import KeypointNet
 from paper_repro.core.policy import Policy
-from paper_repro.experiments import repro
+from paper_repro.experiments import cache
 from paper_repro.experiments.profiles import PROFILES
 from paper_repro.robot import demos, features
 from paper_repro.robot.pretrain import PretrainConfig
@@ -126,7 +126,7 @@ def full_preset_variants(tmp: str) -> dict[str, tuple[dict, int]]:
     obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in LOWDIM_KEYS}
     groups["low_dim, full MLP"] = _objective_pair(episodes, LOWDIM_KEYS, make_net, obs)
 
-    table1 = repro.train_config(PROFILES["full"], "pick_place_color", "meanflow", 0)
+    table1 = cache.train_config(PROFILES["full"], "pick_place_color", "meanflow", 0)
     keys = [k for k in IMAGE_KEYS if k not in table1.obs_exclude]
     episodes = lift_episodes(tmp, "image", keys)
     obs = {k: torch.as_tensor(episodes[0]["obs"][k][None, :2]) for k in keys}

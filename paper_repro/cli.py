@@ -24,21 +24,8 @@ import re
 import sys
 from pathlib import Path
 
-# subcommand -> (module of paper_repro that registers it, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "demos": ("robot.demos", "generate scripted demonstrations (robomimic HDF5)"),
-    "train": ("runs.train", "train a policy (resumable; torchrun for DDP)"),
-    "eval": ("runs.evaluate", "closed-loop evaluation of a trained policy (CSV, optional videos)"),
-    "bench": ("runs.bench", "per-call latency of every sampler (p50/p95)"),
-    "repro": ("experiments.pipeline", "run the reproduction stage by stage (cached)"),
-    "claims": ("experiments.claims", "build the claims table from results/"),
-    "release": ("experiments.release",
-                "start, check or finish the release run (results/RELEASE.json)"),
-    "config": ("cli", "list the config fields that --set accepts (type, default, doc)"),
-    "gallery": ("runs.video", "film one scripted-expert episode per task (GIF + JSON provenance)"),
-    "viz-rollout": ("viz.rerun", "record one policy rollout to a .rrd file"),
-    "viz-dataset": ("viz.rerun", "record one demonstration to a .rrd file"),
-}
+from paper_repro import __version__
+from paper_repro.core.commands import COMMANDS, FORMATTER, describe, examples
 
 DESCRIPTION = """\
 Reproduce "HybridFlow: A Two-Step Generative Policy for Robotic Manipulation" on simulated
@@ -62,41 +49,14 @@ the reproduction:
 
 
 def _version() -> str:
-    from paper_repro import __version__
-
     return f"paper-repro {__version__}"
-
-
-def _formatter(prog):
-    return argparse.RawDescriptionHelpFormatter(prog, max_help_position=30)
-
-
-FORMATTER = _formatter  # every subcommand's formatter_class: epilogs keep their lines
-
-
-def summary(doc: str | None) -> str:
-    """The first paragraph of a docstring as one line: a subcommand's description."""
-    first = (doc or "").strip().split("\n\n", 1)[0]
-    return " ".join(first.split())
-
-
-def describe(*parts: str) -> str:
-    """A subcommand's description: ``parts`` joined and wrapped at 88 columns."""
-    import textwrap
-
-    return textwrap.fill(" ".join(parts), 88)
-
-
-def examples(*lines: str) -> str:
-    """An epilog of usage examples, one command per line."""
-    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     """The parser; the subcommand named in ``argv`` is registered by its module, the others
     by their one-line help only (``None``: every module registers its own, e.g. for tests)."""
     parser = argparse.ArgumentParser(prog="paper-repro", description=DESCRIPTION,
-                                     epilog=EPILOG, formatter_class=_formatter)
+                                     epilog=EPILOG, formatter_class=FORMATTER)
     parser.add_argument("--version", action="version", version=_version(),
                         help="print the package version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",

@@ -15,6 +15,7 @@ from paper_repro.core.config import EvalConfig, NetConfig, SamplingConfig, Train
 from paper_repro.core.policy import Policy
 from paper_repro.robot import demos, envs
 from paper_repro.runs import evaluate as E
+from paper_repro.runs import rollout as R
 from paper_repro.runs import train as T
 
 TINY_NET = NetConfig(kind="mlp", width=32, depth=1, time_dim=8)
@@ -78,7 +79,7 @@ def test_batched_rollouts_are_deterministic_given_the_noise_seed(run_dir):
     seeds = [envs.EVAL_SEED_OFFSET + i for i in range(3)]
 
     def final_states(noise_seed):
-        out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(noise_seed))
+        out = R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(noise_seed))
         assert [r["episode_length"] for r in out] == [30, 30, 30]
         return np.stack([env.get_state() for env in batch])
 
@@ -98,7 +99,7 @@ def test_rollout_batch_calls_on_step_once_per_step_with_the_chunks_intermediates
         calls.append((t, before, actions.copy(), list(after), chunk))  # `after` is reused
 
     batch = [envs.make("lift", time_limit=1.5) for _ in range(2)]
-    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+    out = R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
                           on_step=on_step)
     finals = np.stack([env.get_state() for env in batch])
     assert [c[0] for c in calls] == list(range(30))  # once per control step
@@ -118,12 +119,12 @@ def test_rollout_batch_calls_on_step_once_per_step_with_the_chunks_intermediates
     assert calls[1][1][0] is calls[0][3][0].observation  # the next step acts on `after`
     # tracing does not change the rollout: the same noise gives the same episodes
     again = [envs.make("lift", time_limit=1.5) for _ in range(2)]
-    plain = E.rollout_batch(policy, again, seeds, torch.Generator().manual_seed(0))
+    plain = R.rollout_batch(policy, again, seeds, torch.Generator().manual_seed(0))
     assert [r["success"] for r in plain] == [r["success"] for r in out]
     assert np.array_equal(np.stack([env.get_state() for env in again]), finals)
     # another sampler's intermediates: the state after each of its steps
     labels = []
-    E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+    R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
                     SamplingConfig("meanflow", 2),
                     on_step=lambda *a: labels.append(None if a[4] is None else list(a[4][1])),
                     max_steps=ta + 1)
@@ -135,13 +136,13 @@ def test_rollout_batch_max_steps_stops_early(run_dir):
     batch = [envs.make("lift") for _ in range(2)]
     seeds = [envs.EVAL_SEED_OFFSET, envs.EVAL_SEED_OFFSET + 1]
     steps = []
-    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
+    out = R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0),
                           on_step=lambda t, *a: steps.append(t), max_steps=5)
     assert steps == list(range(5))
     assert [r["episode_length"] for r in out] == [5, 5]
     assert [r["success"] for r in out] == [int(env.is_success()) for env in batch]
     assert all(r["policy_ms_per_call"] > 0 for r in out)  # one chunk predicted at step 0
-    assert [r["episode_length"] for r in E.rollout_batch(
+    assert [r["episode_length"] for r in R.rollout_batch(
         policy, batch, seeds, torch.Generator().manual_seed(0), max_steps=3)] == [3, 3]
 
 
@@ -163,7 +164,7 @@ def test_rollout_batch_returns_the_episode_info(tmp_path):
     batch = [envs.make("pick_place_color", color="pink", time_limit=0.3),
              envs.make("pick_place_color", time_limit=0.3)]  # a training colour, drawn
     seeds = [envs.EVAL_SEED_OFFSET + i for i in range(2)]
-    out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0))
+    out = R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0))
     assert [r["episode_length"] for r in out] == [6, 6]
     assert out[0]["episode_info"]["color"] == "pink"
     for r, s in zip(out, seeds, strict=True):
@@ -174,7 +175,7 @@ def test_rollout_batch_returns_the_episode_info(tmp_path):
     fresh.reset(seed=seeds[1])
     assert out[1]["episode_info"] == fresh.episode_info()
     assert out[1]["episode_info"]["color"] in ("black", "orange")
-    lift = E.rollout_batch(policy, [envs.make("lift", time_limit=0.3)], seeds[:1],
+    lift = R.rollout_batch(policy, [envs.make("lift", time_limit=0.3)], seeds[:1],
                            torch.Generator().manual_seed(0))
     assert lift[0]["episode_info"] == {}
 
@@ -319,10 +320,10 @@ def test_bad_input_is_refused_and_leaves_no_file(run_dir, tmp_path, capsys):
 
 
 def test_policy_reads_the_last_frames_before_each_chunk_call():
-    reads = [s for s in range(20) if E.policy_reads(s, n_obs_steps=2, n_action_steps=8)]
+    reads = [s for s in range(20) if R.policy_reads(s, n_obs_steps=2, n_action_steps=8)]
     assert reads == [0, 7, 8, 15, 16]  # calls at 0, 8, 16 read steps (t - 1, t)
-    assert all(E.policy_reads(s, 3, 2) for s in range(9))  # To >= A: every frame
-    assert [s for s in range(9) if E.policy_reads(s, 1, 4)] == [0, 4, 8]
+    assert all(R.policy_reads(s, 3, 2) for s in range(9))  # To >= A: every frame
+    assert [s for s in range(9) if R.policy_reads(s, 1, 4)] == [0, 4, 8]
 
 
 def test_rendering_only_the_frames_the_policy_reads_changes_nothing(tmp_path):
@@ -342,7 +343,7 @@ def test_rendering_only_the_frames_the_policy_reads_changes_nothing(tmp_path):
     for all_frames in (True, False):
         batch = [envs.make("lift", obs="image", time_limit=0.8) for _ in seeds]
         log = logs[all_frames] = []
-        out = E.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0), sampling,
+        out = R.rollout_batch(policy, batch, seeds, torch.Generator().manual_seed(0), sampling,
                               all_frames=all_frames, on_step=lambda t, before, actions, after,
                               chunk, log=log: log.append((t, before[0]["agentview_image"].max(),
                                                           actions.copy())))
@@ -355,4 +356,4 @@ def test_rendering_only_the_frames_the_policy_reads_changes_nothing(tmp_path):
     assert outcome(full[-1]) == outcome(lazy[-1]) and len(full) == len(lazy)
     for (t, _, a), (_, bright, b) in zip(full[:-1], lazy[:-1], strict=True):
         np.testing.assert_array_equal(a, b)
-        assert (bright > 0) == E.policy_reads(t, 2, 4), t  # black exactly where unread
+        assert (bright > 0) == R.policy_reads(t, 2, 4), t  # black exactly where unread

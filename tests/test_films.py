@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from paper_repro.experiments import films, pipeline, profiles, raw, repro
+from paper_repro.experiments import cache, films, pipeline, profiles, raw, repro
 from paper_repro.robot import demos, envs
 from paper_repro.robot.envs import filmstrip
 from paper_repro.runs import train
@@ -54,7 +54,7 @@ def test_the_films_of_each_run():
     assert films.requests(full, "fabric_fold", "meanflow", 1) == []
     assert films.requests(full, "pick_place_color", "ddpm", 0) == []
     with pytest.raises(ValueError, match="has no film 'nope'; its films: \\['lift_hybridflow2'"):
-        films.ensure_film(full, "lift", "meanflow", 0, "nope")
+        repro.ensure_film(full, "lift", "meanflow", 0, "nope")
 
 
 def test_bad_film_requests_and_profiles_raise():
@@ -86,7 +86,7 @@ def test_a_strip_round_trips_losslessly(tmp_path):
 def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(monkeypatch):
     p = tiny()
     pipeline.run_stage(p, "eval", progress=False)
-    logs = {o: pd.read_csv(repro.run_dir(p, "lift", o, 0) / "metrics.csv")
+    logs = {o: pd.read_csv(cache.run_dir(p, "lift", o, 0) / "metrics.csv")
             for o in p.objectives}
     for objective, (sampler, steps) in (("meanflow", ("hybridflow", 2)), ("ddpm", ("ddim", 16))):
         name = f"lift_{sampler}{steps}"
@@ -103,8 +103,8 @@ def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(
         assert (video["episode_seed"], video["success"], video["steps"]) == (
             row["episode_seed"], bool(row["success"]), row["episode_length"])
         log = gzip.decompress(raw.raw_path(p, "lift", objective, 0, raw.METRICS).read_bytes())
-        assert log == (repro.run_dir(p, "lift", objective, 0) / "metrics.csv").read_bytes()
-    shutil.rmtree(repro.cache_root(p))  # a new machine: no weights, no logs, no films
+        assert log == (cache.run_dir(p, "lift", objective, 0) / "metrics.csv").read_bytes()
+    shutil.rmtree(cache.cache_root(p))  # a new machine: no weights, no logs, no films
 
     def fail(*args, **kwargs):
         raise AssertionError("trained although the raw files hold the films and logs")
@@ -114,7 +114,7 @@ def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(
         pd.testing.assert_frame_equal(pd.read_csv(repro.run_metrics(p, "lift", objective, 0)),
                                       logs[objective])
         name = films.requests(p, "lift", objective, 0)[0].name
-        assert films.ensure_film(p, "lift", objective, 0, name) == raw.raw_path(
+        assert repro.ensure_film(p, "lift", objective, 0, name) == raw.raw_path(
             p, "lift", objective, 0, raw.FILMS) / name
 
 
@@ -128,7 +128,7 @@ def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsy
     files = raw.export_run(p, "lift", "meanflow", 0)
     assert not any(raw.FILMS in str(f) for f in files)
     assert "filmed with other weights" in capsys.readouterr().err
-    assert films.ensure_film(p, "lift", "meanflow", 0, "lift_hybridflow2") == cached
+    assert repro.ensure_film(p, "lift", "meanflow", 0, "lift_hybridflow2") == cached
     assert films.weights_of(cached) == record["weights_sha256"]  # filmed again
 
 

@@ -1,5 +1,6 @@
 """The package's layers: ``core`` imports without MuJoCo, and imports only go down."""
 
+import ast
 import subprocess
 import sys
 import textwrap
@@ -57,3 +58,144 @@ def test_unknown_knobs_are_named_without_building_an_env(monkeypatch):
     envs.check_knobs("lift", {"time_limit": 2.0})
     with pytest.raises(ValueError, match=r"unknown knob\(s\) \['speed'\] for task 'lift'"):
         envs.check_knobs("lift", {"time_limit": 2.0, "speed": 3})
+
+
+# --------------------------------------------------------------------------- the import graph
+
+LAYERS = ("core", "robot", "runs", "experiments", "viz", "cli")  # each imports only the left
+OPTIONAL = ("rerun", "imageio_ffmpeg", "diffusers", "robomimic")  # imported where used
+# the entry point loads the configs only for `paper-repro config` (`--help` stays fast)
+LAZY = {("paper_repro.cli", "paper_repro.core.config")}
+
+
+def _module_name(path: Path, root: Path) -> str:
+    parts = path.relative_to(root.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _layer(module: str) -> int | None:
+    """The rank of a module's layer (``None``: the package face ``paper_repro``)."""
+    parts = module.split(".")
+    return LAYERS.index(parts[1]) if len(parts) > 1 else None
+
+
+def _imports(path: Path, module: str, modules: set[str]):
+    """``(target module, line, inside a function, guarded by except ImportError)`` of every
+    import of ``path``, an ``if __name__ == "__main__":`` block (the entry point) aside."""
+    is_package = path.name == "__init__.py"
+
+    def targets(node):
+        if isinstance(node, ast.Import):
+            return [a.name for a in node.names]
+        base = node.module or ""
+        if node.level:
+            anchor = module.split(".")[:len(module.split(".")) + is_package - node.level]
+            base = ".".join(anchor + ([base] if base else []))
+        return [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+                for a in node.names]
+
+    def walk(node, in_function, guarded):
+        for child in ast.iter_child_nodes(node):
+            if (isinstance(child, ast.If) and isinstance(child.test, ast.Compare)
+                    and getattr(child.test.left, "id", None) == "__name__"):
+                continue
+            if isinstance(child, ast.Import | ast.ImportFrom):
+                for target in targets(child):
+                    yield target, child.lineno, in_function, guarded
+            is_try = isinstance(child, ast.Try) and any(
+                getattr(h.type, "id", None) == "ImportError" for h in child.handlers)
+            yield from walk(child, in_function or isinstance(
+                child, ast.FunctionDef | ast.AsyncFunctionDef), guarded or is_try)
+
+    yield from walk(ast.parse(path.read_text()), False, False)
+
+
+def import_violations(root: Path) -> list[str]:
+    """What breaks the layering of the package at ``root``: an import of a higher layer, an
+    import inside a function (unless optional), and every circle of modules."""
+    files = {_module_name(p, root): p for p in sorted(root.rglob("*.py"))}
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    found = []
+    for module, path in files.items():
+        for target, line, in_function, guarded in _imports(path, module, set(files)):
+            where = f"{path.relative_to(root.parent)}:{line}"
+            own = target == root.name or target.startswith(root.name + ".")
+            if in_function and not guarded and target.split(".")[0] not in OPTIONAL and (
+                    module, target) not in LAZY:
+                found.append(f"{where}: {target} imported inside a function")
+            if not own or target == module:
+                continue
+            graph[module].add(target)
+            low, high = _layer(target), _layer(module)
+            if low is not None and high is not None and low > high:
+                found.append(f"{where}: {module} ({LAYERS[high]}) imports {target} "
+                             f"({LAYERS[low]}), a layer above")
+    found += [f"circle: {' -> '.join(c)}" for c in _circles(graph)]
+    return found
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """One closed path per strongly connected group of two or more modules (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group) + [sorted(group)[0]])
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_imports_only_go_down_the_layers_with_no_circles():
+    assert import_violations(PACKAGE) == []
+
+
+def test_the_import_check_catches_an_upward_import_a_hidden_import_and_a_circle(tmp_path):
+    pkg = tmp_path / "paper_repro"
+    for folder in ("core", "runs"):
+        (pkg / folder).mkdir(parents=True)
+        (pkg / folder / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "core" / "a.py").write_text("from paper_repro.runs import b\n")
+    (pkg / "runs" / "b.py").write_text("from paper_repro.core import a\n\n\n"
+                                       "def f():\n    import rerun\n    from . import c\n")
+    (pkg / "runs" / "c.py").write_text(
+        "try:\n    import mujoco\nexcept ImportError:\n    pass\n\n\n"
+        "if __name__ == '__main__':\n    from paper_repro import cli\n")
+    assert import_violations(pkg) == [
+        "paper_repro/core/a.py:1: paper_repro.core.a (core) imports paper_repro.runs.b (runs), "
+        "a layer above",
+        "paper_repro/runs/b.py:6: paper_repro.runs.c imported inside a function",
+        "circle: paper_repro.core.a -> paper_repro.runs.b -> paper_repro.core.a"]
+
+
+def test_the_public_names_are_reexported_at_the_top():
+    from paper_repro import Policy, SamplingConfig, envs, evaluate, losses, samplers, train
+    from paper_repro.core import policy
+    from paper_repro.runs import evaluate as evaluate_module
+    from paper_repro.runs import train as train_module
+
+    assert Policy is policy.Policy and SamplingConfig is config.SamplingConfig
+    assert train is train_module.train and evaluate is evaluate_module.evaluate
+    assert samplers.SAMPLERS and losses.OBJECTIVES and envs.TASKS == config.TASK_NAMES
+    assert sorted(p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()) == [
+        "core", "experiments", "robot", "runs", "viz"]

@@ -13,6 +13,7 @@ import torch
 from paper_repro.core.data import feature_map_key, read_episodes
 from paper_repro.core.encoders import FrozenEncoder, KeypointNetConfig
 from paper_repro.core.policy import Policy
+from paper_repro.experiments import cache
 from paper_repro.robot import demos, features, pretrain
 
 TINY_NET = KeypointNetConfig(channels=(4, 8), kernels=(5, 3), strides=(4, 2), num_keypoints=4)
@@ -247,12 +248,11 @@ def test_pretraining_scenes_are_built_with_the_task_knobs():
 def test_encoder_dir_is_keyed_by_the_task_knobs():
     import dataclasses
 
-    from paper_repro.experiments import repro
     from paper_repro.experiments.profiles import PROFILES
 
     smoke = dataclasses.replace(PROFILES["smoke"], real_encoder=pretrain.PretrainConfig(),
                                 real_train_overrides=())
     cube = dataclasses.replace(smoke, knobs={"pick_place_color": {"block_half_height": 0.02}})
-    assert (repro.encoder_dir(smoke, "pick_place_color")
-            != repro.encoder_dir(cube, "pick_place_color"))
-    assert repro.encoder_dir(smoke, "fabric_fold") == repro.encoder_dir(cube, "fabric_fold")
+    assert (cache.encoder_dir(smoke, "pick_place_color")
+            != cache.encoder_dir(cube, "pick_place_color"))
+    assert cache.encoder_dir(smoke, "fabric_fold") == cache.encoder_dir(cube, "fabric_fold")

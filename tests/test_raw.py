@@ -8,7 +8,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from paper_repro.experiments import pipeline, profiles, raw, repro
+from paper_repro.experiments import cache, pipeline, profiles, raw, repro
 from paper_repro.robot import demos
 from paper_repro.runs import train
 
@@ -51,7 +51,7 @@ def _artefacts(p) -> dict:
 
 
 def _wipe(p) -> None:
-    shutil.rmtree(repro.cache_root(p))  # checkpoints, policy, demos, every CSV
+    shutil.rmtree(cache.cache_root(p))  # checkpoints, policy, demos, every CSV
 
 
 def _raw_frame(path) -> pd.DataFrame:
@@ -88,7 +88,7 @@ def test_export_wipe_restore_and_resume_without_training(monkeypatch):
     assert repro.ensure_alpha_validation(p, "lift", 0) in before
     for path, df in before.items():
         pd.testing.assert_frame_equal(pd.read_csv(path), df, check_exact=True)
-    assert not repro.run_dir(p, "lift", "meanflow", 0).exists()
+    assert not cache.run_dir(p, "lift", "meanflow", 0).exists()
 
     _wipe(p)  # without restore: ensure_eval puts the CSV back by itself
     path = repro.ensure_eval(p, *POINT)
@@ -115,7 +115,7 @@ def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch):
     # a request the raw rows do not fit (other alphas) is recomputed, not taken
     other = tiny(alphas=(0.15, 0.3))
     assert raw.train_key(other, "lift", "meanflow", 0) == raw.train_key(p, "lift", "meanflow", 0)
-    shutil.rmtree(repro.run_dir(p, "lift", "meanflow", 0))
+    shutil.rmtree(cache.run_dir(p, "lift", "meanflow", 0))
     assert repro.eval_from_raw(p, *POINT) is not None
     monkeypatch.setattr(train, "train", lambda *a, **k: calls.append(2) or real(*a, **k))
     df = pd.read_csv(repro.ensure_alpha_validation(other, "lift", 0))
@@ -129,7 +129,7 @@ def test_another_training_config_is_never_used(monkeypatch):
     _wipe(p)
     longer = tiny(train_overrides=("train_steps=12", "log_every=6", "val_every=6",
                                    "ckpt_every=6", "val_windows=16"))
-    assert repro.task_dir(longer, "lift") == "lift"  # the same raw files
+    assert cache.task_dir(longer, "lift") == "lift"  # the same raw files
     assert not raw.is_done(longer, "lift", "meanflow", 0)
     assert raw.restore(longer) == 0
     calls = []
@@ -168,7 +168,7 @@ def test_damaged_raw_files_raise(damage, match):
         raw.restore(p)
     with pytest.raises(ValueError, match=f"raw evidence .*seed0.evals.csv.gz.*{match}"):
         repro.ensure_eval(p, *POINT)
-    assert not repro.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
+    assert not cache.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
 
 
 def test_export_is_byte_deterministic_and_survives_a_round_trip():
@@ -211,7 +211,7 @@ def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch
     table = pd.read_csv(results / "success_rates_tiny.csv")
     runs = pd.read_csv(results / "train_runs_tiny.csv")
     # the eval stage also made what notebooks 02 and 03 read: the validation files are raw
-    val = {(o, r): pd.read_csv(repro.validation_path(p, "lift", o, 0, r))
+    val = {(o, r): pd.read_csv(cache.validation_path(p, "lift", o, 0, r))
            for o, r in (("ddpm", None), ("meanflow", None), ("meanflow", "printed"))}
     record = repro.run_record(p, "lift", "ddpm", 0)
     _wipe(p)

@@ -12,7 +12,7 @@ import pytest
 
 from paper_repro import cli
 from paper_repro.core import data, losses, provenance, samplers
-from paper_repro.experiments import pipeline, profiles, raw, repro
+from paper_repro.experiments import cache, pipeline, profiles, raw, repro
 from paper_repro.robot import demos, envs
 from paper_repro.runs import evaluate, train
 
@@ -49,7 +49,7 @@ def test_presets_are_valid_and_fair():
         assert 0.02 in p.alphas or name == "smoke"
     smoke = profiles.PROFILES["smoke"]
     assert smoke.train_overrides[0] == "train_steps=100"
-    assert repro.train_config(smoke, "lift", "ddpm", 0).train_steps == 100
+    assert cache.train_config(smoke, "lift", "ddpm", 0).train_steps == 100
     assert profiles.CALIBRATION == ("ddpm", "ddim", 16)
     with pytest.raises(ValueError, match="unknown profile 'nope'"):
         profiles.get_profile("nope")
@@ -59,7 +59,7 @@ def test_presets_are_valid_and_fair():
     assert min(full.alphas) <= 0.02 and max(full.alphas) >= 0.7
     assert sum(0.1 <= a <= 0.3 for a in full.alphas) >= 6  # dense around 0.1-0.3
     # the same training config for every objective but the objective itself
-    cfgs = {o: repro.train_config(full, "lift", o, 0) for o in full.objectives}
+    cfgs = {o: cache.train_config(full, "lift", o, 0) for o in full.objectives}
     assert len({dataclasses.replace(c, objective="ddpm") for c in cfgs.values()}) == 1
 
 
@@ -89,16 +89,16 @@ def test_real_train_overrides_reach_the_real_tasks_only():
     p = dataclasses.replace(profiles.PROFILES["full"], real_train_overrides=("batch_size=48",))
     p = profiles.with_train_overrides(p, ["train_steps=123"])
     assert p.train_overrides_of("fabric_fold")[-2:] == ("batch_size=48", "train_steps=123")
-    real, sim = (repro.train_config(p, t, "ddpm", 0) for t in ("fabric_fold", "lift"))
+    real, sim = (cache.train_config(p, t, "ddpm", 0) for t in ("fabric_fold", "lift"))
     assert (real.batch_size, real.train_steps) == (48, 123)
-    base = repro.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
+    base = cache.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
     assert (sim.batch_size, sim.train_steps) == (base.batch_size, 123)
     # another real-robot design trains into another directory; demos stay shared
     other = dataclasses.replace(p, real_train_overrides=("batch_size=32",))
-    assert repro.run_dir(other, "fabric_fold", "ddpm", 0) != repro.run_dir(p, "fabric_fold",
+    assert cache.run_dir(other, "fabric_fold", "ddpm", 0) != cache.run_dir(p, "fabric_fold",
                                                                             "ddpm", 0)
-    assert repro.run_dir(other, "lift", "ddpm", 0) == repro.run_dir(p, "lift", "ddpm", 0)
-    assert repro.demos_path(other, "fabric_fold") == repro.demos_path(p, "fabric_fold")
+    assert cache.run_dir(other, "lift", "ddpm", 0) == cache.run_dir(p, "lift", "ddpm", 0)
+    assert cache.demos_path(other, "fabric_fold") == cache.demos_path(p, "fabric_fold")
 
 
 def test_check_task():
@@ -125,8 +125,8 @@ def test_the_default_alpha_and_refine_live_in_samplers():
 
 def test_knobs_change_the_cache_names():
     p = tiny(knobs={"lift": {"time_limit": 6.0}})
-    assert repro.task_dir(p, "lift").startswith("lift-")
-    assert repro.task_dir(tiny(), "lift") == "lift"
+    assert cache.task_dir(p, "lift").startswith("lift-")
+    assert cache.task_dir(tiny(), "lift") == "lift"
     with pytest.raises(TypeError):
         p.knobs["lift"]["time_limit"] = 1.0  # frozen all the way down
 
@@ -145,13 +145,13 @@ def test_every_stage_caches(monkeypatch):
     assert repro.ensure_eval(p, "lift", "meanflow", "hybridflow", 2) == ev
     assert repro.ensure_alpha_validation(p, "lift", 0) == val
     assert ev.name == "hybridflow-2-a0.15-reflow-seed0.csv"
-    assert run.relative_to(repro.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
+    assert run.relative_to(cache.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
 
 
 def test_alpha_validation_reproduces_the_logged_loss():
     p = tiny()
     df = pd.read_csv(repro.ensure_alpha_validation(p, "lift", 0)).set_index("alpha")
-    logged = pd.read_csv(repro.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
+    logged = pd.read_csv(cache.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
     assert df.loc[0.15, "val_loss"] == pytest.approx(logged["val_hybridflow_2"].iloc[-1],
                                                      rel=1e-5)
 
@@ -225,7 +225,7 @@ def test_knobs_reach_demos_and_evaluation(monkeypatch):
     path = repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     df = pd.read_csv(path)
     assert (df["episode_length"] <= 40).all() and set(df["knobs"]) == {'{"time_limit": 2.0}'}
-    assert path.parent.parent.name == repro.task_dir(p, "lift") != "lift"
+    assert path.parent.parent.name == cache.task_dir(p, "lift") != "lift"
     _forbid(monkeypatch, evaluate, "rollout_batch")
     assert repro.ensure_eval(p, "lift", "ddpm", "ddim", 16) == path
 
@@ -241,7 +241,7 @@ def test_with_knobs():
 def test_final_validation_windows_average_to_the_logged_loss():
     p = tiny()
     df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))
-    logged = pd.read_csv(repro.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
+    logged = pd.read_csv(cache.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
     means = df.groupby("column")["val_loss"].mean()
     assert set(means.index) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
     for col, mean in means.items():
@@ -306,13 +306,13 @@ def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
     assert err.count("[complete ") == 2 and "[eval " not in err
     assert "lift/ddpm/0" in err and "lift/ddpm/1" in err
     points = repro.eval_points(p)
-    paths = [repro.eval_path(p, *pt) for pt in points]
+    paths = [cache.eval_path(p, *pt) for pt in points]
     parallel = [pd.read_csv(path)["success"].tolist() for path in paths]
     for path in paths:  # the same points again, in this process
         path.unlink()
     pipeline.run_stage(p, "eval", workers=1, progress=False)
     assert [pd.read_csv(path)["success"].tolist() for path in paths] == parallel
-    out = repro.cache_root(p).parent.parent / "out" / "results"
+    out = cache.cache_root(p).parent.parent / "out" / "results"
     assert (out / "success_rates_tiny.csv").is_file()
     times = pd.read_csv(out / "stage_times_tiny.csv")
     assert list(times["phase"]) == ["demos", "complete"] * 2  # the rerun: a row per phase
@@ -363,12 +363,12 @@ def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypa
 def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs():
     p = tiny(objectives=("ddpm",), seeds=(0,), step_counts=(1,), alphas=(0.15,))
     pipeline.run_stage(p, "eval", progress=False)
-    with h5py.File(repro.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
+    with h5py.File(cache.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
         f.attrs["touched"] = 1
     with pytest.raises(ValueError, match=r"lift: its committed runs trained on data with "
                                          r"sha256 [0-9a-f]{10} \(ddpm seed 0\), but .*lift"):
         pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "eval", progress=False)
-    assert not repro.run_dir(p, "lift", "ddpm", 1).exists()  # refused before training
+    assert not cache.run_dir(p, "lift", "ddpm", 1).exists()  # refused before training
     pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "train", progress=False,
                        recompute=True)  # retraining them all reads the one file: allowed
 
@@ -394,13 +394,13 @@ def test_workers_must_be_positive():
 def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
     p = tiny()
     pipeline.calibrate(p, progress=False)
-    ev = repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
+    ev = cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
                          seed_block="calibration")
     df = pd.read_csv(ev)
     assert set(df["seed_block"]) == {"calibration"}
     assert df["episode_seed"].min() >= envs.CALIBRATION_SEED_OFFSET
-    assert not repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0).exists()
-    out = repro.cache_root(p).parent.parent / "out" / "results"
+    assert not cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0).exists()
+    out = cache.cache_root(p).parent.parent / "out" / "results"
     cal = pd.read_csv(out / "calibration_tiny.csv")
     assert list(cal["seed_block"]) == ["calibration"]
     fail = pd.read_csv(out / "calibration_failures_tiny.csv")
@@ -411,11 +411,11 @@ def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
 def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos():
     p = profiles.with_train_overrides(tiny(), ["train_steps=7"])
     assert p.budget_overrides == ("train_steps=7",)
-    assert repro.train_config(p, "lift", "meanflow", 0).train_steps == 7
-    assert repro.run_dir(p, "lift", "meanflow", 0) != repro.run_dir(tiny(), "lift", "meanflow", 0)
-    assert repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) != \
-        repro.eval_path(tiny(), "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0)
-    assert repro.demos_path(p, "lift") == repro.demos_path(tiny(), "lift")
+    assert cache.train_config(p, "lift", "meanflow", 0).train_steps == 7
+    assert cache.run_dir(p, "lift", "meanflow", 0) != cache.run_dir(tiny(), "lift", "meanflow", 0)
+    assert cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) != \
+        cache.eval_path(tiny(), "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0)
+    assert cache.demos_path(p, "lift") == cache.demos_path(tiny(), "lift")
     assert profiles.with_train_overrides(tiny(), []) == tiny()
     with pytest.raises(ValueError):
         profiles.with_train_overrides(tiny(), ["no_such_field=1"])
@@ -479,10 +479,10 @@ def test_frozen_encoder_design_runs_every_stage():
     assert p.uses_encoder("fabric_fold") and not p.uses_encoder("lift")
     ev = repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2)
     assert len(pd.read_csv(ev)) == p.eval_episodes
-    cfg = repro.train_config(p, "fabric_fold", "meanflow", 0)
-    assert cfg.dataset == str(repro.features_path(p, "fabric_fold"))
+    cfg = cache.train_config(p, "fabric_fold", "meanflow", 0)
+    assert cfg.dataset == str(cache.features_path(p, "fabric_fold"))
     policy = repro.policy_dir(p, "fabric_fold", "meanflow", 0)
-    assert policy.name == "image_policy" and policy.is_relative_to(repro.run_dir(
+    assert policy.name == "image_policy" and policy.is_relative_to(cache.run_dir(
         p, "fabric_fold", "meanflow", 0))
     with pytest.MonkeyPatch.context() as mp:
         for module, name in ((pretrain, "pretrain"), (features, "write_features"),

@@ -1,5 +1,5 @@
 """Tests of paper_repro.runs.video: frames, GIF/MP4 writers, scripted-expert and policy videos
-(built on evaluate.rollout_batch: filming changes no outcome), eval --videos and the gallery."""
+(built on rollout.rollout_batch: filming changes no outcome), eval --videos and the gallery."""
 
 import csv
 import json

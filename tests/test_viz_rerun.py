@@ -137,9 +137,9 @@ def test_record_rollout_other_sampler_logs_every_step(policy_dir, tmp_path):
 
 
 def test_record_rollout_is_the_evaluation_rollout(policy_dir, tmp_path):
-    # the recorded episode is evaluate.rollout_batch's: the same actions for the same seed
+    # the recorded episode is rollout.rollout_batch's: the same actions for the same seed
     from paper_repro.robot import envs
-    from paper_repro.runs.evaluate import rollout_batch
+    from paper_repro.runs.rollout import rollout_batch
 
     policy = Policy.load(policy_dir)
     info = viz.record_rollout(policy, "lift", 2, tmp_path / "r.rrd", max_steps=6)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import random
 import sys
 from collections.abc import Mapping
@@ -183,6 +184,14 @@ def finished_run(out_dir: Path, key: dict) -> dict | None:
 
 
 # --------------------------------------------------------------------------- saved policies
+
+
+def find_policy_dir(path: str | os.PathLike) -> Path:
+    """The ``Policy.save`` directory of a training run directory, or ``path`` itself."""
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"policy not found: {path}")
+    return path / "policy" if (path / "run.json").is_file() else path
 
 
 def write_policy_files(directory, state_dict: dict, config: dict) -> Path:

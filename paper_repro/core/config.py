@@ -24,6 +24,7 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 from paper_repro.core import losses, nets, rng, samplers
+from paper_repro.core.encoders import ImageEncoderConfig
 from paper_repro.core.io import parse_assignment
 
 # --------------------------------------------------------------------------- checks
@@ -241,7 +242,6 @@ class TrainConfig:
             raise TypeError(f"image_encoder must be a mapping of ImageEncoderConfig fields, "
                             f"got {self.image_encoder!r}")
         object.__setattr__(self, "image_encoder", dict(self.image_encoder))
-        from paper_repro.core.encoders import ImageEncoderConfig
 
         known = {f.name for f in dataclasses.fields(ImageEncoderConfig)}
         unknown = sorted(set(self.image_encoder) - (known - {"obs_shapes", "n_obs_steps"}))

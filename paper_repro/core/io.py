@@ -10,7 +10,7 @@ under the final name.
 profile writes into the repository (``default_out_root``): any other profile writes under the
 git-ignored ``out/<profile>/``, so a quick run never overwrites the committed results.
 ``save_table`` writes ``<out_root>/results/<name>.csv``; ``cache_base()`` holds the cached
-artefacts (``repro.cache_root``).
+artefacts (``cache.cache_root``).
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import io
 import json
 import os
 from pathlib import Path
+
+import h5py
 
 
 def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
@@ -45,8 +47,6 @@ def atomic_write(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_h5(out: str | os.PathLike):
     """An HDF5 file opened for writing at ``<out>.tmp`` and renamed to ``out`` only if the
     ``with`` block succeeds (demos, feature caches): a crash never leaves a partial file."""
-    import h5py
-
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -90,7 +90,7 @@ def out_root() -> Path:
 
 
 def cache_base() -> Path:
-    """Where cached artefacts go (``repro.cache_root`` adds the profile): ``use_roots``'
+    """Where cached artefacts go (``cache.cache_root`` adds the profile): ``use_roots``'
     cache root, else ``$PAPER_REPRO_CACHE``, else ``<out_root>/cache``."""
     if "cache" in _ROOTS:
         return _ROOTS["cache"]

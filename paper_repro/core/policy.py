@@ -463,9 +463,7 @@ class Policy(nn.Module):
     def from_pretrained(cls, directory: str | os.PathLike,
                         device: str | torch.device = "cpu") -> Policy:
         """LeRobot's name of ``load``; a training run folder works too (its ``policy/``)."""
-        from paper_repro.runs.evaluate import find_policy_dir
-
-        return cls.load(find_policy_dir(directory), device)
+        return cls.load(checkpoint.find_policy_dir(directory), device)
 
 
 @functools.lru_cache(maxsize=256)

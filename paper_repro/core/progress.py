@@ -22,6 +22,8 @@ import os
 import sys
 import time
 
+from tqdm import tqdm
+
 INTERVAL_S = 30.0
 
 
@@ -111,7 +113,5 @@ def bar(total: int | None = None, desc: str = "", unit: str = "it", initial: int
     if disable:
         return _Silent(total=total, initial=initial)
     if sys.stderr.isatty():
-        from tqdm import tqdm
-
         return tqdm(total=total, desc=desc, unit=unit, initial=initial)
     return HeadlessBar(total=total, desc=desc, unit=unit, initial=initial)

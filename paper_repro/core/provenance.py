@@ -19,6 +19,10 @@ import platform
 import subprocess
 from pathlib import Path
 
+import torch
+
+from paper_repro import __version__
+
 _ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -95,14 +99,11 @@ VOLATILE = frozenset({"git_sha", "git_dirty", "git_sha_at_write", "package_versi
 
 def collect(**extra) -> dict:
     """Provenance dict; keyword arguments are added (and win over the defaults)."""
-    import torch
-
     try:
         import mujoco
         mujoco_version = mujoco.__version__
     except ImportError:
         mujoco_version = "absent"
-    from paper_repro import __version__
 
     sha_now = git_sha()
     meta = {

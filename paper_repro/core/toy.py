@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import torch
 
+from . import losses, nets
+
 
 @dataclass(frozen=True)
 class GaussianMixture:
@@ -194,8 +196,6 @@ def train_toy(mixture: GaussianMixture, objective: str = "meanflow", steps: int 
 
     Returns the network in eval mode; inputs ``(B, D)`` float32.
     """
-    from . import losses, nets
-
     torch.manual_seed(seed)
     net = nets.ResidualMLP((mixture.dim,), width=width, depth=depth)
     opt = torch.optim.Adam(net.parameters(), lr=lr)

@@ -25,14 +25,16 @@ import pandas as pd
 from paper_repro.core import provenance, rng
 from paper_repro.core.config import SamplingConfig
 from paper_repro.core.io import write_csv
-from paper_repro.experiments import repro
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import cache, repro
 from paper_repro.experiments.profiles import CALIBRATION, ReproProfile, get_profile
+from paper_repro.robot import envs
 from paper_repro.robot.envs.diagnostics import FAILURE_MODES, check_mode
-from paper_repro.runs.evaluate import obs_mode
+from paper_repro.runs.rollout import obs_mode, rollout_batch
 
 
 class TraceRecorder:
-    """``on_step`` hook of ``evaluate.rollout_batch``: each environment's phase signals after
+    """``on_step`` hook of ``rollout.rollout_batch``: each environment's phase signals after
     each of its steps, until its episode ended (the loop stops stepping it then)."""
 
     def __init__(self, environments: list):
@@ -59,10 +61,8 @@ class TraceRecorder:
 
 def rollout_modes(policy, environments: list, seeds: list[int], generator,
                   sampling: SamplingConfig) -> list[dict]:
-    """One episode per environment (``evaluate.rollout_batch``) with its failure mode: per
+    """One episode per environment (``rollout.rollout_batch``) with its failure mode: per
     episode ``{"success", "episode_length", "mode", "final": {signal: last value}}``."""
-    from paper_repro.runs.evaluate import rollout_batch
-
     recorder = TraceRecorder(environments)
     results = rollout_batch(policy, environments, seeds, generator, sampling,
                             on_step=recorder, all_frames=False)  # it reads physics only
@@ -78,7 +78,7 @@ def rollout_modes(policy, environments: list, seeds: list[int], generator,
 def failures_path(profile: ReproProfile, task: str, seed: int) -> Path:
     """Cache path of the per-episode failure modes of the calibration point."""
     objective, sampler, steps = CALIBRATION
-    ev = repro.eval_path(profile, task, objective, sampler, steps, 0.15, "reflow", seed,
+    ev = cache.eval_path(profile, task, objective, sampler, steps, 0.15, "reflow", seed,
                          seed_block="calibration")
     return ev.parent / f"failures-{sampler}-{steps}-seed{seed}.csv"
 
@@ -87,9 +87,6 @@ def ensure_failures(profile: str | ReproProfile, task: str, seed: int = 0) -> Pa
     """The per-episode failure modes of Diffusion Policy DDIM-16 on the calibration seeds
     (``profile.eval_episodes`` episodes); trains the run first if needed. Cached by the
     policy's weights, knobs and episode count."""
-    from paper_repro.core.policy import Policy
-    from paper_repro.robot import envs
-
     profile = get_profile(profile)
     objective, sampler, steps = CALIBRATION
     repro.ensure_run(profile, task, objective, seed)

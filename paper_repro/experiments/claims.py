@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from paper_repro.core import io, provenance, stats
+from paper_repro.core import commands, io, provenance, stats
 from paper_repro.experiments import evidence as ev
 
 NOT_RUN = "not run"  # ``ours`` of a row that no result stands behind
@@ -492,15 +492,14 @@ def write(readme: Path | None = None) -> pd.DataFrame:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro claims``."""
-    from paper_repro import cli
 
     p = subparsers.add_parser(
-        "claims", help=cli.COMMANDS["claims"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
-            cli.summary(__doc__), "Reads the results/*.csv of the profile's output root (the "
+        "claims", help=commands.COMMANDS["claims"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
+            commands.summary(__doc__), "Reads the results/*.csv of the profile's output root (the "
             "repository for full, out/<profile>/ otherwise) and writes results/claims.csv "
             "and results/claims.md there; prints the count of each verdict."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro claims                     # from the committed results/",
             "paper-repro claims --readme            # also rewrite README.md's claims block",
             "paper-repro claims --profile smoke     # from out/smoke/results/"))

@@ -28,6 +28,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from paper_repro.core import config
+from paper_repro.experiments import profiles
+
 TABLES = ("latency_summary", "success_vs_steps", "table1_success_rates", "alpha_ablation_val",
           "alpha_ablation_success", "validation_loss_claims", "toy_refine_erratum",
           "calibration", "train_runs")
@@ -127,8 +130,6 @@ def _budgets(df: pd.DataFrame, steps: str, unique: bool = True):
 
 def _profile_of(rows: pd.DataFrame):
     """The ``profiles.ReproProfile`` that all ``rows`` name (``None`` if none or several)."""
-    from paper_repro.experiments import profiles
-
     names = set(rows["profile"]) if "profile" in rows else set()
     return profiles.PROFILES.get(names.pop()) if len(names) == 1 else None
 
@@ -136,8 +137,6 @@ def _profile_of(rows: pd.DataFrame):
 def _profile_batch(rows: pd.DataFrame, task: str) -> int | None:
     """The batch size of ``task``'s runs in the profile that ``rows`` name (rows from before
     the batch size was recorded were trained at it); ``None`` if unknown."""
-    from paper_repro.core import config
-
     if (p := _profile_of(rows)) is None:
         return None
     return config.override(config.TRAIN[p.train_preset], p.train_overrides_of(task)).batch_size
@@ -152,8 +151,6 @@ def _design(overrides, preset: str) -> str:
     own fields (task, dataset, objective, seed), as canonical JSON. Two lists that resolve to
     the same config are one design (a field set, then set back); ``feature_shift=1`` is
     another. Overrides that today's config refuses (older fields) are a design of their own."""
-    from paper_repro.core import config
-
     if not isinstance(overrides, list | tuple):
         overrides = [] if pd.isna(overrides) or overrides == "" else json.loads(overrides)
     try:

@@ -3,7 +3,7 @@
 Fig. 5's videos and Figs. 6-7's filmstrips and GIFs show rollouts of trained policies. The
 weights live in the cache only and are lost on a new machine, so the eval stage films a run
 with its evaluations (``pipeline.complete_run``) and ``raw.export_run`` commits the films with
-them; the notebooks read films (``ensure_film``), never weights. A profile's films
+them; the notebooks read films (``repro.ensure_film``), never weights. A profile's films
 (``requests``):
 
 - the first simulated task (``lift``), every seed: HybridFlow (2 NFE) of the MeanFlow run and
@@ -29,17 +29,22 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import shutil
 from pathlib import Path
 
+import mujoco
 import numpy as np
+import torch
 from PIL import Image
 
-from paper_repro.core import checkpoint, provenance, samplers
 from paper_repro.core import config as cfgs
+from paper_repro.core import samplers
 from paper_repro.core.io import atomic_write
-from paper_repro.experiments import repro
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import cache
 from paper_repro.experiments.profiles import ReproProfile, get_profile
+from paper_repro.robot import envs
+from paper_repro.robot.envs import filmstrip
+from paper_repro.runs import video
 
 FILM_FILE = "film.json"
 KINDS = ("video", "strip")
@@ -100,11 +105,11 @@ def film_dir(profile: str | ReproProfile, task: str, objective: str, seed: int,
              name: str) -> Path:
     """``<cache>/<profile>/films/<task_dir>/<objective>/seed<k>/<name>/``."""
     profile = get_profile(profile)
-    return (repro.cache_root(profile) / "films" / repro.task_dir(profile, task) / objective
+    return (cache.cache_root(profile) / "films" / cache.task_dir(profile, task) / objective
             / f"seed{seed}" / name)
 
 
-def _request(profile: ReproProfile, task: str, objective: str, seed: int, name: str) -> Film:
+def request(profile: ReproProfile, task: str, objective: str, seed: int, name: str) -> Film:
     films = {f.name: f for f in requests(profile, task, objective, seed)}
     if name not in films:
         raise ValueError(f"run {task}/{objective}/seed{seed} of profile {profile.name!r} has no "
@@ -127,39 +132,8 @@ def weights_of(directory: Path) -> str:
     return json.loads((Path(directory) / FILM_FILE).read_text())["weights_sha256"]
 
 
-def ensure_film(profile: str | ReproProfile, task: str, objective: str, seed: int, name: str,
-                *, recompute: bool = False) -> Path:
-    """The directory of the run's film ``name``: the cached one when it was made with the
-    cached weights; else the committed raw one while the weights are not cached
-    (``raw.film_source``); else filmed now (the run trained first if need be)."""
-    from paper_repro.experiments import raw
-
-    profile = get_profile(profile)
-    film = _request(profile, task, objective, seed, name)
-    out = film_dir(profile, task, objective, seed, name)
-    if not recompute:
-        committed = raw.film_source(profile, task, objective, seed, film)
-        if committed is not None:
-            return committed
-    repro.ensure_run(profile, task, objective, seed, recompute=recompute)
-    policy_dir = repro.policy_dir(profile, task, objective, seed)
-    weights = json.loads((policy_dir / checkpoint.CONFIG_FILE).read_text())["weights_sha256"]
-    if not recompute and is_complete(out, film, weights):
-        return out
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    _make(profile, task, seed, film, policy_dir, out)
-    record = {"task": task, "objective": objective, "seed": seed, "film": film.to_dict(),
-              "weights_sha256": weights} | provenance.collect(profile=profile.name)
-    atomic_write(out / FILM_FILE, json.dumps(record, indent=1, sort_keys=True).encode())
-    return out
-
-
-def _make(profile: ReproProfile, task: str, seed: int, film: Film, policy_dir: Path,
-          out: Path) -> None:
-    from paper_repro.core.policy import Policy
-    from paper_repro.runs import video
-
+def make(profile: ReproProfile, task: str, seed: int, film: Film, policy_dir: Path,
+         out: Path) -> None:
     policy = Policy.load(policy_dir)
     alone = profile.film_knobs if film.batch == "alone" else {}  # "eval": the scored episode
     knobs = profile.knobs_of(task) | alone | dict(film.knobs)
@@ -180,12 +154,6 @@ def shoot(policy, task: str, obs: str, knobs: dict, sampling=None) -> dict:
     """A filmstrip of ``policy`` on evaluation episode 0 (noise seeded 0):
     ``envs.filmstrip.capture``'s dict (``frames``: (P, S, S, 3) uint8, ``phases``, ``steps``,
     ``success``) plus ``last_frame`` (S, S, 3), the agentview where the rollout stopped."""
-    import mujoco
-    import torch
-
-    from paper_repro.robot import envs
-    from paper_repro.robot.envs import filmstrip
-
     policy.reset()
     gen = torch.Generator().manual_seed(0)
     env = envs.make(task, obs=obs, **knobs)

@@ -36,7 +36,9 @@ stopped by Ctrl-C or ``SIGTERM`` records its phase too, ``sigterm_as_interrupt``
 from __future__ import annotations
 
 import argparse
+import colorsys
 import contextlib
+import ctypes
 import dataclasses
 import datetime as _dt
 import fcntl
@@ -52,9 +54,10 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from paper_repro.core import checkpoint, io, provenance, samplers
+from paper_repro.core import checkpoint, commands, io, provenance, samplers
+from paper_repro.core.config import TASK_NAMES
 from paper_repro.core.io import out_root, save_table, sha256_file
-from paper_repro.experiments import calibration, films, raw, repro
+from paper_repro.experiments import cache, calibration, films, raw, repro
 from paper_repro.experiments.profiles import (
     CALIBRATION,
     PROFILES,
@@ -63,6 +66,8 @@ from paper_repro.experiments.profiles import (
     with_knobs,
     with_train_overrides,
 )
+from paper_repro.robot import envs, pretrain
+from paper_repro.robot.envs.pick_place_color import COLORS
 from paper_repro.runs import evaluate
 
 STAGES = ("calibrate", "demos", "pretrain", "features", "train", "eval", "export", "all")
@@ -100,10 +105,9 @@ def calibrate_task(profile: str | ReproProfile, task: str, recompute: bool = Fal
     path = repro.ensure_eval(profile, task, objective, sampler, steps, seed=seed,
                              seed_block="calibration", recompute=recompute)
     run = checkpoint.migrate_key(json.loads(
-        (repro.run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE).read_text()))
+        (cache.run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE).read_text()))
     s = evaluate.summarize_csv(path)
     low, high = profile.calibration_range
-    from paper_repro.robot import envs
 
     resolved = dataclasses.asdict(envs.REGISTRY[task].Knobs(**profile.knobs_of(task)))
     row = s | {"knobs": json.dumps(profile.knobs_of(task), sort_keys=True),
@@ -138,11 +142,6 @@ def pretraining_row(profile: str | ReproProfile, task: str, recompute: bool = Fa
     (``repro.ensure_probe``) and append the probe's rows, with the pretraining record, to
     ``results/encoder_probe.csv`` (one row per task, encoder, probe, condition and label),
     each with the provenance of the code that computed the probe."""
-    import colorsys
-
-    from paper_repro.robot import pretrain
-    from paper_repro.robot.envs.pick_place_color import COLORS
-
     profile = get_profile(profile)
     encoder = repro.ensure_encoder(profile, task, recompute=recompute)
     probe = pd.read_csv(repro.ensure_probe(profile, task, recompute=recompute))
@@ -191,11 +190,11 @@ def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
     provenance columns. Calibration attempts at other knobs live in other task directories
     and are left out (``results/calibration.csv`` has them)."""
     profile = get_profile(profile)
-    root = repro.cache_root(profile)
+    root = cache.cache_root(profile)
     meta = provenance.collect(profile=profile.name, seeds=list(profile.seeds),
                               episodes=profile.eval_episodes)
     out = {}
-    dirs = sorted({repro.task_dir(profile, t) for t in profile.tasks})
+    dirs = sorted({cache.task_dir(profile, t) for t in profile.tasks})
     evals = [evaluate.summarize_csv(p) for d in dirs for p in sorted((root / "evals" / d).glob(
         "*/*-seed*.csv")) if not p.name.startswith("val-")]
     if evals:
@@ -204,7 +203,7 @@ def aggregate(profile: str | ReproProfile) -> dict[str, Path]:
     records = {p.parent.relative_to(root / "runs").as_posix(): p for d in dirs
                for p in (root / "runs" / d).glob("*/seed*/run.json")}
     for run in raw.profile_runs(profile):  # not cached: the committed record
-        name = repro.run_dir(profile, *run).relative_to(root / "runs").as_posix()
+        name = cache.run_dir(profile, *run).relative_to(root / "runs").as_posix()
         record = None if name in records else raw.run_record(profile, *run)
         if record is not None:
             records[name] = record
@@ -284,7 +283,7 @@ def _check_datasets(profile: ReproProfile, runs: list[tuple]) -> None:
         if not recorded:
             continue
         objective, seed = next((o, s) for t, o, s in runs if t == task)
-        dataset = repro.train_config(profile, task, objective, seed).dataset
+        dataset = cache.train_config(profile, task, objective, seed).dataset
         local = sha256_file(dataset)
         if set(recorded) != {local}:
             had = "; ".join(f"{sha[:10]} ({', '.join(who)})" for sha, who in recorded.items())
@@ -298,25 +297,25 @@ def _check_datasets(profile: ReproProfile, runs: list[tuple]) -> None:
 def _target(profile: ReproProfile, kind: str, args: tuple) -> list[Path]:
     """The cache paths a job builds (deleted once up front with ``recompute``)."""
     if kind == "demos":
-        return [repro.demos_path(profile, args[0])]
+        return [cache.demos_path(profile, args[0])]
     if kind == "pretrain":
-        return [repro.encoder_dir(profile, args[0])]
+        return [cache.encoder_dir(profile, args[0])]
     if kind == "features":
-        return [repro.features_path(profile, args[0])]
+        return [cache.features_path(profile, args[0])]
     if kind == "run":
-        return [repro.run_dir(profile, *args)]
+        return [cache.run_dir(profile, *args)]
     if kind == "complete":
         task, objective, seed = args
-        evals = [repro.eval_path(profile, *p, kw.get("condition"))
+        evals = [cache.eval_path(profile, *p, kw.get("condition"))
                  for p, kw in repro.run_requests(profile, *args)]
-        return [repro.run_dir(profile, *args), *evals, repro.validation_path(profile, *args)] + [
-            repro.validation_path(profile, task, objective, seed, r)
+        return [cache.run_dir(profile, *args), *evals, cache.validation_path(profile, *args)] + [
+            cache.validation_path(profile, task, objective, seed, r)
             for r in _alpha_sweeps(profile, task, objective)] + [
             films.film_dir(profile, *args, f.name) for f in films.requests(profile, *args)]
     objective, sampler, steps = CALIBRATION
     seed = profile.seeds[0]
-    return [repro.run_dir(profile, args[0], objective, seed),
-            repro.eval_path(profile, args[0], objective, sampler, steps, 0.15, "reflow", seed,
+    return [cache.run_dir(profile, args[0], objective, seed),
+            cache.eval_path(profile, args[0], objective, sampler, steps, 0.15, "reflow", seed,
                             seed_block="calibration")]
 
 
@@ -354,7 +353,7 @@ def complete_run(profile: ReproProfile, task: str, objective: str, seed: int,
         repro.ensure_eval(profile, *point, recompute=recompute, **keywords)
     validate_run(profile, task, objective, seed, recompute=recompute)
     for film in films.requests(profile, task, objective, seed):
-        films.ensure_film(profile, task, objective, seed, film.name, recompute=recompute)
+        repro.ensure_film(profile, task, objective, seed, film.name, recompute=recompute)
 
 
 def validate_run(profile: ReproProfile, task: str, objective: str, seed: int,
@@ -380,8 +379,6 @@ def _init_worker() -> None:
     or stopped run leaves no worker training on; what a worker finished stays cached."""
     torch.set_num_threads(1)
     if sys.platform.startswith("linux"):
-        import ctypes
-
         ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
         if os.getppid() == 1:  # the parent died before prctl took effect
             os._exit(1)
@@ -523,16 +520,13 @@ def run_stage(profile: str | ReproProfile, stage: str, tasks=None, progress: boo
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro repro``."""
-    from paper_repro import cli
-    from paper_repro.robot.demos import TASK_NAMES
-
     p = subparsers.add_parser(
-        "repro", help=cli.COMMANDS["repro"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
-            cli.summary(__doc__), "Every artefact is cached under cache/<profile>/ and reused "
+        "repro", help=commands.COMMANDS["repro"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
+            commands.summary(__doc__), "Every artefact is cached under cache/<profile>/ and reused "
             "when it matches, so a killed stage resumes where it stopped. Only the full "
             "profile writes the repository's results/; any other writes under out/<profile>/."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro repro --profile smoke --stage all     # minutes, under out/smoke/",
             "paper-repro repro --profile full --stage calibrate --tasks lift square",
             "paper-repro repro --profile full --stage train --workers 2",
@@ -595,7 +589,7 @@ def main(args: argparse.Namespace) -> int:
         times = run_stage(profile, args.stage, args.tasks, progress=not args.quiet,
                           workers=args.workers, recompute=args.recompute, commit=args.commit)
         print(f"repro {profile.name}: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
-              + f"; results {out / 'results'}; cache {repro.cache_root(profile)}")
+              + f"; results {out / 'results'}; cache {cache.cache_root(profile)}")
     return 0
 
 

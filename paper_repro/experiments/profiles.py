@@ -81,7 +81,7 @@ class ReproProfile:
         calibration_range: target Diffusion Policy DDIM-16 success range of calibration.
         budget_overrides: training overrides of a calibration attempt at another budget
             (``with_train_overrides``), applied after ``train_overrides`` and hashed into the
-            cache names (``repro.task_dir``), so its runs never mix with the profile's.
+            cache names (``cache.task_dir``), so its runs never mix with the profile's.
         film_time_limit: episode time limit (s) of the real-robot films (``films``; smoke:
             short, for CI); ``None``: the task's.
     """

@@ -51,8 +51,9 @@ from pathlib import Path
 from paper_repro.core import checkpoint
 from paper_repro.core import config as cfgs
 from paper_repro.core.io import atomic_write, out_root
-from paper_repro.experiments import repro
+from paper_repro.experiments import cache, films
 from paper_repro.experiments.profiles import ReproProfile, get_profile
+from paper_repro.robot.features import SOURCE_FILE
 
 EVALS, VAL, RUN = "evals.csv.gz", "val.csv.gz", "run.json"  # the suffixes of a run's files
 METRICS, FILMS = "metrics.csv.gz", "films"
@@ -69,14 +70,14 @@ def raw_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
     """``<raw_root>/<task_dir>/<objective>/seed<k>.<kind>`` (``EVALS``, ``VAL``, ``RUN``,
     ``METRICS`` or ``FILMS``)."""
     profile = get_profile(profile)
-    return raw_root() / repro.task_dir(profile, task) / objective / f"seed{seed}.{kind}"
+    return raw_root() / cache.task_dir(profile, task) / objective / f"seed{seed}.{kind}"
 
 
 def train_key(profile: str | ReproProfile, task: str, objective: str, seed: int) -> str:
     """16 hex of what the run's weights depend on: its ``TrainConfig`` (less the machine's
     ``dataset`` path), the task's demo count, observations and knobs, the frozen encoder."""
     profile = get_profile(profile)
-    config = cfgs.to_dict(repro.train_config(profile, task, objective, seed))
+    config = cfgs.to_dict(cache.train_config(profile, task, objective, seed))
     config.pop("dataset")
     encoder = profile.real_encoder.to_dict() if profile.uses_encoder(task) else None
     key = {"train": config, "demos": profile.demos_of(task), "obs": profile.obs_of(task),
@@ -95,7 +96,7 @@ def _cached_csvs(profile: ReproProfile, task: str, objective: str, seed: int,
                  kind: str) -> list[Path]:
     """The run's cached CSVs of ``kind``: evaluations in ``<objective>/`` and its condition
     folders (not ``*_seeds/``), validation files in ``<objective>/``."""
-    folder = repro.cache_root(profile) / "evals" / repro.task_dir(profile, task) / objective
+    folder = cache.cache_root(profile) / "evals" / cache.task_dir(profile, task) / objective
     pattern = _pattern(kind, seed)
     paths = [*folder.glob("*.csv")] + ([] if kind == VAL else [
         p for p in folder.glob("*/*.csv") if not p.parent.name.endswith("_seeds")])
@@ -112,16 +113,14 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
 
 
 def _has_weights(profile: ReproProfile, task: str, objective: str, seed: int) -> bool:
-    run = repro.run_dir(profile, task, objective, seed)
+    run = cache.run_dir(profile, task, objective, seed)
     return (run / checkpoint.POLICY_DIR / checkpoint.CONFIG_FILE).is_file()
 
 
 def _local_weights(profile: ReproProfile, task: str, objective: str, seed: int) -> set[str]:
     """The ``weights_sha256`` of the cached run's policy (and of its composed image policy,
     if composed from it); empty when the run's weights are not in the cache."""
-    from paper_repro.robot.features import SOURCE_FILE
-
-    run = repro.run_dir(profile, task, objective, seed)
+    run = cache.run_dir(profile, task, objective, seed)
     if not _has_weights(profile, task, objective, seed):
         return set()
     own = json.loads((run / checkpoint.POLICY_DIR / checkpoint.CONFIG_FILE).read_text())
@@ -176,8 +175,8 @@ def export_run(profile: str | ReproProfile, task: str, objective: str,
     profile = get_profile(profile)
     key, local = train_key(profile, task, objective, seed), _local_weights(
         profile, task, objective, seed)
-    evals = repro.cache_root(profile) / "evals"
-    run_name = f"{repro.task_dir(profile, task)}/{objective}/seed{seed}"
+    evals = cache.cache_root(profile) / "evals"
+    run_name = f"{cache.task_dir(profile, task)}/{objective}/seed{seed}"
     tables, shas = {}, {}
     for kind in (EVALS, VAL):
         entries = []
@@ -207,7 +206,7 @@ def export_run(profile: str | ReproProfile, task: str, objective: str,
     for kind, entries in tables.items():
         out.append(raw_path(profile, task, objective, seed, kind))
         _write_if_changed(out[-1], _table(entries, key))
-    run = repro.run_dir(profile, task, objective, seed)
+    run = cache.run_dir(profile, task, objective, seed)
     if local and (run / checkpoint.RUN_FILE).is_file():
         out.append(raw_path(profile, task, objective, seed, RUN))
         _write_if_changed(out[-1], (run / checkpoint.RUN_FILE).read_bytes())
@@ -220,8 +219,6 @@ def _export_films(profile: ReproProfile, task: str, objective: str, seed: int,
                   local: set[str]) -> list[Path]:
     """Copy the run's complete cached films made with its cached weights into
     ``seed<k>.films/`` (a film of other weights is left out, reported on stderr)."""
-    from paper_repro.experiments import films
-
     out = []
     for film in films.requests(profile, task, objective, seed) if local else ():
         source = films.film_dir(profile, task, objective, seed, film.name)
@@ -303,7 +300,7 @@ def lookup(profile: str | ReproProfile, task: str, objective: str, seed: int,
     loaded = _load(raw_path(profile, task, objective, seed, kind))
     if loaded is None or loaded[0] != train_key(profile, task, objective, seed):
         return None
-    return loaded[1].get(Path(path).relative_to(repro.cache_root(profile) / "evals").as_posix())
+    return loaded[1].get(Path(path).relative_to(cache.cache_root(profile) / "evals").as_posix())
 
 
 def put(path: Path, rows: list[dict]) -> bool:
@@ -344,7 +341,7 @@ def restore(profile: str | ReproProfile) -> int:
     lacks it or holds other content; returns how many files were written. Raw files of
     another training config are skipped (reported on stderr)."""
     profile = get_profile(profile)
-    evals, written = repro.cache_root(profile) / "evals", 0
+    evals, written = cache.cache_root(profile) / "evals", 0
     for run in profile_runs(profile):
         for kind in (EVALS, VAL):
             loaded = _load(raw_path(profile, *run, kind))
@@ -377,8 +374,6 @@ def film_source(profile: str | ReproProfile, task: str, objective: str, seed: in
                 film) -> Path | None:
     """The raw directory of the run's ``films.Film`` while the run's weights are not in the
     cache and the run ``is_done`` with the film whole in its raw files; else ``None``."""
-    from paper_repro.experiments import films
-
     profile = get_profile(profile)
     if _has_weights(profile, task, objective, seed):
         return None

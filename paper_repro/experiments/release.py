@@ -33,7 +33,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from paper_repro.core import io, provenance
+from paper_repro.core import commands, io, provenance
 from paper_repro.experiments import claims
 
 RELEASE_FILE = "RELEASE.json"
@@ -154,13 +154,12 @@ def finish(results: Path) -> dict:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro release``."""
-    from paper_repro import cli
 
     p = subparsers.add_parser(
-        "release", help=cli.COMMANDS["release"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(cli.summary(__doc__), "Works on the repository's results/ "
-                                 "(the full profile's output root)."),
-        epilog=cli.examples("paper-repro release start", "paper-repro release check",
+        "release", help=commands.COMMANDS["release"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(commands.summary(__doc__), "Works on the repository's "
+                                      "results/ (the full profile's output root)."),
+        epilog=commands.examples("paper-repro release start", "paper-repro release check",
                             "paper-repro release finish"))
     p.add_argument("action", choices=("start", "check", "finish"),
                    help="start: write RELEASE.json for HEAD; check: list the rows from other "

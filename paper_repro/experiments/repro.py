@@ -35,7 +35,7 @@ config columns, episode count and seed block as ``evaluate``'s cache check, with
 file's one ``policy_sha256`` for the weights; the same alphas), without training; a request
 they do not cover trains the run as before, and from then on the cached weights decide.
 ``run_record`` and ``run_metrics`` read the run's committed ``run.json`` and training log the
-same way, and ``films.ensure_film`` its committed films.
+same way, and ``repro.ensure_film`` its committed films.
 
 ``recompute=True`` (a keyword of every ``ensure_*``, passed on to the ``ensure_*`` calls it
 makes; the notebooks' ``RECOMPUTE`` parameter, ``paper-repro repro --recompute``): every
@@ -55,7 +55,6 @@ cached features instead (``profiles.ReproProfile.real_encoder``; costs in ``pret
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -68,32 +67,25 @@ import torch
 from paper_repro.core import checkpoint, data, losses, provenance, samplers, stats
 from paper_repro.core import config as cfgs
 from paper_repro.core.config import SamplingConfig
-from paper_repro.core.io import atomic_write, cache_base
+from paper_repro.core.io import atomic_write
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import films, raw
+from paper_repro.experiments.cache import (
+    cache_root,
+    demos_path,
+    encoder_dir,
+    eval_path,
+    features_path,
+    run_dir,
+    task_dir,
+    train_config,
+    validation_path,
+)
 from paper_repro.experiments.profiles import ReproProfile, get_profile
+from paper_repro.robot import demos, envs, features, pretrain
+from paper_repro.runs import evaluate, train
 
-# --------------------------------------------------------------------------- cache
-
-
-def cache_root(profile: str | ReproProfile) -> Path:
-    """``<cache base>/<profile>``: ``io.cache_base()`` (the notebooks' ``CACHE_ROOT``,
-    ``$PAPER_REPRO_CACHE`` or ``<out_root>/cache``)."""
-    return cache_base() / get_profile(profile).name
-
-
-def task_dir(profile: ReproProfile, task: str, budget: bool = True) -> str:
-    """The task's cache name: ``task``, or ``task-<8 hex>`` (a hash of its non-default knobs
-    and, with ``budget``, of the profile's ``budget_overrides`` and, on a real-robot
-    stand-in, its ``real_train_overrides``: runs of another design never share a directory);
-    demos, features and the encoder depend on the knobs only (``budget=False``)."""
-    kn, extra = profile.knobs_of(task), ()
-    if budget:
-        real = profile.real_train_overrides if task in profile.real_tasks else ()
-        extra = real + profile.budget_overrides
-    if not kn and not extra:
-        return task
-    key = {"knobs": kn, "train_overrides": list(extra)} if extra else kn
-    return f"{task}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:8]}"
-
+# --------------------------------------------------------------------------- recompute
 
 _REBUILT: set[Path] = set()
 
@@ -112,8 +104,6 @@ def _recompute(path: Path, recompute: bool) -> None:
 
 
 def _demos_match(path: Path, task: str, episodes: int, obs: str, knobs: dict) -> bool:
-    from paper_repro.robot import envs
-
     if not path.is_file():
         return False
     with h5py.File(path, "r") as f:
@@ -125,17 +115,9 @@ def _demos_match(path: Path, task: str, episodes: int, obs: str, knobs: dict) ->
             and args["env_kwargs"] == json.loads(json.dumps(expected["env_kwargs"])))
 
 
-def demos_path(profile: str | ReproProfile, task: str) -> Path:
-    """``demos/<task>.hdf5`` of the profile (keyed by the task's knobs only)."""
-    profile = get_profile(profile)
-    return cache_root(profile) / "demos" / f"{task_dir(profile, task, budget=False)}.hdf5"
-
-
 def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False, *,
                  recompute: bool = False) -> Path:
     """``demos/<task>.hdf5``: the profile's number of scripted demos of ``task`` (seed 0)."""
-    from paper_repro.robot import demos
-
     profile = get_profile(profile)
     profile.check_task(task)
     path = demos_path(profile, task)
@@ -146,36 +128,9 @@ def ensure_demos(profile: str | ReproProfile, task: str, progress: bool = False,
     return path
 
 
-def train_config(profile: str | ReproProfile, task: str, objective: str,
-                 seed: int) -> cfgs.TrainConfig:
-    """The training config of one run (the preset, the overrides, the run's fields)."""
-    profile = get_profile(profile)
-    profile.check_task(task)
-    if objective not in profile.objectives_of(task):
-        raise ValueError(f"objective {objective!r} is not trained on {task!r} in profile "
-                         f"{profile.name!r}; known: {', '.join(profile.objectives_of(task))}")
-    if seed not in profile.seeds:
-        raise ValueError(f"seed {seed!r} is not a seed of profile {profile.name!r}: "
-                         f"{profile.seeds}")
-    dataset = demos_path(profile, task)
-    if profile.uses_encoder(task):  # policies train on the frozen encoder's cached features
-        dataset = features_path(profile, task)
-    fields = {"task": task, "dataset": str(dataset), "objective": objective, "seed": seed}
-    return cfgs.override(cfgs.TRAIN[profile.train_preset],
-                         [f"{k}={json.dumps(v)}" for k, v in fields.items()]
-                         + list(profile.train_overrides_of(task)))
-
-
-def run_dir(profile: str | ReproProfile, task: str, objective: str, seed: int) -> Path:
-    profile = get_profile(profile)
-    return cache_root(profile) / "runs" / task_dir(profile, task) / objective / f"seed{seed}"
-
-
 def ensure_run(profile: str | ReproProfile, task: str, objective: str, seed: int,
                quiet: bool = True, *, recompute: bool = False) -> Path:
     """``runs/<task>/<objective>/seed<k>/``: a finished training run (demos made first)."""
-    from paper_repro.runs import train
-
     profile = get_profile(profile)
     cfg = train_config(profile, task, objective, seed)
     if profile.uses_encoder(task):
@@ -192,8 +147,6 @@ def run_record(profile: str | ReproProfile, task: str, objective: str, seed: int
     """The finished run's ``run.json`` record: the committed raw one (``raw.run_record``)
     while the run is not in the cache, so it is not retrained for its record; else
     ``ensure_run``'s (trained now if need be)."""
-    from paper_repro.experiments import raw
-
     committed = raw.run_record(profile, task, objective, seed)
     cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
     path = (committed if committed is not None and not cached.is_file()
@@ -207,8 +160,6 @@ def run_metrics(profile: str | ReproProfile, task: str, objective: str, seed: in
     curves), as ``run_record``: the committed raw ``metrics.csv.gz`` while the run is not
     in the cache (unless ``recompute``), else the cached run's (trained now if need be).
     Either reads with ``pandas.read_csv``."""
-    from paper_repro.experiments import raw
-
     committed = raw.run_record(profile, task, objective, seed, raw.METRICS)
     cached = run_dir(profile, task, objective, seed) / checkpoint.RUN_FILE
     if committed is not None and not cached.is_file() and not recompute:
@@ -223,27 +174,43 @@ def policy_dir(profile: str | ReproProfile, task: str, objective: str, seed: int
     run = run_dir(profile, task, objective, seed)
     if not profile.uses_encoder(task):
         return run / checkpoint.POLICY_DIR
-    from paper_repro.robot import features
 
     return features.ensure_image_policy(run, encoder_dir(profile, task))
+
+
+def ensure_film(profile: str | ReproProfile, task: str, objective: str, seed: int, name: str,
+                *, recompute: bool = False) -> Path:
+    """The directory of the run's film ``name``: the cached one when it was made with the
+    cached weights; else the committed raw one while the weights are not cached
+    (``raw.film_source``); else filmed now (the run trained first if need be)."""
+    profile = get_profile(profile)
+    film = films.request(profile, task, objective, seed, name)
+    out = films.film_dir(profile, task, objective, seed, name)
+    if not recompute:
+        committed = raw.film_source(profile, task, objective, seed, film)
+        if committed is not None:
+            return committed
+    ensure_run(profile, task, objective, seed, recompute=recompute)
+    policy = policy_dir(profile, task, objective, seed)
+    weights = json.loads((policy / checkpoint.CONFIG_FILE).read_text())["weights_sha256"]
+    if not recompute and films.is_complete(out, film, weights):
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    films.make(profile, task, seed, film, policy, out)
+    record = {"task": task, "objective": objective, "seed": seed, "film": film.to_dict(),
+              "weights_sha256": weights} | provenance.collect(profile=profile.name)
+    atomic_write(out / films.FILM_FILE, json.dumps(record, indent=1, sort_keys=True).encode())
+    return out
+
 
 
 # --------------------------------------------------------------------------- frozen encoder
 
 
-def encoder_dir(profile: str | ReproProfile, task: str) -> Path:
-    """``encoders/<task>-<8 hex of the profile's PretrainConfig and the task's knobs>/``."""
-    profile = get_profile(profile)
-    cfg, kn = profile.real_encoder.to_dict(), profile.knobs_of(task)
-    key = json.dumps({"pretrain": cfg, "knobs": kn} if kn else cfg, sort_keys=True).encode()
-    return cache_root(profile) / "encoders" / f"{task}-{hashlib.sha256(key).hexdigest()[:8]}"
-
-
 def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = False, *,
                    recompute: bool = False) -> Path:
     """The task's frozen encoder (``pretrain.pretrain``), pretrained if missing or damaged."""
-    from paper_repro.robot import pretrain
-
     profile = get_profile(profile)
     if not profile.uses_encoder(task):
         raise ValueError(f"profile {profile.name!r} has no frozen encoder for task {task!r}")
@@ -258,18 +225,10 @@ def ensure_encoder(profile: str | ReproProfile, task: str, progress: bool = Fals
     return out
 
 
-def features_path(profile: str | ReproProfile, task: str) -> Path:
-    """``features/<task>.hdf5``: the frozen encoder's features of the task's demos."""
-    profile = get_profile(profile)
-    return cache_root(profile) / "features" / f"{task_dir(profile, task, budget=False)}.hdf5"
-
-
 def ensure_features(profile: str | ReproProfile, task: str, progress: bool = False, *,
                     recompute: bool = False) -> Path:
     """The feature file of the task's demos and encoder (``features.ensure_features``: a
     stale or corrupt file is rebuilt); demos and encoder are made first if needed."""
-    from paper_repro.robot import features
-
     demos = ensure_demos(profile, task, progress, recompute=recompute)
     encoder = ensure_encoder(profile, task, progress, recompute=recompute)
     path = features_path(profile, task)
@@ -281,8 +240,6 @@ def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = Fa
     """``evals/<task>/encoder-probe.csv``: ``features.linear_probe`` of the task's encoder
     (block / cloth position from the frozen keypoints and from a read-out of its feature
     maps; diagnosis only), redone when the encoder or the probe changed."""
-    from paper_repro.robot import features, pretrain
-
     profile = get_profile(profile)
     encoder = ensure_encoder(profile, task, recompute=recompute)
     sha = pretrain.encoder_sha256(encoder)
@@ -300,28 +257,6 @@ def ensure_probe(profile: str | ReproProfile, task: str, *, recompute: bool = Fa
     _write_csv(path, rows, provenance.collect(profile=profile.name,
                                               wall_time_s=time.perf_counter() - t0))
     return path
-
-
-def _alpha_tag(alpha: float) -> str:
-    return f"{alpha:g}"
-
-
-def eval_path(profile: str | ReproProfile, task: str, objective: str, sampler: str,
-              steps: int, alpha: float, refine: str, seed: int, condition: str | None = None,
-              episodes: int | None = None, seed_block: str = "test") -> Path:
-    """The cache path of one evaluation point; a named ``condition`` (extra knobs, e.g.
-    Table 1's colours) and a non-default episode count go to ``<objective>/<condition>/``,
-    an episode-seed block other than ``"test"`` (``EvalConfig.seed_block``) to
-    ``<objective>/<seed_block>_seeds/``, apart from the profile's points
-    (``pipeline.aggregate`` reads those only)."""
-    profile = get_profile(profile)
-    name = f"{sampler}-{steps}-a{_alpha_tag(alpha)}-{refine}-seed{seed}"
-    folder = cache_root(profile) / "evals" / task_dir(profile, task) / objective
-    if seed_block != "test":
-        folder = folder / f"{seed_block}_seeds"
-    if condition is None:
-        return folder / f"{name}.csv"
-    return folder / condition / f"{name}-n{episodes or profile.eval_episodes}.csv"
 
 
 def _eval_request(profile: ReproProfile, task: str, objective: str, sampler: str, steps: int,
@@ -348,8 +283,6 @@ def eval_from_raw(profile: str | ReproProfile, task: str, objective: str, sample
     """``ensure_eval``'s CSV when the run's committed raw evidence answers the request (it
     is then put in the cache), else ``None``; never trains or rolls out. ``ensure_eval``
     asks it first; ``pipeline`` trains only the runs of points it does not answer."""
-    from paper_repro.runs import evaluate
-
     profile = get_profile(profile)
     cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
                               condition, knobs, episodes, seed_block)
@@ -375,8 +308,6 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
     episode count (default the profile's); cached apart (``eval_path``). ``seed_block``:
     ``"calibration"`` rolls out on the calibration episode seeds (``pipeline.calibrate``),
     cached apart too."""
-    from paper_repro.runs import evaluate
-
     profile = get_profile(profile)
     request = dict(condition=condition, knobs=knobs, episodes=episodes, seed_block=seed_block)
     cfg, path = _eval_request(profile, task, objective, sampler, steps, alpha, refine, seed,
@@ -392,8 +323,6 @@ def ensure_eval(profile: str | ReproProfile, task: str, objective: str, sampler:
 
 def _held_out(run: Path):
     """The run's policy and train.py's held-out validation batch (the logged windows)."""
-    from paper_repro.core.policy import Policy
-
     record = checkpoint.migrate_key(json.loads((run / checkpoint.RUN_FILE).read_text()))
     cfg = cfgs.from_dict(cfgs.TrainConfig, record["config"])
     _, valid_eps, keys = data.load_splits(cfg)
@@ -405,8 +334,6 @@ def _from_raw(profile: ReproProfile, task: str, objective: str, seed: int, path:
     """Whether the CSV ``path`` comes from the run's committed raw evidence (``raw.lookup``:
     only while the run's weights are not cached) with rows ``valid(rows)`` for the request
     (their one ``policy_sha256`` stands in for the weights); if so it is put in the cache."""
-    from paper_repro.experiments import raw
-
     rows = raw.lookup(profile, task, objective, seed, path)
     if rows is None or not valid(rows):
         return False
@@ -418,16 +345,6 @@ def _write_csv(path: Path, rows: list[dict], meta: dict) -> None:
     atomic_write(path, pd.DataFrame([r | meta for r in rows]).to_csv(index=False).encode())
 
 
-def validation_path(profile: str | ReproProfile, task: str, objective: str, seed: int,
-                    refine: str | None = None) -> Path:
-    """The cache path of the run's per-window validation losses
-    (``ensure_final_validation``), or with ``refine`` of HybridFlow's alpha sweep
-    (``ensure_alpha_validation``)."""
-    profile = get_profile(profile)
-    name = f"val-windows-seed{seed}" if refine is None else f"val-alpha-{refine}-seed{seed}"
-    return cache_root(profile) / "evals" / task_dir(profile, task) / objective / f"{name}.csv"
-
-
 def ensure_final_validation(profile: str | ReproProfile, task: str, objective: str,
                             seed: int, *, recompute: bool = False) -> Path:
     """``val-windows-seed<k>.csv``: the finished run's per-window validation MSE (one row per
@@ -435,8 +352,6 @@ def ensure_final_validation(profile: str | ReproProfile, task: str, objective: s
     ``episode`` of the window), with train.py's windows and noise, so each column's mean is the
     run's logged final value. The samples behind the intervals of Fig. 1's claims (windows are
     the same for every objective of a task; intervals resample episodes)."""
-    from paper_repro.runs import train
-
     profile = get_profile(profile)
     path = validation_path(profile, task, objective, seed)
     if not recompute and _from_raw(profile, task, objective, seed, path, lambda rows: (
@@ -475,8 +390,6 @@ def ensure_alpha_validation(profile: str | ReproProfile, task: str, seed: int,
     episode overlap), ``minus_best`` (the mean per-window difference to the alpha with the
     lowest loss: the same windows and noise, so paired), ``minus_best_se`` (likewise over
     episodes) and ``val_episodes``."""
-    from paper_repro.runs import train
-
     profile = get_profile(profile)
     samplers.check_refine(refine)
     path = validation_path(profile, task, "meanflow", seed, refine)

@@ -40,9 +40,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from paper_repro.core import commands
 from paper_repro.core.config import TASK_NAMES
 from paper_repro.core.io import atomic_h5
 from paper_repro.core.progress import bar as progress_bar
+from paper_repro.robot import envs
 
 VALID_FRACTION = 0.1
 IMAGE_COMPRESSION = ("gzip", 4)
@@ -69,8 +71,6 @@ def collect(task: str, episodes: int, out: str | os.PathLike, seed: int = 0,
     Raises:
         ValueError: bad arguments; RuntimeError: the expert keeps failing.
     """
-    from paper_repro.robot import envs  # MuJoCo is imported on use, so `paper-repro --help` is fast
-
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -189,14 +189,14 @@ def _virtual_next_obs(g: h5py.Group, key: str, final: np.ndarray) -> None:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro demos``."""
-    from paper_repro import cli
 
     p = subparsers.add_parser(
-        "demos", help=cli.COMMANDS["demos"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(cli.summary(__doc__), "Only successful episodes are kept; "
-                                 "the same arguments give the same bytes. robomimic's "
-                                 "SequenceDataset reads the files at its defaults."),
-        epilog=cli.examples(
+        "demos", help=commands.COMMANDS["demos"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(commands.summary(__doc__), "Only successful episodes are "
+                                      "kept; the same arguments give the same bytes. "
+                                      "robomimic's SequenceDataset reads the files at its "
+                                      "defaults."),
+        epilog=commands.examples(
             "paper-repro demos --task lift --episodes 200 --out data/lift.hdf5",
             "paper-repro demos --task all --episodes 200 --out data/      # one file per task",
             "paper-repro demos --task pick_place_color --episodes 50 --obs image "
@@ -218,8 +218,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``paper-repro demos``; bad input raises ValueError (exit status 2)."""
-    from paper_repro.robot import envs
-
     if args.task == "all":
         tasks, out_dir = envs.TASKS, Path(args.out)
         if out_dir.suffix in (".hdf5", ".h5"):

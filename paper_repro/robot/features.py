@@ -58,11 +58,20 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from torch import nn
+from tqdm import tqdm
 
 from paper_repro.core.data import Normalizer, camera_key, feature_map_key, is_image_key
-from paper_repro.core.encoders import FrozenEncoder, FrozenEncoderConfig, KeypointHead, KeypointNet
+from paper_repro.core.encoders import (
+    FrozenEncoder,
+    FrozenEncoderConfig,
+    KeypointHead,
+    KeypointHeadConfig,
+    KeypointNet,
+)
 from paper_repro.core.io import atomic_h5, atomic_write, sha256_file
-from paper_repro.robot import pretrain
+from paper_repro.core.policy import Policy
+from paper_repro.robot import envs, pretrain
 
 FEATURE_FORMAT = "paper_repro.features/3"
 SOURCE_FILE = "source.json"  # next to a composed image policy: what it was composed from
@@ -103,8 +112,6 @@ def _content_sha256(f: h5py.File) -> str:
 def write_features(demos: str | os.PathLike, encoder_dir: str | os.PathLike,
                    out: str | os.PathLike, progress: bool = False) -> Path:
     """Encode every camera frame of the demo file ``demos``; write the feature file ``out``."""
-    from tqdm import tqdm
-
     net, _ = pretrain.load_encoder(encoder_dir)
     out = Path(out)
     with h5py.File(demos, "r") as src, atomic_h5(out) as dst:
@@ -173,8 +180,6 @@ def compose_policy(policy, net: KeypointNet, image_shape=(84, 84, 3)):
     head; the camera fields of the new normalizer map uint8 to [0, 1] (the feature-map fields
     were the identity); network, objective, shapes and sampling are copied. For the same
     frames and noise both policies give the same chunks (up to float summation order)."""
-    from paper_repro.core.policy import Policy
-
     enc = policy.encoder
     if not isinstance(enc, KeypointHead):
         raise ValueError("compose_policy needs a policy trained on *_featmap feature maps "
@@ -202,8 +207,6 @@ def compose_policy(policy, net: KeypointNet, image_shape=(84, 84, 3)):
 def ensure_image_policy(run: str | os.PathLike, encoder_dir: str | os.PathLike) -> Path:
     """``<run>/image_policy``: the run's feature policy composed with the encoder (made when
     missing or when ``source.json`` names other weights or another encoder)."""
-    from paper_repro.core.policy import Policy
-
     run = Path(run)
     out = run / "image_policy"
     source = {"policy_sha256": json.loads((run / "policy" / "config.json").read_text())
@@ -244,8 +247,6 @@ def probe_data(task: str, net: KeypointNet, n: int,
     """Initial scenes ``PROBE_SEED_OFFSET + i`` (``i < n``): ``(keypoints (n, cams * 2K),
     feature maps (n, cams, h, w, C) float16, {label: (n,)})``, the cameras in the task's
     order."""
-    from paper_repro.robot import envs
-
     env = envs.make(task, obs="image", **knobs)
     images, labels = [], []
     try:
@@ -267,10 +268,6 @@ def _readout_fit(maps: np.ndarray, targets: np.ndarray, steps: int,
     """A ``KeypointHead`` per camera + an MLP (256, ReLU) fit by Adam (lr 3e-3, batch 128,
     seed 0) to the standardised ``targets (n, L)`` from ``maps (n, cams, h, w, C)``; returns
     ``f: maps -> targets``."""
-    from torch import nn
-
-    from paper_repro.core.encoders import KeypointHead, KeypointHeadConfig
-
     torch.manual_seed(0)
     keys = [f"cam{c}_featmap" for c in range(maps.shape[1])]
     head = KeypointHead(KeypointHeadConfig({k: maps.shape[2:] for k in keys}, 1, num_keypoints))

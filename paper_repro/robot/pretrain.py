@@ -63,14 +63,17 @@ import math
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import safetensors.torch
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from paper_repro.core import provenance, rng
 from paper_repro.core.encoders import KeypointNet, KeypointNetConfig
 from paper_repro.core.io import atomic_write
+from paper_repro.robot import envs
 
 ENCODER_FORMAT = "paper_repro.encoder/1"
 WEIGHTS_FILE, RECORD_FILE = "model.safetensors", "encoder.json"
@@ -143,8 +146,6 @@ class PretrainConfig:
 
 def _default_scene(env, generator: np.random.Generator) -> dict:
     """A task without ``pretraining_scene``: reset at a random seed, grippers anywhere."""
-    import mujoco
-
     env.reset(seed=int(generator.integers(2**31)))
     for g in env.grippers:
         env.data.qpos[g.qpos[:4]] = [*(generator.uniform(g.low[:3], g.high[:3]) - g.home),
@@ -165,10 +166,6 @@ def render_scenes(task: str, scenes: int, seed: int, hue_exclude=None, views: in
     scenes). The scenes are a pure function of ``(task, scenes, seed, hue_exclude, views,
     knobs)``.
     """
-    from tqdm import tqdm
-
-    from paper_repro.robot import envs
-
     env = envs.make(task, obs="image", **(knobs or {}))
     generator = np.random.default_rng(rng.derive_seed(seed, PRETRAIN, 0))
     images = np.empty((scenes, views, len(env.cameras), 84, 84, 3), np.uint8)

@@ -30,13 +30,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from paper_repro.core import commands, losses, provenance, samplers
 from paper_repro.core import config as cfgs
-from paper_repro.core import losses, provenance, samplers
+from paper_repro.core.checkpoint import find_policy_dir
 from paper_repro.core.config import BenchConfig, SamplingConfig
 from paper_repro.core.data import is_image_key
 from paper_repro.core.io import write_csv
 from paper_repro.core.policy import Policy
-from paper_repro.runs.evaluate import find_policy_dir
+from paper_repro.runs.train import build_policy, load_splits
 
 
 def example_obs(policy: Policy, batch_size: int) -> dict[str, torch.Tensor]:
@@ -156,8 +157,6 @@ def format_table(rows: list[dict]) -> str:
 def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy]:
     """One untrained policy per objective, with ``train_cfg``'s architecture and the
     dataset's shapes and normaliser."""
-    from paper_repro.runs.train import build_policy, load_splits
-
     out = []
     for objective in losses.OBJECTIVES:
         cfg = cfgs.override(train_cfg, [f"dataset={json.dumps(dataset)}",
@@ -172,15 +171,14 @@ def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro bench``."""
-    from paper_repro import cli
 
     p = subparsers.add_parser(
-        "bench", help=cli.COMMANDS["bench"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
-            cli.summary(__doc__), "Every case is timed in rounds that call all cases once, "
+        "bench", help=commands.COMMANDS["bench"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
+            commands.summary(__doc__), "Every case is timed in rounds that call all cases once, "
             "in a rotated order, so the load of a shared machine hits them alike. Writes one "
             "CSV row per case with provenance and prints the table."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro bench --policy runs/lift/meanflow/0 --policy runs/lift/ddpm/0 "
             "--out lat.csv",
             "paper-repro bench --dataset data/lift.hdf5 --out lat.csv --preset smoke  "

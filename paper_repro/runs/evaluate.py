@@ -10,8 +10,8 @@ block; ``cfg.seed_block = "calibration"``: ``envs.CALIBRATION_SEED_OFFSET + i``)
 from every demonstration seed; batch ``b`` draws its noise from a generator seeded by
 ``(cfg.seed, first episode of b)``, so the same config gives the same outcomes. A finished
 episode's environment is not stepped again; it stays in the batch until the batch ends.
-``rollout_batch`` is the one owner of rollouts (evaluation, the Table 1 notebook, rerun
-recordings): it returns per episode the outcome and the task's ``episode_info()``.
+``rollout.rollout_batch`` is the one owner of rollouts (evaluation, the Table 1 notebook,
+rerun recordings): it returns per episode the outcome and the task's ``episode_info()``.
 
 Environments render cameras when the policy has image keys. The CSV (written to a temporary
 file and renamed) has one row per episode: task, knobs (JSON), objective, sampler, steps,
@@ -34,16 +34,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
+from paper_repro.core import commands, progress, provenance, rng, samplers
 from paper_repro.core import config as cfgs
-from paper_repro.core import progress, provenance, rng, samplers
-from paper_repro.core.config import EvalConfig
-from paper_repro.core.data import is_image_key
+from paper_repro.core.checkpoint import find_policy_dir
+from paper_repro.core.config import TASK_NAMES, EvalConfig
 from paper_repro.core.io import parse_assignment, write_csv
 from paper_repro.core.policy import Policy
 from paper_repro.core.stats import wilson_interval
 from paper_repro.robot import envs
+from paper_repro.runs import video
+from paper_repro.runs.rollout import obs_mode, rollout_batch
 
 CONFIG_COLUMNS = ("task", "knobs", "objective", "sampler", "steps", "nfe", "alpha", "refine",
                   "seed", "batch_size", "policy_sha256")
@@ -63,22 +66,12 @@ def summarize(rows: list[dict]) -> dict:
 
 def summarize_csv(path: str | os.PathLike) -> dict:
     """One evaluation CSV as one row: its config, success with Wilson interval, wall time."""
-    import pandas as pd
-
     df = pd.read_csv(path)
     first = df.iloc[0]
     return {k: first[k] for k in ("task", "knobs", "objective", "sampler", "steps", "nfe",
                                   "alpha", "refine", "seed", "policy_sha256")} | summarize(
         df.to_dict("records")) | {"eval_wall_time_s": first["wall_time_s"],
                                   "eval_git_sha": first["git_sha"]}
-
-
-def find_policy_dir(path: str | os.PathLike) -> Path:
-    """The ``Policy.save`` directory of a training run directory, or ``path`` itself."""
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"policy not found: {path}")
-    return path / "policy" if (path / "run.json").is_file() else path
 
 
 def resolve_policy(path: str | os.PathLike, task: str | None) -> tuple[Path, str]:
@@ -95,91 +88,6 @@ def resolve_policy(path: str | os.PathLike, task: str | None) -> tuple[Path, str
         except (json.JSONDecodeError, KeyError, UnicodeDecodeError) as err:
             raise ValueError(f"{run_json} is not a readable run record: {err!r}") from None
     return directory, task
-
-
-def _stack(observations: list[dict], keys) -> dict[str, np.ndarray]:
-    return {k: np.stack([o[k] for o in observations]) for k in keys}
-
-
-def policy_reads(step: int, n_obs_steps: int, n_action_steps: int) -> bool:
-    """Whether the observation of control step ``step`` (0: the reset's) is in the window of
-    a chunk call: calls come at ``t = k A`` and read steps ``t - To + 1 .. t``, so step
-    ``s`` is read iff ``(s + To - 1) mod A < To`` (always when ``To >= A``)."""
-    return (step + n_obs_steps - 1) % n_action_steps < n_obs_steps
-
-
-def rollout_batch(policy: Policy, environments: list, seeds: list[int],
-                  generator: torch.Generator, sampling: cfgs.SamplingConfig | None = None,
-                  on_step=None, max_steps: int | None = None,
-                  all_frames: bool | None = None) -> list[dict]:
-    """Run one episode in each environment (reset with ``seeds``) with the batched policy.
-
-    Args:
-        sampling: the chunks' ``SamplingConfig`` (``None``: the policy's).
-        on_step: called after every control step as ``on_step(t, before, actions, after,
-            chunk)``: the step index, the observations it acted on, the ``(N, Da)`` actions,
-            the environments' new ``dm_env.TimeStep``s, and ``(latency s, intermediate
-            states)`` of the chunk predicted at this step (``None`` between chunks); the
-            recordings of ``viz.rerun`` are built from it.
-        max_steps: stop after this many control steps (default: when every episode ended).
-        all_frames: render the cameras at every step (``None``: when ``on_step`` is given,
-            which may film them); otherwise only the observations the policy reads
-            (``policy_reads``) are rendered and the others carry black frames: the same
-            episodes and actions, bit for bit, at a fraction of the rendering (``To = 2``,
-            ``A = 8``: a quarter).
-
-    Returns per episode ``{"success", "episode_length", "policy_ms_per_call",
-    "episode_info"}`` (``episode_info``: the task's ``env.episode_info()`` dict).
-    """
-    n = len(environments)
-    all_frames = on_step is not None if all_frames is None else all_frames
-    for env in environments:
-        env.render_images = True
-    steps = [env.reset(seed=s) for env, s in zip(environments, seeds, strict=True)]
-    missing = [k for k in policy.obs_shapes if k not in steps[0].observation]
-    if missing:
-        raise KeyError(f"the environment's observation lacks {missing} that the policy needs; "
-                       f"it has {sorted(steps[0].observation)}")
-    policy.reset()
-    info = [env.episode_info() for env in environments]
-    obs = [ts.observation for ts in steps]
-    done = np.zeros(n, bool)
-    success = np.zeros(n, bool)
-    length = np.zeros(n, int)
-    call_ms = np.zeros(n)
-    calls = np.zeros(n, int)
-    t = 0
-    while not done.all() and (max_steps is None or t < max_steps):
-        before, states = list(obs), None
-        t0 = time.perf_counter()
-        if on_step is None:
-            actions = policy.select_action(_stack(obs, policy.obs_shapes), generator, sampling)
-        else:
-            actions, states = policy.select_action(_stack(obs, policy.obs_shapes), generator,
-                                                   sampling, return_intermediates=True)
-        dt = time.perf_counter() - t0
-        if t % policy.n_action_steps == 0:  # the call predicted a new chunk
-            call_ms[~done] += dt * 1e3
-            calls[~done] += 1
-        render = all_frames or policy_reads(t + 1, policy.n_obs_steps, policy.n_action_steps)
-        for j in np.flatnonzero(~done):
-            environments[j].render_images = render
-            ts = steps[j] = environments[j].step(actions[j])
-            obs[j] = ts.observation
-            length[j] += 1
-            if ts.last():
-                done[j] = True
-                success[j] = environments[j].is_success()
-        if on_step is not None:
-            on_step(t, before, actions, list(steps), None if states is None else (dt, states))
-        t += 1
-    for j in np.flatnonzero(~done):  # stopped by max_steps
-        success[j] = environments[j].is_success()
-    for env in environments:
-        env.render_images = True
-    return [{"success": int(success[j]), "episode_length": int(length[j]),
-             "policy_ms_per_call": round(call_ms[j] / calls[j], 3), "episode_info": info[j]}
-            for j in range(n)]
 
 
 def expected_columns(cfg: EvalConfig, objective: str, sampling: cfgs.SamplingConfig,
@@ -225,16 +133,10 @@ def _batch_videos(environments: list, ids: list[int], seeds: list[int], videos: 
     None when the batch has none."""
     if not videos or ids[0] >= videos:
         return None
-    from paper_repro.runs import video
 
     paths = {j: video.video_path(video_dir(out_csv), i, fmt)
              for j, i in enumerate(ids) if i < videos}
     return video.BatchVideos(environments, seeds, paths)
-
-
-def obs_mode(policy: Policy) -> str:
-    """The environments' ``obs`` mode a policy needs: ``"image"`` if it sees a camera."""
-    return "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
 
 
 def _roll_out(policy: Policy, cfg: EvalConfig, sampling, expected: dict, quiet: bool,
@@ -292,7 +194,6 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
     cached = _read_cached(out_csv, expected, cfg)
     if cached is not None:
         if videos:  # the same batches, seeds and noise again: the same episodes, filmed
-            from paper_repro.runs import video
 
             video.record_policy(policy, cfg, video_dir(out_csv), videos, video_format)
         return summarize(cached) | {"cached": True}
@@ -303,8 +204,6 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
     wall = time.perf_counter() - start
     meta = provenance.collect(wall_time_s=wall)
     if films:
-        from paper_repro.runs import video
-
         video.write_index(video_dir(out_csv), films, **expected)
     columns = (*CONFIG_COLUMNS, *(("seed_block",) if "seed_block" in expected else ()),
                *EPISODE_COLUMNS)
@@ -323,16 +222,13 @@ def evaluate(policy_path: str | os.PathLike, cfg: EvalConfig, out_csv: str | os.
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro eval``."""
-    from paper_repro import cli
-    from paper_repro.robot.demos import TASK_NAMES
-
     p = subparsers.add_parser(
-        "eval", help=cli.COMMANDS["eval"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
-            cli.summary(__doc__), "Episode i starts from seed envs.EVAL_SEED_OFFSET + i; the "
+        "eval", help=commands.COMMANDS["eval"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
+            commands.summary(__doc__), "Episode i starts from seed envs.EVAL_SEED_OFFSET + i; the "
             "CSV doubles as the cache (a matching one is returned without rolling out). "
             "Prints the success rate with its Wilson 95% interval."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro eval --policy runs/lift/meanflow/0 --out lift_hf.csv",
             "paper-repro eval --policy runs/lift/meanflow/0 --out lift_mf2.csv "
             "--sampler meanflow --steps 2",

@@ -56,9 +56,9 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from paper_repro.core import checkpoint as ckpts
+from paper_repro.core import commands, data, losses, progress, provenance, rng
 from paper_repro.core import config as cfgs
-from paper_repro.core import losses, progress, provenance, rng
-from paper_repro.core.config import SamplingConfig, TrainConfig
+from paper_repro.core.config import TASK_NAMES, SamplingConfig, TrainConfig
 from paper_repro.core.data import SequenceDataset, gather_windows, load_splits, validation_batch
 from paper_repro.core.encoders import is_feature_map_key, is_image_key
 from paper_repro.core.io import atomic_write, sha256_file
@@ -346,18 +346,14 @@ def _log_window(cfg: TrainConfig, done: int, window: list, lr: float, world: int
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro train``."""
-    from paper_repro import cli
-    from paper_repro.core import data
-    from paper_repro.robot.demos import TASK_NAMES
-
     p = subparsers.add_parser(
-        "train", help=cli.COMMANDS["train"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
-            cli.summary(__doc__), "Writes a run directory (metrics.csv, run.json, "
+        "train", help=commands.COMMANDS["train"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
+            commands.summary(__doc__), "Writes a run directory (metrics.csv, run.json, "
             "checkpoints/, policy/); rerunning the same command resumes a killed run or "
             "returns the finished one. Flags override the preset; --set overrides any field "
             "('paper-repro config --list train' lists them)."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro train --dataset data/lift.hdf5 --objective meanflow \\\n"
             "    --out runs/lift/meanflow/0",
             "paper-repro train --dataset data/lift.hdf5 --objective ddpm --preset smoke \\\n"
@@ -393,7 +389,6 @@ def main(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise ValueError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
-    from paper_repro.core import data
 
     task = data.task_name(args.task) if args.task else None
     if task is None and args.dataset and Path(args.dataset).is_file():

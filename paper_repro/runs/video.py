@@ -28,7 +28,7 @@ this 2-core CPU: rendering with the overlay 0.11-0.53 s an episode; GIF 0.05-0.1
 inline in a README, a notebook and a browser; MP4 is 10-20x smaller for many episodes. The
 gallery uses 96 px and every 3rd step (62-295 kB a task).
 
-The policy path is built on ``evaluate.rollout_batch``'s ``on_step`` hook, so a video shows
+The policy path is built on ``rollout.rollout_batch``'s ``on_step`` hook, so a video shows
 exactly an evaluated episode.
 """
 
@@ -40,7 +40,17 @@ import json
 import os
 from pathlib import Path
 
+import mujoco
 import numpy as np
+import torch
+from PIL import Image, ImageDraw
+
+from paper_repro.core import provenance, rng
+from paper_repro.core.data import is_image_key
+from paper_repro.core.io import atomic_write
+from paper_repro.robot import envs
+from paper_repro.robot.envs import CONTROL_HZ
+from paper_repro.runs.rollout import rollout_batch
 
 BAR = 16  # px, the text bar above the cameras
 FORMATS = ("gif", "mp4")
@@ -67,8 +77,6 @@ def _format(path: Path) -> str:
 def overlay(image: np.ndarray, text: str, success: bool) -> np.ndarray:
     """``image`` (H, W, 3) uint8 with a ``BAR`` px bar above it carrying ``text`` (green
     when ``success``): ``(BAR + H, W, 3)`` uint8."""
-    from PIL import Image, ImageDraw
-
     bar = Image.new("RGB", (image.shape[1], BAR), (30, 120, 50) if success else (25, 25, 25))
     ImageDraw.Draw(bar).text((4, 2), text, fill=(255, 255, 255))
     return np.concatenate([np.asarray(bar), image], axis=0)
@@ -86,8 +94,6 @@ class EpisodeVideo:
 
     def __init__(self, env, path: str | os.PathLike, size: int = DEFAULT_SIZE,
                  every: int = DEFAULT_EVERY):
-        import mujoco
-
         _check("size", size, 16, 480)
         _check("every", every, 1, 1000)
         self.env, self.path, self.size, self.every = env, Path(path), size, every
@@ -108,7 +114,6 @@ class EpisodeVideo:
         for cam in self.env.cameras:
             self._renderer.update_scene(self.env.data, camera=cam)
             views.append(self._renderer.render())
-        from paper_repro.robot.envs import CONTROL_HZ
 
         text = (f"step {step}  t={step / CONTROL_HZ:.2f}s" + ("  success" if self.success else "")
                 + f"  {self.env.name}")  # the task name last: narrow frames cut it first
@@ -125,8 +130,6 @@ class EpisodeVideo:
 
     @property
     def fps(self) -> float:
-        from paper_repro.robot.envs import CONTROL_HZ
-
         return CONTROL_HZ / self.every
 
 
@@ -143,8 +146,6 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float) -
     if len({f.shape for f in frames}) != 1 or frames[0].dtype != np.uint8:
         raise ValueError("frames must be uint8 arrays of one shape (H, W, 3)")
     if fmt == "gif":
-        from paper_repro.core.io import atomic_write
-
         return atomic_write(path, gif_bytes(frames, fps))
     return _write_mp4(path, frames, fps)
 
@@ -152,8 +153,6 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float) -
 def gif_bytes(frames: list[np.ndarray], fps: float) -> bytes:
     """An endlessly looping GIF of ``frames`` with one palette (``GIF_COLORS`` colours,
     median cut on a few sampled frames and the last, no dither): byte-stable for the same frames."""
-    from PIL import Image
-
     sample = [*frames[:: max(1, len(frames) // 8)][:8], frames[-1]]  # last: the success bar
     palette = Image.fromarray(np.concatenate(sample, axis=0)).quantize(
         GIF_COLORS, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
@@ -192,7 +191,7 @@ def _write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> Path:
 
 
 class BatchVideos:
-    """``on_step`` hook of ``evaluate.rollout_batch`` that films some episodes of a batch.
+    """``on_step`` hook of ``rollout.rollout_batch`` that films some episodes of a batch.
 
     Args:
         environments: the batch's environments (as passed to ``rollout_batch``).
@@ -230,11 +229,6 @@ def record_policy(policy, cfg, out_dir: str | os.PathLike, videos: int | None = 
     (``config.EvalConfig``) of ``policy``: the same batches, seeds and noise as
     ``evaluate.evaluate``, so the videos show the evaluated episodes. Writes
     ``<out_dir>/episode_<i>.<fmt>`` and ``<out_dir>/videos.json``; returns the per-video info."""
-    from paper_repro.core import rng
-    from paper_repro.core.data import is_image_key
-    from paper_repro.robot import envs
-    from paper_repro.runs.evaluate import rollout_batch
-
     videos = cfg.episodes if videos is None else videos
     _check("videos", videos, 1, cfg.episodes)
     sampling = policy.resolve(cfg.sampling)
@@ -266,8 +260,6 @@ def record_policy(policy, cfg, out_dir: str | os.PathLike, videos: int | None = 
 def _batch_envs(environments: list, n: int, cfg, obs: str) -> list:
     """``n`` environments: the filmed ones first (``environments``), then fresh ones for the
     rest of the batch (they must be stepped too: the batch's noise depends on its size)."""
-    from paper_repro.robot import envs
-
     while len(environments) < n:
         environments.append(envs.make(cfg.task, obs=obs, **cfg.knobs))
     return environments[:n]
@@ -275,9 +267,6 @@ def _batch_envs(environments: list, n: int, cfg, obs: str) -> list:
 
 def write_index(out_dir: str | os.PathLike, info: list[dict], **extra) -> Path:
     """``<out_dir>/videos.json``: one entry per video plus the provenance."""
-    from paper_repro.core import provenance
-    from paper_repro.core.io import atomic_write
-
     meta = provenance.collect(**extra)
     body = {"videos": info, "provenance": meta}
     return atomic_write(Path(out_dir) / "videos.json",
@@ -291,14 +280,6 @@ def record_episode(policy, task: str, seed: int, path: str | os.PathLike, sampli
     ``torch.Generator().manual_seed(seed)``, one environment, ``sampling`` or the policy's):
     the episode a rerun recording of the same seed shows. Writes ``path`` and its provenance
     ``<path>.json``; returns ``EpisodeVideo.close()``'s info plus ``task`` and ``seed``."""
-    import torch
-
-    from paper_repro.core import provenance
-    from paper_repro.core.data import is_image_key
-    from paper_repro.core.io import atomic_write
-    from paper_repro.robot import envs
-    from paper_repro.runs.evaluate import rollout_batch
-
     obs = "image" if any(map(is_image_key, policy.obs_shapes)) else "low_dim"
     env = envs.make(task, obs=obs, **knobs)
     try:
@@ -324,8 +305,6 @@ def record_expert(task: str, path: str | os.PathLike, seed: int = 0, size: int =
     """Film one scripted-expert episode of ``task`` (episode seed ``seed``, expert seed
     ``[seed, 1]`` as in the demonstrations) to ``path``; returns ``EpisodeVideo.close()``'s
     info plus ``task`` and ``seed``."""
-    from paper_repro.robot import envs
-
     env = envs.make(task, **knobs)
     try:
         video = EpisodeVideo(env, path, size, every)
@@ -346,10 +325,6 @@ def gallery(out_dir: str | os.PathLike, tasks=None, seed: int = 0, size: int = 9
             every: int = 3) -> list[dict]:
     """One scripted-expert GIF per task (``<out_dir>/<task>.gif`` + ``<task>.json``
     provenance sidecar): the README's gallery. Defaults keep each file under ~500 KB."""
-    from paper_repro.core import provenance
-    from paper_repro.core.io import atomic_write
-    from paper_repro.robot import envs
-
     out = []
     for task in tasks or envs.TASKS:
         path = Path(out_dir) / f"{task}.gif"

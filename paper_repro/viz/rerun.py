@@ -50,7 +50,17 @@ import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
+import h5py
 import numpy as np
+import torch
+
+from paper_repro.core import commands, samplers
+from paper_repro.core.config import TASK_NAMES, SamplingConfig
+from paper_repro.core.data import _read_demo
+from paper_repro.core.policy import Policy
+from paper_repro.robot import envs
+from paper_repro.runs.evaluate import resolve_policy
+from paper_repro.runs.rollout import rollout_batch
 
 APPLICATION_ID = "paper_repro"
 TIMELINE = "step"
@@ -195,7 +205,7 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     """Run one episode of ``policy`` on ``task`` and save a rerun recording to ``out``.
 
     The environment renders every camera (``obs="image"``) whatever the policy observes. The
-    episode is ``evaluate.rollout_batch`` on one environment; every chunk prediction is timed
+    episode is ``rollout.rollout_batch`` on one environment; every chunk prediction is timed
     and its intermediate sampler states go to ``world/chunk/<stage>`` (see the module
     docstring).
 
@@ -216,11 +226,6 @@ def record_rollout(policy, task: str, seed: int, out: str | os.PathLike, *,
     Raises:
         ValueError: bad arguments, or a policy that does not fit the task.
     """
-    import torch
-
-    from paper_repro.robot import envs
-    from paper_repro.runs.evaluate import rollout_batch
-
     rr, rrb = _import_rerun()
     _check_int("seed", seed, 0)
     if max_steps is not None:
@@ -315,10 +320,6 @@ def record_dataset_episode(path: str | os.PathLike, episode: int,
     Raises:
         FileNotFoundError: no such file; ValueError: not HDF5, or no such demo.
     """
-    import h5py
-
-    from paper_repro.core.data import _read_demo
-
     rr, rrb = _import_rerun()
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -355,17 +356,13 @@ def record_dataset_episode(path: str | os.PathLike, episode: int,
 
 def add_parser(subparsers) -> None:
     """Register ``paper-repro viz-rollout`` and ``paper-repro viz-dataset``."""
-    from paper_repro import cli
-    from paper_repro.core import samplers
-    from paper_repro.robot.demos import TASK_NAMES
-
     p = subparsers.add_parser(
-        "viz-rollout", help=cli.COMMANDS["viz-rollout"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(
+        "viz-rollout", help=commands.COMMANDS["viz-rollout"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(
             record_rollout.__doc__.splitlines()[0], "The recording shows every camera, the "
             "end-effector and object paths in 3D, actions, gripper, success and latency, and "
             "each predicted chunk's sampler stages (HybridFlow: x_coarse, z_refine, x_final)."),
-        epilog=cli.examples(
+        epilog=commands.examples(
             "paper-repro viz-rollout --policy runs/lift/meanflow/0 --out lift.rrd",
             "paper-repro viz-rollout --policy runs/lift/ddpm/0/policy --task lift "
             "--sampler ddim --steps 16 \\\n    --seed 3 --out lift_dp.rrd",
@@ -387,9 +384,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
     p.set_defaults(func=_main_rollout, out_kind="file")
     p = subparsers.add_parser(
-        "viz-dataset", help=cli.COMMANDS["viz-dataset"][1], formatter_class=cli.FORMATTER,
-        description=cli.describe(record_dataset_episode.__doc__.splitlines()[0]),
-        epilog=cli.examples(
+        "viz-dataset", help=commands.COMMANDS["viz-dataset"][1], formatter_class=commands.FORMATTER,
+        description=commands.describe(record_dataset_episode.__doc__.splitlines()[0]),
+        epilog=commands.examples(
             "paper-repro viz-dataset --dataset data/lift.hdf5 --episode 0 --out demo0.rrd",
             "rerun demo0.rrd"))
     p.add_argument("--dataset", required=True, help="robomimic-layout .hdf5 file")
@@ -399,10 +396,6 @@ def add_parser(subparsers) -> None:
 
 
 def _main_rollout(args: argparse.Namespace) -> int:
-    from paper_repro.core.config import SamplingConfig
-    from paper_repro.core.policy import Policy
-    from paper_repro.runs.evaluate import resolve_policy
-
     policy_dir, task = resolve_policy(args.policy, args.task)  # run or policy directory
     policy = Policy.load(policy_dir, device=args.device)
     own = policy.sampling  # flags override the policy's saved sampling, field by field

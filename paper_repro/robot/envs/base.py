@@ -98,7 +98,7 @@ class ManipulationEnv(dm_env.Environment):
         self.knobs = self.Knobs(**knobs)
         self.obs_mode = obs
         # False: the next observations carry black camera frames instead of renders (rollouts
-        # render only the frames the policy reads: ``evaluate.rollout_batch``)
+        # render only the frames the policy reads: ``rollout.rollout_batch``)
         self.render_images = True
         self.seed = seed
         self._rng = np.random.default_rng(seed)

@@ -18,8 +18,13 @@ import os
 from collections.abc import Callable
 
 import dm_env
+import matplotlib
 import mujoco
 import numpy as np
+from matplotlib import pyplot as plt
+
+from paper_repro.robot import envs
+from paper_repro.robot.envs.base import CONTROL_HZ
 
 FRAME_SIZE = 240  # px, square filmstrip frames (the policy cameras are 84 px)
 MISSING_GREY = 128  # value of the frames of phases that were never reached
@@ -45,8 +50,6 @@ def capture(env, policy: Callable[[dm_env.TimeStep], np.ndarray] | None = None, 
     Raises:
         TypeError: ``env`` has no phases; ValueError: bad ``size`` or ``camera``.
     """
-    from paper_repro.robot import envs
-
     phases = getattr(env, "PHASES", None)
     if phases is None or not callable(getattr(env, "phase", None)):
         raise TypeError(f"task {env.name!r} has no phases; filmstrips need PHASES and phase() "
@@ -97,12 +100,7 @@ def filmstrip(env, policy: Callable[[dm_env.TimeStep], np.ndarray] | None = None
 
 def save_png(shot: dict, path: str | os.PathLike) -> None:
     """Write a :func:`capture` result as a titled row of frames to ``path`` (PNG)."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    from paper_repro.robot.envs.base import CONTROL_HZ
 
     n = len(shot["phases"])
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.5), squeeze=False)
