@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from paper_repro.core import losses, nets, samplers
 from paper_repro.core.config import SamplingConfig
 from paper_repro.core.encoders import KeypointNet, KeypointNetConfig
-from paper_repro.core.policy import Policy
+from paper_repro.core.policy import Policy, runs_no_hooks
 from paper_repro.robot import features
 
 H, DA, COND = 8, 3, 5
@@ -210,6 +210,28 @@ def test_policy_lowdim_mlp_encoder_and_hooks_take_the_reference_path():
     finally:
         handle.remove()
     assert calls == [(2, policy.encoder.cond_dim)]
+
+
+def test_runs_no_hooks_sees_every_forward_hook_registered_through_the_public_api():
+    """``policy.runs_no_hooks``, the one reader of torch's hook dictionaries, against each
+    public registration (module and global, hook and pre-hook); with a global hook the
+    encoder runs through ``forward`` (the hook is called) and the chunk is the same."""
+    policy = small_policy("meanflow")
+    obs, module = raw_obs(2), torch.nn.modules.module
+    ref = reference_chunk(policy, obs, None, 0)
+    assert runs_no_hooks(policy.encoder)
+    registrations = [policy.encoder.register_forward_hook, policy.encoder.register_forward_pre_hook,
+                     module.register_module_forward_hook, module.register_module_forward_pre_hook]
+    for register in registrations:
+        calls = []
+        handle = register(lambda m, *args, seen=calls: seen.append(type(m).__name__))
+        try:
+            assert not runs_no_hooks(policy.encoder)
+            got = policy.predict_action_chunk(obs, None, torch.Generator().manual_seed(0))
+        finally:
+            handle.remove()
+        assert runs_no_hooks(policy.encoder) and torch.equal(got, ref)
+        assert "LowDimEncoder" in calls, register
 
 
 def test_policy_follows_changes_of_its_normalizer():

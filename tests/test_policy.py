@@ -447,7 +447,7 @@ def test_corrupted_and_mismatched_checkpoints(tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         Policy.load(tmp_path)
     config.write_text(json.dumps({"format": "something else"}))
-    with pytest.raises(ValueError, match="not a paper_repro.core.policy"):
+    with pytest.raises(ValueError, match="not a paper_repro.policy"):
         Policy.load(tmp_path)
     weights.unlink()
     with pytest.raises(FileNotFoundError, match="model.safetensors"):

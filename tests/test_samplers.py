@@ -324,6 +324,35 @@ def test_private_sample_still_checks_steps_alpha_and_refine():
             samplers._sample("dpm", _net, z1, None, 3, 0.2, "reflow", False)
 
 
+def test_sample_and_private_sample_dispatch_through_the_registry_alone(monkeypatch):
+    """A sampler added to ``SAMPLERS`` runs with no code naming it: its core (``_sample``) or
+    its function (``sample``, and ``_sample`` when it has no core), given the arguments its
+    spec takes; the registry's own cores are the ones ``_sample`` runs."""
+    calls = []
+
+    def fn(name):
+        return lambda net, z1, cond, **kw: calls.append((name, kw)) or z1 + 1
+
+    monkeypatch.setitem(samplers.SAMPLERS, "jump", samplers.SamplerSpec(
+        fn("jump"), lambda k: 2, 2, takes_steps=False, core=fn("jump core")))
+    monkeypatch.setitem(samplers.SAMPLERS, "walk", samplers.SamplerSpec(fn("walk"), lambda k: k, 3))
+    z1 = torch.zeros(2, 4, 2)
+    assert torch.equal(samplers._sample("jump", _net, z1, None, None, 0.3, "meanflow", True),
+                       z1 + 1)
+    samplers.sample("jump", _net, z1, None, 7, 0.3, "meanflow")
+    samplers._sample("walk", _net, z1, None, None, 0.3, "meanflow", False)
+    samplers.sample("walk", _net, z1, None, 5)
+    assert calls == [
+        ("jump core", {"alpha": 0.3, "refine": "meanflow", "return_intermediates": True}),
+        ("jump", {"alpha": 0.3, "refine": "meanflow", "return_intermediates": False}),
+        ("walk", {"steps": 3, "return_intermediates": False}),
+        ("walk", {"steps": 5, "return_intermediates": False})]
+    cores = {name: s.core for name, s in samplers.SAMPLERS.items()}
+    assert cores["hybridflow"] is samplers._hybridflow and cores["ddim"] is samplers._ddim
+    assert all(cores[name] is not None for name in ("meanflow", "meanflow_printed", "euler",
+                                                    "shortcut"))
+
+
 def test_all_finite_is_exact():
     assert samplers.all_finite(torch.randn(5, 3)) and samplers.all_finite(torch.zeros(0))
     big = torch.full((4,), 3e38)  # finite values whose sum overflows

@@ -326,9 +326,7 @@ class Policy(nn.Module):
             y = (xs[0] if len(xs) == 1 else torch.cat(xs, dim=-1)) * scale + offset
             if not samplers.all_finite(y):
                 self._raise_non_finite(obs, lowdim, widths, y)
-            if fused and not (encoder._forward_hooks or encoder._forward_pre_hooks
-                              or nn.modules.module._global_forward_hooks
-                              or nn.modules.module._global_forward_pre_hooks):
+            if fused and runs_no_hooks(encoder):
                 return encoder.encode_concat(y)  # what forward computes from the parts
             start = 0
             for k, width in zip(lowdim, widths, strict=True):
@@ -356,8 +354,7 @@ class Policy(nn.Module):
 
     def reset(self) -> None:
         """Forget the observation history and the action queue (call at episode start)."""
-        self._history: dict[str, list[torch.Tensor]] | None = None  # see select_action
-        self._queue: np.ndarray | None = None  # (N, actions left, Da) of the current chunk
+        self._horizon = _Horizon()
 
     def select_action(self, obs: Mapping, generator: torch.Generator | None = None,
                       sampling: SamplingConfig | None = None,
@@ -386,27 +383,27 @@ class Policy(nn.Module):
                 np.asarray(obs[k])[None]) for k in self.obs_shapes if k in obs}
         current, n = self._check_obs(obs, None)
         # per key the last n_obs_steps observations, oldest first, as copies (callers may reuse
-        # their buffers); stacked into (N, To, ...) only when a chunk is predicted. Plain
-        # attributes, written past nn.Module.__setattr__ (~6 us a call).
-        history, state = self._history, self.__dict__
+        # their buffers); stacked into (N, To, ...) only when a chunk is predicted
+        state = self._horizon
+        history = state.history
         if history is None:  # the first observation, repeated
-            state["_history"] = {k: [v.clone()] * self.n_obs_steps for k, v in current.items()}
+            state.history = {k: [v.clone()] * self.n_obs_steps for k, v in current.items()}
         elif (n_history := history[first][-1].shape[0]) != n:
             raise ValueError(
                 f"obs has {n} environments but the history has {n_history}; call reset() first"
             )
         else:
-            state["_history"] = {k: [*h[1:], current[k].clone()] for k, h in history.items()}
+            state.history = {k: [*h[1:], current[k].clone()] for k, h in history.items()}
         states = None
-        if self._queue is None or self._queue.shape[1] == 0:
-            window = {k: torch.stack(h, dim=1) for k, h in self._history.items()}
+        if state.queue is None or state.queue.shape[1] == 0:
+            window = {k: torch.stack(h, dim=1) for k, h in state.history.items()}
             chunk = self.predict_action_chunk(window, sampling, generator, return_intermediates)
             if return_intermediates:
                 chunk, states = chunk
             start = self.n_obs_steps - 1  # the executed actions, to the host once per chunk
-            state["_queue"] = chunk[:, start : start + self.n_action_steps].cpu().numpy()
-        queue = self._queue
-        action, state["_queue"] = queue[:, 0].astype(np.float32), queue[:, 1:]  # a copy
+            state.queue = chunk[:, start : start + self.n_action_steps].cpu().numpy()
+        queue = state.queue
+        action, state.queue = queue[:, 0].astype(np.float32), queue[:, 1:]  # a copy
         action = action if batched else action[0]
         return (action, states) if return_intermediates else action
 
@@ -464,6 +461,35 @@ class Policy(nn.Module):
                         device: str | torch.device = "cpu") -> Policy:
         """LeRobot's name of ``load``; a training run folder works too (its ``policy/``)."""
         return cls.load(checkpoint.find_policy_dir(directory), device)
+
+
+@dataclasses.dataclass
+class _Horizon:
+    """``select_action``'s receding-horizon state between calls: ``history``, per key the
+    last ``To`` observations ``(N, ...)``, oldest first; ``queue``, the actions left of the
+    current chunk, ``(N, left, Da)``. A plain object, so that its updates at every control
+    step skip ``nn.Module.__setattr__`` (~6 us a call)."""
+
+    history: dict[str, list[torch.Tensor]] | None = None
+    queue: np.ndarray | None = None
+
+
+def runs_no_hooks(module: nn.Module) -> bool:
+    """Whether calling ``module`` runs no forward hook: none registered on it
+    (``register_forward_hook``, ``register_forward_pre_hook``) and none registered for every
+    module (``torch.nn.modules.module.register_module_forward_hook``, ``..._pre_hook``).
+
+    Then nobody can tell ``module(x)`` from computing its output directly, which
+    ``Policy._encode`` does for a plain ``LowDimEncoder`` (``encode_concat`` of the fused
+    normalised keys: ``forward``'s result bit for bit, without splitting and re-joining).
+    torch has no public query for registered hooks, so this reads its hook dictionaries:
+    ``module._forward_hooks``, ``module._forward_pre_hooks`` and
+    ``torch.nn.modules.module._global_forward_hooks`` / ``_global_forward_pre_hooks``. It is
+    the package's one use of torch internals; ``tests/test_perf_equivalence.py`` holds it to
+    hooks registered through the public API."""
+    return not (module._forward_hooks or module._forward_pre_hooks
+                or nn.modules.module._global_forward_hooks
+                or nn.modules.module._global_forward_pre_hooks)
 
 
 @functools.lru_cache(maxsize=256)

@@ -30,17 +30,18 @@ ordered dict ``label -> z`` of the intermediate states (HybridFlow's ``x_coarse`
 
 ``SAMPLERS`` maps names to ``SamplerSpec``s (function, NFE, default steps, the step rule);
 ``sample(name, ...)`` is the validated entry point. Each public sampler checks ``z1`` and
-``cond`` (types, shapes, finiteness), then runs its private core (``_hybridflow``, ...);
-``_sample`` runs the cores directly for ``Policy``, which draws ``z1`` itself and computes
-``cond`` from observations it has validated (the step rule, ``alpha`` and ``refine`` are
-still checked there, and a non-finite output still raises ``FloatingPointError``). Which
-samplers fit which training objective is the objective's business:
+``cond`` (types, shapes, finiteness), then runs its private core (``_hybridflow``, ...,
+``SamplerSpec.core``); ``_sample`` runs the cores directly for ``Policy``, which draws
+``z1`` itself and computes ``cond`` from observations it has validated (the step rule,
+``alpha`` and ``refine`` are still checked there, and a non-finite output still raises
+``FloatingPointError``). Which samplers fit which training objective is the objective's business:
 ``losses.OBJECTIVES[name].samplers``.
 
 To add a sampler: write the function here (imitate ``euler``: the public function checks
-its inputs, its private core, listed in ``_CORES``, does the work; without a core ``_sample``
-falls back to the public function), add its ``SamplerSpec`` to ``SAMPLERS``, and list it in
-the ``samplers`` of the objectives whose networks it fits.
+its inputs, its private core does the work; without a core ``_sample`` runs the public
+function), add its ``SamplerSpec`` (function, core, ...) to ``SAMPLERS``, and list it in the
+``samplers`` of the objectives whose networks it fits. ``sample`` and ``_sample`` dispatch
+through the registry alone, with no sampler named in their code.
 """
 
 from __future__ import annotations
@@ -262,7 +263,7 @@ def ddim(net, z1, cond=None, steps: int = 16, clip_sample: bool = True,
     return _ddim(net, z1, cond, steps, clip_sample, return_intermediates)
 
 
-def _ddim(net, z1, cond, steps, clip_sample, return_intermediates):
+def _ddim(net, z1, cond, steps, clip_sample=True, return_intermediates=False):
     steps = SAMPLERS["ddim"].check_steps(steps)
     abar = _abar()
     ratio = DDPM_TRAIN_STEPS // steps
@@ -294,6 +295,8 @@ class SamplerSpec:
         power_of_two: whether the step count must be a power of two (shortcut's dyadic grid).
         ablation: a variant kept to test a claim (the paper's printed equations), left out
             of the latency benchmark.
+        core: ``fn`` without the checks of ``z1`` and ``cond``, taking the same keywords
+            (``_sample`` runs it; ``None``: ``_sample`` runs ``fn``).
     """
 
     fn: Callable
@@ -303,6 +306,17 @@ class SamplerSpec:
     max_steps: int | None = None
     power_of_two: bool = False
     ablation: bool = False
+    core: Callable | None = None
+
+    def run(self, fn: Callable, net, z1, cond, steps: int | None, alpha: float, refine: str,
+            return_intermediates: bool):
+        """``fn`` (``self.fn`` or ``self.core``) with the arguments this sampler takes:
+        ``steps`` (``None``: the default) or, without steps, ``alpha`` and ``refine``."""
+        if not self.takes_steps:
+            return fn(net, z1, cond, alpha=alpha, refine=refine,
+                      return_intermediates=return_intermediates)
+        return fn(net, z1, cond, steps=self.default_steps if steps is None else steps,
+                  return_intermediates=return_intermediates)
 
     def allows(self, steps) -> bool:
         """Whether ``steps`` is a valid step count of this sampler."""
@@ -324,13 +338,14 @@ class SamplerSpec:
 
 
 SAMPLERS: dict[str, SamplerSpec] = {
-    "meanflow": SamplerSpec(meanflow, lambda k: k, 1),
-    "meanflow_printed": SamplerSpec(meanflow_printed, lambda k: k, 1, ablation=True),
-    "hybridflow": SamplerSpec(hybridflow, lambda k: 2, 2, takes_steps=False),
-    "euler": SamplerSpec(euler, lambda k: k, 16),
-    "ddim": SamplerSpec(ddim, lambda k: k, 16, max_steps=DDPM_TRAIN_STEPS),
+    "meanflow": SamplerSpec(meanflow, lambda k: k, 1, core=_meanflow),
+    "meanflow_printed": SamplerSpec(meanflow_printed, lambda k: k, 1, ablation=True,
+                                    core=_meanflow_printed),
+    "hybridflow": SamplerSpec(hybridflow, lambda k: 2, 2, takes_steps=False, core=_hybridflow),
+    "euler": SamplerSpec(euler, lambda k: k, 16, core=_euler),
+    "ddim": SamplerSpec(ddim, lambda k: k, 16, max_steps=DDPM_TRAIN_STEPS, core=_ddim),
     "shortcut": SamplerSpec(shortcut, lambda k: k, 4, max_steps=SHORTCUT_MAX_STEPS,
-                            power_of_two=True),
+                            power_of_two=True, core=_shortcut),
 }
 
 
@@ -358,11 +373,7 @@ def sample(name: str, net, z1, cond=None, steps: int | None = None,
     all others. Returns a tensor shaped like ``z1``, or ``(x, states)`` with
     ``return_intermediates`` (see the module docstring)."""
     s = spec(name)
-    if not s.takes_steps:
-        return s.fn(net, z1, cond, alpha=alpha, refine=refine,
-                    return_intermediates=return_intermediates)
-    return s.fn(net, z1, cond, steps=s.default_steps if steps is None else steps,
-                return_intermediates=return_intermediates)
+    return s.run(s.fn, net, z1, cond, steps, alpha, refine, return_intermediates)
 
 
 def _sample(name: str, net, z1, cond, steps: int | None, alpha: float, refine: str,
@@ -371,16 +382,5 @@ def _sample(name: str, net, z1, cond, steps: int | None, alpha: float, refine: s
     ``torch.randn`` draw and ``cond`` its encoder's output on observations it validated, so
     they are not re-checked; the step rule, ``alpha`` and ``refine`` still are, and the
     output's finiteness too."""
-    steps = spec(name).default_steps if steps is None else steps
-    if name == "hybridflow":
-        return _hybridflow(net, z1, cond, alpha, refine, return_intermediates)
-    if name == "ddim":
-        return _ddim(net, z1, cond, steps, True, return_intermediates)
-    core = _CORES.get(name)
-    if core is None:  # a sampler without a private core: its validated entry point
-        return sample(name, net, z1, cond, steps, alpha, refine, return_intermediates)
-    return core(net, z1, cond, steps, return_intermediates)
-
-
-_CORES = {"meanflow": _meanflow, "meanflow_printed": _meanflow_printed, "euler": _euler,
-          "shortcut": _shortcut}
+    s = spec(name)
+    return s.run(s.core or s.fn, net, z1, cond, steps, alpha, refine, return_intermediates)
