@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 PROFILE ?= full
 export MUJOCO_GL ?= egl
 
-.PHONY: install test lint repro lock clean
+.PHONY: install test test-fast lint repro lock clean
 
 install: $(STAMP)
 
@@ -26,6 +26,10 @@ lint: install
 
 test: lint
 	$(BIN)/python -m pytest -q
+
+# everything but the tests marked slow (the notebooks, DDP): under 3 minutes
+test-fast: lint
+	$(BIN)/python -m pytest -q -m "not slow"
 
 # The eval stage first (every run trained, evaluated and validated, WORKERS at a time, one
 # torch thread each; COMMIT=1 commits each finished run's raw files, as the release run

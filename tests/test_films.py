@@ -1,7 +1,6 @@
 """The films of a run: which runs are filmed, made by the eval stage, committed, read back
 on a machine without the weights; the filmstrip file round trip; the training log in raw."""
 
-import dataclasses
 import gzip
 import json
 import os
@@ -17,22 +16,15 @@ from paper_repro.robot import demos, envs
 from paper_repro.robot.envs import filmstrip
 from paper_repro.runs import train
 
-
-def tiny(**changes) -> profiles.ReproProfile:
-    """lift only, MeanFlow and DDPM (the two filmed objectives), a few steps."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
-                  objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5",
-                                   "ckpt_every=5", "val_windows=16"),
-                  eval_episodes=3, eval_batch=2, step_counts=(2, 16), alphas=(0.15,),
-                  success_alphas=(0.15,), success_tasks=())
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+@pytest.fixture
+def tiny(tiny):
+    """lift's two filmed objectives, MeanFlow and DDPM, 3 episodes, step counts 2 and 16."""
+    return lambda **changes: tiny(**dict(objectives=("meanflow", "ddpm"), eval_episodes=3,
+                                         step_counts=(2, 16), alphas=(0.15,),
+                                         success_tasks=()) | changes)
 
 
 def test_the_films_of_each_run():
@@ -57,7 +49,7 @@ def test_the_films_of_each_run():
         repro.ensure_film(full, "lift", "meanflow", 0, "nope")
 
 
-def test_bad_film_requests_and_profiles_raise():
+def test_bad_film_requests_and_profiles_raise(tiny):
     with pytest.raises(ValueError, match="kind must be one of"):
         films.Film("x", "movie", "hybridflow", 2)
     with pytest.raises(ValueError, match="batch must be"):
@@ -83,7 +75,7 @@ def test_a_strip_round_trips_losslessly(tmp_path):
         list(shot["phases"]), shot["steps"], shot["success"])
 
 
-def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(monkeypatch):
+def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(monkeypatch, tiny):
     p = tiny()
     pipeline.run_stage(p, "eval", progress=False)
     logs = {o: pd.read_csv(cache.run_dir(p, "lift", o, 0) / "metrics.csv")
@@ -118,7 +110,7 @@ def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(
             p, "lift", objective, 0, raw.FILMS) / name
 
 
-def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsys):
+def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsys, tiny):
     p = tiny(objectives=("meanflow",))
     pipeline.run_stage(p, "eval", progress=False)
     cached = films.film_dir(p, "lift", "meanflow", 0, "lift_hybridflow2")
@@ -132,7 +124,7 @@ def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsy
     assert films.weights_of(cached) == record["weights_sha256"]  # filmed again
 
 
-def test_sigterm_records_the_interrupted_phase(monkeypatch):
+def test_sigterm_records_the_interrupted_phase(monkeypatch, tiny):
     p = tiny()
 
     def killed(*args, **kwargs):

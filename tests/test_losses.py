@@ -1,5 +1,6 @@
 """Objectives: exact JVP, the MeanFlow target against the oracle, training, DDP gradients."""
 
+import math
 import os
 import socket
 
@@ -129,12 +130,39 @@ def test_each_objective_trains_on_2d_toy(name):
 
 
 def test_shortcut_self_consistency_target_by_hand():
-    # with bootstrap_frac = 1 every row is a bootstrap row: check the target for one row
+    """Every row a bootstrap row (``bootstrap_frac = 1``), the loss rebuilt row by row from
+    the same draws (noise, level ``j``, grid cell): ``d = 2^-j``, ``t = d (cell + 1)``,
+    ``h = d / 2``, two half steps ``u1 = u(z, t - h, t)``, ``z' = z - h u1``,
+    ``u2 = u(z', t - d, t - h)`` (at the smallest ``d = 1 / max_steps`` the instantaneous
+    ``u(z, t, t)`` and ``u(z', t - h, t - h)``), target ``(u1 + u2) / 2`` for the big step
+    ``u(z, t - d, t)``."""
     net = small_mlp()
-    x = torch.randn(4, 4, 2, dtype=torch.float64)
+    x = torch.randn(6, 4, 2, dtype=torch.float64)
     loss, m = losses.shortcut_loss(net, x, None, bootstrap_frac=1.0, max_steps=4,
-                                   generator=torch.Generator().manual_seed(0))
-    assert torch.isfinite(loss) and m["self_consistency"] == pytest.approx(m["loss"])
+                                   generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)  # the loss's draws, in its order
+    e = torch.randn(x.shape, generator=g)
+    levels = torch.randint(0, 3, (6,), generator=g).tolist()
+    cells = torch.rand(6, generator=g).tolist()
+    assert {0, 2} <= set(levels)  # the biggest step and the smallest, instantaneous one
+
+    def u(z, r, t):
+        return net(z[None], torch.tensor([r], dtype=x.dtype), torch.tensor([t], dtype=x.dtype),
+                   None)[0]
+
+    errors = []
+    with torch.no_grad():
+        for i, (j, cell) in enumerate(zip(levels, cells, strict=True)):
+            d = 2.0 ** -j
+            t = d * (math.floor(cell * 2 ** j) + 1)
+            h = d / 2
+            z = (1 - t) * x[i] + t * e[i]
+            first = u(z, t if j == 2 else t - h, t)
+            second = u(z - h * first, t - h if j == 2 else t - d, t - h)
+            errors.append(((u(z, t - d, t) - (first + second) / 2) ** 2).mean().item())
+    assert loss.item() == pytest.approx(sum(errors) / 6, rel=1e-12)
+    assert m["self_consistency"] == pytest.approx(loss.item(), rel=1e-12)
+    assert math.isnan(m["mse"])  # no flow-matching row
 
 
 # ------------------------------------------------------------------------------- registry
@@ -244,6 +272,7 @@ def _ddp_worker(rank, world, port, x, t, r, e, out_dir):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_meanflow_ddp_gradients_match_single_process(tmp_path):
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(8, 4, 2, generator=gen)

@@ -1,6 +1,5 @@
 """The committed raw evidence: export, restore, resume without retraining, damage detected."""
 
-import dataclasses
 import gzip
 import io
 import shutil
@@ -8,7 +7,7 @@ import shutil
 import pandas as pd
 import pytest
 
-from paper_repro.experiments import cache, pipeline, profiles, raw, repro
+from paper_repro.experiments import cache, pipeline, raw, repro
 from paper_repro.robot import demos
 from paper_repro.runs import train
 
@@ -16,21 +15,14 @@ POINT = ("lift", "meanflow", "hybridflow", 2)
 CONDITION = dict(condition="short", knobs={"time_limit": 2.0}, episodes=3)
 
 
-def tiny(**changes) -> profiles.ReproProfile:
-    """One task, MeanFlow only, a few steps (as test_repro's ``tiny``)."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(), objectives=("meanflow",),
-                  seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5",
-                                   "ckpt_every=5", "val_windows=16"),
-                  eval_episodes=2, eval_batch=2, step_counts=(1,), alphas=(0.1, 0.15),
-                  success_alphas=(0.15,), success_tasks=())
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+@pytest.fixture
+def tiny(tiny):
+    """MeanFlow only, step count 1, no success-rate ablation."""
+    return lambda **changes: tiny(**dict(objectives=("meanflow",), step_counts=(1,),
+                                         success_tasks=()) | changes)
 
 
 def _forbid_training(monkeypatch):
@@ -58,7 +50,7 @@ def _raw_frame(path) -> pd.DataFrame:
     return pd.read_csv(path, dtype=str, keep_default_na=False)
 
 
-def test_export_wipe_restore_and_resume_without_training(monkeypatch):
+def test_export_wipe_restore_and_resume_without_training(monkeypatch, tiny):
     p = tiny()
     before = _artefacts(p)
     files = raw.export_run(p, "lift", "meanflow", 0)
@@ -95,7 +87,7 @@ def test_export_wipe_restore_and_resume_without_training(monkeypatch):
     pd.testing.assert_frame_equal(pd.read_csv(path), before[path], check_exact=True)
 
 
-def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch):
+def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch, tiny):
     p = tiny()
     _artefacts(p)
     raw.export_run(p, "lift", "meanflow", 0)
@@ -122,7 +114,7 @@ def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch):
     assert sorted(df["alpha"]) == [0.15, 0.3] and calls[-1] == 2
 
 
-def test_another_training_config_is_never_used(monkeypatch):
+def test_another_training_config_is_never_used(monkeypatch, tiny):
     p = tiny()
     repro.ensure_eval(p, *POINT)
     raw.export_run(p, "lift", "meanflow", 0)
@@ -151,7 +143,7 @@ def _rewrite(path, edit) -> None:
     ("weights", "mixes the weights"),
     ("path", "is not a CSV of this run"),
 ])
-def test_damaged_raw_files_raise(damage, match):
+def test_damaged_raw_files_raise(damage, match, tiny):
     p = tiny()
     repro.ensure_eval(p, *POINT)
     repro.ensure_eval(p, *POINT, **CONDITION)
@@ -171,7 +163,7 @@ def test_damaged_raw_files_raise(damage, match):
     assert not cache.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
 
 
-def test_export_is_byte_deterministic_and_survives_a_round_trip():
+def test_export_is_byte_deterministic_and_survives_a_round_trip(tiny):
     p = tiny()
     _artefacts(p)
     files = raw.export_run(p, "lift", "meanflow", 0)[:2]
@@ -184,7 +176,7 @@ def test_export_is_byte_deterministic_and_survives_a_round_trip():
     assert [f.read_bytes() for f in files] == first
 
 
-def test_the_export_stage_writes_every_evaluated_run():
+def test_the_export_stage_writes_every_evaluated_run(tiny):
     p = tiny(objectives=("ddpm", "meanflow"))
     repro.ensure_eval(p, *POINT, **CONDITION)  # a notebook's condition: meanflow only
     assert pipeline.run_stage(p, "export", progress=False).keys() == {"export"}
@@ -196,14 +188,14 @@ def raw_text(path) -> str:
     return gzip.decompress(path.read_bytes()).decode()
 
 
-def test_export_needs_evaluations():
+def test_export_needs_evaluations(tiny):
     p = tiny()
     repro.ensure_final_validation(p, "lift", "meanflow", 0)
     with pytest.raises(FileNotFoundError, match="lift/meanflow/seed0 has no evaluation CSV"):
         raw.export_run(p, "lift", "meanflow", 0)
 
 
-def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch):
+def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch, tiny):
     p = tiny(objectives=("ddpm", "meanflow"))
     pipeline.run_stage(p, "eval", progress=False)
     assert raw.is_done(p, "lift", "ddpm", 0)

@@ -16,22 +16,7 @@ from paper_repro.experiments import cache, pipeline, profiles, raw, repro
 from paper_repro.robot import demos, envs
 from paper_repro.runs import evaluate, train
 
-
-def tiny(**changes) -> profiles.ReproProfile:
-    """One task, two objectives, a few steps: every path of the driver in seconds."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
-                  objectives=("ddpm", "meanflow"), seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
-                                   "val_windows=16"),
-                  eval_episodes=2, eval_batch=2, step_counts=(1, 16), alphas=(0.1, 0.15),
-                  success_alphas=(0.15,), success_tasks=("lift",))
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
-
-
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
 def _forbid(monkeypatch, module, name):
@@ -80,7 +65,7 @@ def test_presets_are_valid_and_fair():
     (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
     (dict(name="no spaces"), "identifier"),
 ])
-def test_bad_profile_raises(changes, match):
+def test_bad_profile_raises(changes, match, tiny):
     with pytest.raises((ValueError, TypeError), match=match):
         tiny(**changes)
 
@@ -101,7 +86,7 @@ def test_real_train_overrides_reach_the_real_tasks_only():
     assert cache.demos_path(other, "fabric_fold") == cache.demos_path(p, "fabric_fold")
 
 
-def test_check_task():
+def test_check_task(tiny):
     p = tiny()
     p.check_task("lift")
     with pytest.raises(ValueError, match="unknown task 'can' for profile 'tiny'; known: lift"):
@@ -112,7 +97,7 @@ def test_check_task():
         repro.eval_points(p, ["can"])
 
 
-def test_the_default_alpha_and_refine_live_in_samplers():
+def test_the_default_alpha_and_refine_live_in_samplers(tiny):
     assert not hasattr(repro, "DEFAULT_ALPHA") and not hasattr(profiles, "DEFAULT_ALPHA")
     hybrid = [pt for pt in repro.eval_points(tiny()) if pt[2] == "hybridflow"]
     assert (samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE) in {(pt[4], pt[5]) for pt in hybrid}
@@ -123,7 +108,7 @@ def test_the_default_alpha_and_refine_live_in_samplers():
                 if pt[1] == objective and pt[2] == sampler} >= set(tiny().step_counts)
 
 
-def test_knobs_change_the_cache_names():
+def test_knobs_change_the_cache_names(tiny):
     p = tiny(knobs={"lift": {"time_limit": 6.0}})
     assert cache.task_dir(p, "lift").startswith("lift-")
     assert cache.task_dir(tiny(), "lift") == "lift"
@@ -131,7 +116,7 @@ def test_knobs_change_the_cache_names():
         p.knobs["lift"]["time_limit"] = 1.0  # frozen all the way down
 
 
-def test_every_stage_caches(monkeypatch):
+def test_every_stage_caches(monkeypatch, tiny):
     p = tiny()
     demo = repro.ensure_demos(p, "lift")
     run = repro.ensure_run(p, "lift", "meanflow", 0)
@@ -148,7 +133,7 @@ def test_every_stage_caches(monkeypatch):
     assert run.relative_to(cache.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
 
 
-def test_alpha_validation_reproduces_the_logged_loss():
+def test_alpha_validation_reproduces_the_logged_loss(tiny):
     p = tiny()
     df = pd.read_csv(repro.ensure_alpha_validation(p, "lift", 0)).set_index("alpha")
     logged = pd.read_csv(cache.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
@@ -156,7 +141,7 @@ def test_alpha_validation_reproduces_the_logged_loss():
                                                      rel=1e-5)
 
 
-def test_recompute_rebuilds_once(monkeypatch):
+def test_recompute_rebuilds_once(monkeypatch, tiny):
     p = tiny()
     repro.ensure_demos(p, "lift")
     calls = []
@@ -171,7 +156,7 @@ def test_recompute_rebuilds_once(monkeypatch):
         repro.ensure_demos(p, "lift", recompute="1")
 
 
-def test_eval_points_and_calibration():
+def test_eval_points_and_calibration(tiny):
     p = tiny()
     points = repro.eval_points(p)
     assert len(points) == len(set(points))
@@ -186,7 +171,7 @@ def test_eval_points_and_calibration():
         pipeline.calibrate(p, ["can"], progress=False)
 
 
-def test_cli_demos_stage(monkeypatch, tmp_path):
+def test_cli_demos_stage(monkeypatch, tmp_path, tiny):
     monkeypatch.setitem(profiles.PROFILES, "smoke", tiny(name="smoke"))
     assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
     assert (tmp_path / "cache" / "smoke" / "demos" / "lift.hdf5").is_file()
@@ -220,7 +205,7 @@ def test_cli_bad_choice_exits_2(argv, capsys):
         capsys.readouterr().err)
 
 
-def test_knobs_reach_demos_and_evaluation(monkeypatch):
+def test_knobs_reach_demos_and_evaluation(monkeypatch, tiny):
     p = tiny(knobs={"lift": {"time_limit": 2.0}})  # 40 control steps
     path = repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     df = pd.read_csv(path)
@@ -230,7 +215,7 @@ def test_knobs_reach_demos_and_evaluation(monkeypatch):
     assert repro.ensure_eval(p, "lift", "ddpm", "ddim", 16) == path
 
 
-def test_with_knobs():
+def test_with_knobs(tiny):
     p = profiles.with_knobs(tiny(), ["lift.time_limit=5", "lift.cube_range=0.05"])
     assert p.knobs_of("lift") == {"time_limit": 5, "cube_range": 0.05}
     for bad in (["lift"], ["lift=3"], [".x=1"]):
@@ -238,7 +223,7 @@ def test_with_knobs():
             profiles.with_knobs(tiny(), bad)
 
 
-def test_final_validation_windows_average_to_the_logged_loss():
+def test_final_validation_windows_average_to_the_logged_loss(tiny):
     p = tiny()
     df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))
     logged = pd.read_csv(cache.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
@@ -249,7 +234,7 @@ def test_final_validation_windows_average_to_the_logged_loss():
     assert df.groupby("column")["window"].nunique().nunique() == 1  # same windows per column
 
 
-def test_alpha_validation_paired_differences():
+def test_alpha_validation_paired_differences(tiny):
     df = pd.read_csv(repro.ensure_alpha_validation(tiny(), "lift", 0))
     best = df.loc[df["val_loss"].idxmin()]
     assert best["minus_best"] == 0 and (df["minus_best"] >= 0).all()
@@ -262,7 +247,7 @@ def test_alpha_validation_paired_differences():
         (df["val_loss"] - best["val_loss"]).to_numpy(), rel=1e-6, abs=1e-9)
 
 
-def test_aggregate_keeps_only_the_profiles_knobs():
+def test_aggregate_keeps_only_the_profiles_knobs(tiny):
     p, attempt = tiny(), tiny(knobs={"lift": {"time_limit": 2.0}})  # same cache root
     repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     repro.ensure_eval(attempt, "lift", "ddpm", "ddim", 16)
@@ -272,7 +257,7 @@ def test_aggregate_keeps_only_the_profiles_knobs():
     assert len(runs) == 1 and list(runs["objective"]) == ["ddpm"]
 
 
-def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
+def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch, tiny):
     p = tiny()
     run = repro.ensure_run(p, "lift", "ddpm", 0)
     record = json.loads((run / "run.json").read_text())
@@ -287,7 +272,7 @@ def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
     assert set(df["column"]) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
 
 
-def test_run_stage_rejects_unknown_stages_and_tasks():
+def test_run_stage_rejects_unknown_stages_and_tasks(tiny):
     assert pipeline.STAGES == ("calibrate", "demos", "pretrain", "features", "train", "eval",
                                "export", "all")
     with pytest.raises(ValueError, match="unknown stage 'nope'"):
@@ -296,7 +281,7 @@ def test_run_stage_rejects_unknown_stages_and_tasks():
         pipeline.run_stage(tiny(), "demos", ["can"])
 
 
-def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
+def test_workers_run_a_stage_in_processes_and_match_one_process(capsys, tiny):
     """``--workers 2``: the eval stage (demos, then one job per run: train, roll out, validate)
     on two spawned processes gives the artefacts a single process gives, one progress line
     per run, seed by seed; the phases' wall times go to results/stage_times."""
@@ -321,7 +306,7 @@ def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
     assert (times["wall_s"] >= 0).all() and times["wall_s"].iloc[1] > 0 and "git_sha" in times
 
 
-def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch):
+def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch, tiny):
     calls = []
     monkeypatch.setattr(provenance, "commit_outputs",
                         lambda paths, message: calls.append(([Path(x) for x in paths], message)))
@@ -337,7 +322,7 @@ def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch):
     assert calls == []
 
 
-def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypatch):
+def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypatch, tiny):
     """Ctrl-C during the second run: the first run's raw files are committed, the phase's
     row (1 of 2 runs finished) is written and committed, and the interrupt propagates."""
     calls = []
@@ -360,7 +345,7 @@ def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypa
     assert raw.is_done(p, "lift", "ddpm", 0) and not raw.is_done(p, "lift", "ddpm", 1)
 
 
-def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs():
+def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs(tiny):
     p = tiny(objectives=("ddpm",), seeds=(0,), step_counts=(1,), alphas=(0.15,))
     pipeline.run_stage(p, "eval", progress=False)
     with h5py.File(cache.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
@@ -385,13 +370,13 @@ def test_run_requests_add_the_named_conditions_of_the_task():
     assert {pt[1] for pt, _ in lift} == {"meanflow"}
 
 
-def test_workers_must_be_positive():
+def test_workers_must_be_positive(tiny):
     with pytest.raises(ValueError, match="workers must be an integer >= 1"):
         pipeline.run_stage(tiny(), "demos", workers=0)
     assert pipeline.default_workers() >= 1
 
 
-def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
+def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table(tiny):
     p = tiny()
     pipeline.calibrate(p, progress=False)
     ev = cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
@@ -408,7 +393,7 @@ def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
     assert fail.loc[fail["mode"] == "success", "count"].item() == cal["successes"].item()
 
 
-def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos():
+def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos(tiny):
     p = profiles.with_train_overrides(tiny(), ["train_steps=7"])
     assert p.budget_overrides == ("train_steps=7",)
     assert cache.train_config(p, "lift", "meanflow", 0).train_steps == 7
@@ -465,7 +450,7 @@ def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path,
     assert table["val_loss"].tolist() == [0.1] and table["rmse_cm"].tolist() == [0.5]
 
 
-def test_frozen_encoder_design_runs_every_stage():
+def test_frozen_encoder_design_runs_every_stage(tiny):
     """The frozen-encoder design of Table 1 (no profile uses it now, so no notebook runs it):
     pretraining, cached features, training on them and evaluation through the composed
     cameras-in policy, each stage reused from the cache the second time."""

@@ -560,6 +560,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_ddp_matches_one_process_on_the_same_global_batch(dataset, tmp_path):
     sets = ["meanflow", "train_steps=4", "batch_size=16", "lr=0.01", "net.width=32", "net.depth=1",
             "log_every=2", "val_every=2"]
