@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from paper_repro.core import config, stats
-from paper_repro.experiments import claims, evidence, profiles
+from paper_repro.experiments import claims, evidence, profiles, report
 
 R, NR, INC, EXC = claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED
 
@@ -383,28 +383,28 @@ def test_missing_tables_are_inconclusive_not_run(tmp_path):
 def test_markdown_and_readme_block():
     table = pd.DataFrame([claims._row("c", "s", "1x", "2.00x", 1.5, 2.5, R, "rule", "e",
                                       note="why")])
-    md = claims.markdown(table.drop(columns="_src"))
+    md = report.markdown(table.drop(columns="_src"))
     assert "| c | s | 1x | 2.00x | [1.5, 2.5] | **reproduced** | why |" in md
     assert "- *c*: rule" in md
-    text = f"intro\n{claims.README_BEGIN}\nold\n{claims.README_END}\nrest\n"
-    new = claims.update_readme(text, md)
+    text = f"intro\n{report.README_BEGIN}\nold\n{report.README_END}\nrest\n"
+    new = report.update_readme(text, md)
     assert "old" not in new and md in new and new.startswith("intro") and new.endswith("rest\n")
     with pytest.raises(ValueError, match="markers"):
-        claims.update_readme("no markers", md)
+        report.update_readme("no markers", md)
 
 
 def test_write_uses_io(tmp_path, monkeypatch):
     monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
     (tmp_path / "results").mkdir()
     readme = tmp_path / "README.md"
-    readme.write_text(f"x\n{claims.README_BEGIN}\n{claims.README_END}\n"
-                      f"{claims.SUMMARY_BEGIN}\n{claims.SUMMARY_END}\n")
-    table = claims.write(readme)
+    readme.write_text(f"x\n{report.README_BEGIN}\n{report.README_END}\n"
+                      f"{report.SUMMARY_BEGIN}\n{report.SUMMARY_END}\n")
+    table = report.write(readme)
     assert (tmp_path / "results" / "claims.csv").is_file()
     assert (tmp_path / "results" / "claims.md").read_text().startswith("# Claims")
     text = readme.read_text()
     assert "Verdict rules" in text and len(table) == len(claims.CLAIMS)
-    assert "Caveats:" in text.split(claims.SUMMARY_BEGIN)[1]
+    assert "Caveats:" in text.split(report.SUMMARY_BEGIN)[1]
 
 
 def test_summary_fills_every_number_from_the_table():
@@ -413,35 +413,35 @@ def test_summary_fills_every_number_from_the_table():
             claims._row("gain", "lift", "+20 pts", "-6 pts", -0.17, 0.06, INC, "rule", "e")]
     table = pd.DataFrame(rows).drop(columns="_src").assign(
         train_git_sha=["a" * 40, "", "b" * 40 + ";" + "a" * 40])
-    text = claims.summary(table, "c" * 40)
+    text = report.summary(table, "c" * 40)
     assert ("- **speed** (paper: 8.0x): reproduced in 1, not reproduced in 1 of 2 settings."
             in text)
     assert "  - reproduced: low-dim: 7.41x." in text and "  - not reproduced: image: 3.90x." in text
     assert "- **gain** (paper: +20 pts): inconclusive in 1 of 1 settings." in text
     assert "Trainings at aaaaaaaaaa, bbbbbbbbbb; table made at cccccccccc." in text
-    assert all(c in text for c in claims.CAVEATS)
+    assert all(c in text for c in report.CAVEATS)
 
 
 def test_readme_summary_is_generated_from_the_committed_claims_table():
-    """README's "What reproduced" block is `claims.summary` of results/claims.csv: no number
+    """README's "What reproduced" block is `report.summary` of results/claims.csv: no number
     in it was typed by hand."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     table = pd.read_csv(root / "results" / "claims.csv", dtype={"train_git_sha": str})
-    block = (root / "README.md").read_text().split(claims.SUMMARY_BEGIN)[1].split(
-        claims.SUMMARY_END)[0]
-    assert block == "\n" + claims.summary(table, table["git_sha"].iloc[0])
+    block = (root / "README.md").read_text().split(report.SUMMARY_BEGIN)[1].split(
+        report.SUMMARY_END)[0]
+    assert block == "\n" + report.summary(table, table["git_sha"].iloc[0])
 
 
 def test_readme_table1_is_generated_from_the_committed_table():
-    """README's Table 1 block is `claims.table1_block` of results/table1_real_robot.csv."""
+    """README's Table 1 block is `report.table1_block` of results/table1_real_robot.csv."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    block = (root / "README.md").read_text().split(claims.TABLE1_BEGIN)[1].split(
-        claims.TABLE1_END)[0]
-    assert block == "\n" + claims.table1_block(root / "results")
+    block = (root / "README.md").read_text().split(report.TABLE1_BEGIN)[1].split(
+        report.TABLE1_END)[0]
+    assert block == "\n" + report.table1_block(root / "results")
 
 
 def test_table1_block_renders_every_row_and_names_its_commit(tmp_path):
@@ -450,12 +450,12 @@ def test_table1_block_renders_every_row_and_names_its_commit(tmp_path):
                   "git_sha": ["c" * 40] * 2, "seeds": ["[0, 1, 2]"] * 2,
                   "date_utc": ["2026-12-18T00:00:00Z"] * 2}
                  ).to_csv(tmp_path / "table1_real_robot.csv", index=False)
-    block = claims.table1_block(tmp_path).splitlines()
+    block = report.table1_block(tmp_path).splitlines()
     assert block[:4] == ["| task | condition | HybridFlow | Diffusion Policy |",
                          "|---|---|---|---|", "| Pick | ID | 5/10 | 4/10 |",
                          "| Fold | Success | 6/10 | 7/10 |"]
     assert "notebook 05 at cccccccccc, training seeds [0, 1, 2]" in block[-1]
-    assert claims.table1_block(tmp_path / "nowhere") is None
+    assert report.table1_block(tmp_path / "nowhere") is None
 
 
 def test_committed_claims_table_is_the_rebuild_of_the_committed_results():

@@ -16,6 +16,8 @@ from pathlib import Path
 import nbformat
 import pytest
 
+from paper_repro.experiments import claims, report
+
 pytestmark = pytest.mark.slow  # minutes: every notebook runs in a kernel (make test-fast skips)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,9 +102,7 @@ def test_notebook_runs_in_smoke_profile(nb, out):
 def test_claims_build_from_the_smoke_outputs(out):
     """``make repro``'s last step, ``paper-repro claims``, on the notebooks' smoke outputs
     (one held-out episode, two seeds: degenerate intervals must not crash it)."""
-    from paper_repro.experiments import claims
-
     table = claims.build(out / "results")
     assert len(table) and set(table["verdict"]) <= {
         claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED}
-    assert claims.markdown(table).startswith("|")
+    assert report.markdown(table).startswith("|")

@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("runs.evaluate", "closed-loop evaluation of a trained policy (CSV, optional videos)"),
     "bench": ("runs.bench", "per-call latency of every sampler (p50/p95)"),
     "repro": ("experiments.pipeline", "run the reproduction stage by stage (cached)"),
-    "claims": ("experiments.claims", "build the claims table from results/"),
+    "claims": ("experiments.report", "build the claims table from results/"),
     "release": ("experiments.release",
                 "start, check or finish the release run (results/RELEASE.json)"),
     "config": ("cli", "list the config fields that --set accepts (type, default, doc)"),

@@ -154,7 +154,6 @@ def finish(results: Path) -> dict:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro release``."""
-
     p = subparsers.add_parser(
         "release", help=commands.COMMANDS["release"][1], formatter_class=commands.FORMATTER,
         description=commands.describe(commands.summary(__doc__), "Works on the repository's "

@@ -189,7 +189,6 @@ def _virtual_next_obs(g: h5py.Group, key: str, final: np.ndarray) -> None:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro demos``."""
-
     p = subparsers.add_parser(
         "demos", help=commands.COMMANDS["demos"][1], formatter_class=commands.FORMATTER,
         description=commands.describe(commands.summary(__doc__), "Only successful episodes are "

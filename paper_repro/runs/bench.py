@@ -171,7 +171,6 @@ def untrained_policies(dataset: str, train_cfg: cfgs.TrainConfig) -> list[Policy
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``paper-repro bench``."""
-
     p = subparsers.add_parser(
         "bench", help=commands.COMMANDS["bench"][1], formatter_class=commands.FORMATTER,
         description=commands.describe(
