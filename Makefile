@@ -27,7 +27,7 @@ lint: install
 test: lint
 	$(BIN)/python -m pytest -q
 
-# everything but the tests marked slow (the notebooks, DDP): under 3 minutes
+# everything but the tests marked slow (notebooks, DDP, stage workers, a killed run)
 test-fast: lint
 	$(BIN)/python -m pytest -q -m "not slow"
 

@@ -281,6 +281,7 @@ def test_run_stage_rejects_unknown_stages_and_tasks(tiny):
         pipeline.run_stage(tiny(), "demos", ["can"])
 
 
+@pytest.mark.slow
 def test_workers_run_a_stage_in_processes_and_match_one_process(capsys, tiny):
     """``--workers 2``: the eval stage (demos, then one job per run: train, roll out, validate)
     on two spawned processes gives the artefacts a single process gives, one progress line
@@ -476,6 +477,7 @@ def test_frozen_encoder_design_runs_every_stage(tiny):
         assert repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2) == ev
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_workers_end_with_a_killed_parent():
     """A stage killed mid-run (SIGKILL: no cleanup runs) leaves no worker behind."""

@@ -528,6 +528,7 @@ def test_checkpoint_holds_no_pickle_and_restores_optimizer_state(dataset, tmp_pa
     assert C.load_checkpoint(tmp_path) is None  # a corrupted checkpoint is never loaded
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset,
                                                                            tmp_path):
     sets = ["objective=\"flow_matching\"", "train_steps=100", "ckpt_every=10", "net.width=32",
