@@ -49,3 +49,7 @@ def __getattr__(name):
     module, attr = _EXPORTS[name]
     value = importlib.import_module(module)
     return value if attr is None else getattr(value, attr)
+
+
+def __dir__():
+    return sorted({*globals(), *_EXPORTS})

@@ -91,7 +91,8 @@ def _imports(path: Path, module: str, modules: set[str]):
         if node.level:
             anchor = module.split(".")[:len(module.split(".")) + is_package - node.level]
             base = ".".join(anchor + ([base] if base else []))
-        return [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+        face = base == module.split(".")[0]  # `from paper_repro import X`: X itself
+        return [f"{base}.{a.name}" if face or f"{base}.{a.name}" in modules else base
                 for a in node.names]
 
     def walk(node, in_function, guarded):
@@ -111,8 +112,10 @@ def _imports(path: Path, module: str, modules: set[str]):
 
 
 def import_violations(root: Path) -> list[str]:
-    """What breaks the layering of the package at ``root``: an import of a higher layer, an
-    import inside a function (unless optional), and every circle of modules."""
+    """What breaks the layering of the package at ``root``: an import of a higher layer, a
+    name taken from the package face (``from paper_repro import train``: its lazy
+    re-exports reach every layer; only ``__version__`` lives there), an import inside a
+    function (unless optional), and every circle of modules."""
     files = {_module_name(p, root): p for p in sorted(root.rglob("*.py"))}
     graph: dict[str, set[str]] = {m: set() for m in files}
     found = []
@@ -124,6 +127,12 @@ def import_violations(root: Path) -> list[str]:
                     module, target) not in LAZY:
                 found.append(f"{where}: {target} imported inside a function")
             if not own or target == module:
+                continue
+            if target == f"{root.name}.__version__":
+                target = root.name
+            elif target not in files:
+                found.append(f"{where}: {target.split('.', 1)[1]} taken from the package "
+                             f"face {root.name}; import it from its layer")
                 continue
             graph[module].add(target)
             low, high = _layer(target), _layer(module)
@@ -169,7 +178,7 @@ def test_imports_only_go_down_the_layers_with_no_circles():
     assert import_violations(PACKAGE) == []
 
 
-def test_the_import_check_catches_an_upward_import_a_hidden_import_and_a_circle(tmp_path):
+def test_the_import_check_catches_each_fault_on_a_synthetic_package(tmp_path):
     pkg = tmp_path / "paper_repro"
     for folder in ("core", "runs"):
         (pkg / folder).mkdir(parents=True)
@@ -179,12 +188,15 @@ def test_the_import_check_catches_an_upward_import_a_hidden_import_and_a_circle(
     (pkg / "runs" / "b.py").write_text("from paper_repro.core import a\n\n\n"
                                        "def f():\n    import rerun\n    from . import c\n")
     (pkg / "runs" / "c.py").write_text(
+        "from paper_repro import __version__, train\n\n"
         "try:\n    import mujoco\nexcept ImportError:\n    pass\n\n\n"
         "if __name__ == '__main__':\n    from paper_repro import cli\n")
     assert import_violations(pkg) == [
         "paper_repro/core/a.py:1: paper_repro.core.a (core) imports paper_repro.runs.b (runs), "
         "a layer above",
         "paper_repro/runs/b.py:6: paper_repro.runs.c imported inside a function",
+        "paper_repro/runs/c.py:1: train taken from the package face paper_repro; import it "
+        "from its layer",
         "circle: paper_repro.core.a -> paper_repro.runs.b -> paper_repro.core.a"]
 
 
@@ -197,5 +209,6 @@ def test_the_public_names_are_reexported_at_the_top():
     assert Policy is policy.Policy and SamplingConfig is config.SamplingConfig
     assert train is train_module.train and evaluate is evaluate_module.evaluate
     assert samplers.SAMPLERS and losses.OBJECTIVES and envs.TASKS == config.TASK_NAMES
+    assert {"Policy", "train", "envs"} <= set(dir(paper_repro))
     assert sorted(p.name for p in PACKAGE.iterdir() if (p / "__init__.py").is_file()) == [
         "core", "experiments", "robot", "runs", "viz"]
