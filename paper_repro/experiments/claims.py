@@ -1,8 +1,8 @@
 """The claims table: each claim of the paper, its value there, ours with a 95% interval, and a
-verdict that follows from the interval by a rule written next to it (``build``; written out
-by ``report``, ``paper-repro claims``).
+verdict that follows from the interval by a rule written next to it.
 
-Reads only the committed ``results/*.csv`` (a fresh clone suffices); missing evidence is
+``build`` makes the table; ``report`` writes it out (``paper-repro claims``). It reads only
+the committed ``results/*.csv`` (a fresh clone suffices); missing evidence is
 ``inconclusive`` with ``ours = NOT_RUN`` ("not run"). Verdicts: ``reproduced``,
 ``not reproduced``, ``inconclusive``, ``exceeded`` (above the claimed range); two conditions at
 once give ``inconclusive``. Intervals (``paper_repro.core.stats``): success differences, Newcombe

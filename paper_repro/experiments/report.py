@@ -1,5 +1,5 @@
-"""The claims table written out: ``results/claims.csv`` and ``results/claims.md``, and the
-README's claims, "What reproduced" and Table 1 blocks (``paper-repro claims``).
+"""The claims table written out: results/claims.csv and results/claims.md, and the README's
+claims, "What reproduced" and Table 1 blocks.
 
     paper-repro claims            # results/claims.csv and results/claims.md
     paper-repro claims --readme   # also rewrite the README's claims block
