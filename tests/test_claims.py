@@ -469,3 +469,27 @@ def test_committed_claims_table_is_the_rebuild_of_the_committed_results():
     rebuilt = pd.read_csv(_io.StringIO(rebuilt.to_csv(index=False)))
     committed = pd.read_csv(results / "claims.csv")[list(rebuilt.columns)]
     pd.testing.assert_frame_equal(committed, rebuilt)
+
+
+def test_versus_best_baseline_takes_the_best_of_8_or_16_steps_seed_means():
+    """Notebook 04's comparison: each baseline's best step count among 8 and 16 (its other
+    counts only when it ran neither), rates and intervals averaged over seeds first."""
+    def point(task, sampler, steps, seed, rate, low, high):
+        return dict(task=task, sampler=sampler, steps=steps, seed=seed, success_rate=rate,
+                    ci_low=low, ci_high=high)
+
+    results = pd.DataFrame([
+        point("lift", "hybridflow", 2, 0, 0.6, 0.5, 0.7),
+        point("lift", "hybridflow", 2, 1, 0.8, 0.7, 0.9),  # seed mean 0.7 in [0.6, 0.8]
+        point("lift", "ddim", 4, 0, 0.95, 0.9, 1.0),  # the best rate, but at 4 steps
+        point("lift", "ddim", 8, 0, 0.5, 0.4, 0.6),
+        point("lift", "ddim", 16, 0, 0.75, 0.65, 0.85),
+        point("lift", "euler", 1, 0, 0.2, 0.1, 0.3),  # no 8 or 16: every count counts
+        point("lift", "euler", 4, 0, 0.4, 0.3, 0.5)])
+    got = evidence.versus_best_baseline(results, ("lift",), {"ddim": "DP", "euler": "ReFlow"})
+    assert got[["baseline", "baseline_steps"]].values.tolist() == [["DP", 16], ["ReFlow", 4]]
+    assert got["baseline_rate"].tolist() == [0.75, 0.4]
+    assert got["hybridflow_rate"].tolist() == pytest.approx([0.7, 0.7])
+    assert got["difference"].tolist() == pytest.approx([-0.05, 0.3])
+    assert got["intervals_overlap"].tolist() == [True, False]  # [0.6, 0.8] vs [0.3, 0.5]
+    assert got["hybridflow_at_least_as_high"].tolist() == [False, True]

@@ -4,6 +4,7 @@ provenance columns.
 
 - ``TABLES`` / ``load_tables``: the ``results/*.csv`` the claims read (those present);
 - ``select``, ``hybridflow``, ``meanflow``, ``table1``: the rows of one setting;
+  ``versus_best_baseline``: notebook 04's HybridFlow against each baseline's best rate;
   ``pooled`` / ``seed_counts``: their success counts, pooled or per training seed;
   ``benchmark_runs``: the latency ratios of each independent benchmark run;
 - ``gate`` / ``uncalibrated``: why a success comparison says nothing ('' if it can speak): a
@@ -68,6 +69,38 @@ def meanflow(s: pd.DataFrame, printed: bool) -> pd.DataFrame:
     upd = s["update"].astype(str) == "printed" if "update" in s else s["sampler"] != s["sampler"]
     mf = s["sampler"] == "meanflow"
     return s[(s["sampler"] == "meanflow_printed") | (mf & upd) if printed else mf & ~upd]
+
+
+def versus_best_baseline(results: pd.DataFrame, tasks, baselines: dict[str, str]
+                         ) -> pd.DataFrame:
+    """Notebook 04's point-by-point look at "HybridFlow at 2 NFE matches or exceeds methods
+    requiring 8-16 steps": per task and baseline sampler (``{sampler: label}``), HybridFlow's
+    rate against the baseline's best rate at 8 or 16 steps (at any step count when neither
+    was run), whether their Wilson intervals overlap and whether HybridFlow's rate is at
+    least as high; rates and interval ends are means over the training seeds. Descriptive
+    (no test); the claim's verdict is ``claims.matches_16_step``'s.
+
+    ``results``: one row per evaluation point with ``task``, ``sampler``, ``steps``,
+    ``success_rate``, ``ci_low``, ``ci_high``. One row per task and baseline, in order."""
+    rows = []
+    for task in tasks:
+        d = results[results["task"] == task].groupby(["sampler", "steps"])[
+            ["success_rate", "ci_low", "ci_high"]].mean()
+        hyb = d.loc[("hybridflow", 2)]
+        for sampler, label in baselines.items():
+            ref = d.loc[sampler]
+            ref = ref[ref.index.isin([8, 16])] if ref.index.isin([8, 16]).any() else ref
+            best_steps = ref["success_rate"].idxmax()
+            best = ref.loc[best_steps]
+            rows.append({"task": task, "baseline": label, "baseline_steps": best_steps,
+                         "baseline_rate": best["success_rate"],
+                         "hybridflow_rate": hyb["success_rate"],
+                         "difference": hyb["success_rate"] - best["success_rate"],
+                         "intervals_overlap": bool(hyb["ci_low"] <= best["ci_high"]
+                                                   and best["ci_low"] <= hyb["ci_high"]),
+                         "hybridflow_at_least_as_high": bool(hyb["success_rate"]
+                                                             >= best["success_rate"])})
+    return pd.DataFrame(rows)
 
 
 def table1(tables: dict, condition: str) -> tuple[pd.DataFrame, pd.DataFrame]:
