@@ -12,7 +12,7 @@ from unittest import mock
 
 import torch
 
-from paper_repro import encoders
+from paper_repro.core import encoders
 
 
 def crop_images(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.Tensor:

@@ -8,7 +8,7 @@ in it). Variants, interleaved in every repetition:
 
 - ``flow_matching``: ``losses.flow_matching_loss`` (the reference);
 - ``meanflow``: ``losses.meanflow_loss`` with the network's tangent-carrying ``net.jvp`` (the
-  default path for ``paper_repro.nets`` networks);
+  default path for ``paper_repro.core.nets`` networks);
 - ``meanflow[torch.func.jvp]``: the same loss with ``torch.func.jvp`` (the network hidden
   behind a plain function, which has no ``jvp``).
 
@@ -56,7 +56,7 @@ import time
 import torch
 from _timing import interleave, print_table, quantile, summarize, write_json
 
-from paper_repro import losses, nets
+from paper_repro.core import losses, nets
 
 DA, H, COND = 7, 16, 38
 RATIO_R_NEQ_T = 0.25
@@ -136,7 +136,8 @@ def image_split_step(cfg):
     and its gradient carried back by hand)."""
     from bench_train_overhead import train_step
 
-    from paper_repro import data, train
+    from paper_repro.core import data
+    from paper_repro.runs import train
 
     _, policy, opt, ds = train_step(cfg)
     ema = copy.deepcopy(policy).requires_grad_(False)
@@ -217,7 +218,9 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
     from _image_before import before_issue_44
     from bench_train_overhead import train_step
 
-    from paper_repro import bench, config, repro
+    from paper_repro.core import config
+    from paper_repro.experiments import repro
+    from paper_repro.runs import bench
 
     cfg = config.override(repro.train_config("full", "pick_place_color", objective, 0),
                           [f'dataset="{dataset}"'])
@@ -314,8 +317,8 @@ def print_split(res: dict) -> None:
 
 
 def main_image(args) -> list[dict]:
-    from paper_repro import demos
-    from paper_repro.profiles import PROFILES
+    from paper_repro.experiments.profiles import PROFILES
+    from paper_repro.robot import demos
 
     torch.set_num_threads(args.threads[0])
     results = []

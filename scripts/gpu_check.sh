@@ -63,7 +63,7 @@ done
 STEPS_JSON="{$(IFS=,; echo "${status[*]}")}" DEVICE=$DEVICE OUT=$OUT "$PY" - <<'EOF'
 import json, os, subprocess
 import torch
-from paper_repro import provenance
+from paper_repro.core import provenance
 gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
 smi = subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
                       "--format=csv,noheader"], capture_output=True, text=True) \

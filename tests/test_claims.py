@@ -7,7 +7,8 @@ import json
 import pandas as pd
 import pytest
 
-from paper_repro import claims, config, evidence, profiles, stats
+from paper_repro.core import config, stats
+from paper_repro.experiments import claims, evidence, profiles, report
 
 R, NR, INC, EXC = claims.REPRODUCED, claims.NOT_REPRODUCED, claims.INCONCLUSIVE, claims.EXCEEDED
 
@@ -137,9 +138,9 @@ def test_a_calibrated_column_of_the_rows_is_used(tmp_path):
 
 def test_sim_tasks_are_the_profiles():
     try:
-        from paper_repro import profiles
+        from paper_repro.experiments import profiles
     except ImportError:  # before the profiles moved out of repro
-        from paper_repro import repro as profiles
+        from paper_repro.experiments import repro as profiles
     assert evidence.SIM_TASKS == profiles.SIM_TASKS
     assert evidence.REAL_TASKS == profiles.REAL_TASKS
     assert set(evidence.TABLE1_TASK.values()) == set(profiles.REAL_TASKS)
@@ -382,28 +383,28 @@ def test_missing_tables_are_inconclusive_not_run(tmp_path):
 def test_markdown_and_readme_block():
     table = pd.DataFrame([claims._row("c", "s", "1x", "2.00x", 1.5, 2.5, R, "rule", "e",
                                       note="why")])
-    md = claims.markdown(table.drop(columns="_src"))
+    md = report.markdown(table.drop(columns="_src"))
     assert "| c | s | 1x | 2.00x | [1.5, 2.5] | **reproduced** | why |" in md
     assert "- *c*: rule" in md
-    text = f"intro\n{claims.README_BEGIN}\nold\n{claims.README_END}\nrest\n"
-    new = claims.update_readme(text, md)
+    text = f"intro\n{report.README_BEGIN}\nold\n{report.README_END}\nrest\n"
+    new = report.update_readme(text, md)
     assert "old" not in new and md in new and new.startswith("intro") and new.endswith("rest\n")
     with pytest.raises(ValueError, match="markers"):
-        claims.update_readme("no markers", md)
+        report.update_readme("no markers", md)
 
 
 def test_write_uses_io(tmp_path, monkeypatch):
     monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path))
     (tmp_path / "results").mkdir()
     readme = tmp_path / "README.md"
-    readme.write_text(f"x\n{claims.README_BEGIN}\n{claims.README_END}\n"
-                      f"{claims.SUMMARY_BEGIN}\n{claims.SUMMARY_END}\n")
-    table = claims.write(readme)
+    readme.write_text(f"x\n{report.README_BEGIN}\n{report.README_END}\n"
+                      f"{report.SUMMARY_BEGIN}\n{report.SUMMARY_END}\n")
+    table = report.write(readme)
     assert (tmp_path / "results" / "claims.csv").is_file()
     assert (tmp_path / "results" / "claims.md").read_text().startswith("# Claims")
     text = readme.read_text()
     assert "Verdict rules" in text and len(table) == len(claims.CLAIMS)
-    assert "Caveats:" in text.split(claims.SUMMARY_BEGIN)[1]
+    assert "Caveats:" in text.split(report.SUMMARY_BEGIN)[1]
 
 
 def test_summary_fills_every_number_from_the_table():
@@ -412,35 +413,35 @@ def test_summary_fills_every_number_from_the_table():
             claims._row("gain", "lift", "+20 pts", "-6 pts", -0.17, 0.06, INC, "rule", "e")]
     table = pd.DataFrame(rows).drop(columns="_src").assign(
         train_git_sha=["a" * 40, "", "b" * 40 + ";" + "a" * 40])
-    text = claims.summary(table, "c" * 40)
+    text = report.summary(table, "c" * 40)
     assert ("- **speed** (paper: 8.0x): reproduced in 1, not reproduced in 1 of 2 settings."
             in text)
     assert "  - reproduced: low-dim: 7.41x." in text and "  - not reproduced: image: 3.90x." in text
     assert "- **gain** (paper: +20 pts): inconclusive in 1 of 1 settings." in text
     assert "Trainings at aaaaaaaaaa, bbbbbbbbbb; table made at cccccccccc." in text
-    assert all(c in text for c in claims.CAVEATS)
+    assert all(c in text for c in report.CAVEATS)
 
 
 def test_readme_summary_is_generated_from_the_committed_claims_table():
-    """README's "What reproduced" block is `claims.summary` of results/claims.csv: no number
+    """README's "What reproduced" block is `report.summary` of results/claims.csv: no number
     in it was typed by hand."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     table = pd.read_csv(root / "results" / "claims.csv", dtype={"train_git_sha": str})
-    block = (root / "README.md").read_text().split(claims.SUMMARY_BEGIN)[1].split(
-        claims.SUMMARY_END)[0]
-    assert block == "\n" + claims.summary(table, table["git_sha"].iloc[0])
+    block = (root / "README.md").read_text().split(report.SUMMARY_BEGIN)[1].split(
+        report.SUMMARY_END)[0]
+    assert block == "\n" + report.summary(table, table["git_sha"].iloc[0])
 
 
 def test_readme_table1_is_generated_from_the_committed_table():
-    """README's Table 1 block is `claims.table1_block` of results/table1_real_robot.csv."""
+    """README's Table 1 block is `report.table1_block` of results/table1_real_robot.csv."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    block = (root / "README.md").read_text().split(claims.TABLE1_BEGIN)[1].split(
-        claims.TABLE1_END)[0]
-    assert block == "\n" + claims.table1_block(root / "results")
+    block = (root / "README.md").read_text().split(report.TABLE1_BEGIN)[1].split(
+        report.TABLE1_END)[0]
+    assert block == "\n" + report.table1_block(root / "results")
 
 
 def test_table1_block_renders_every_row_and_names_its_commit(tmp_path):
@@ -449,12 +450,12 @@ def test_table1_block_renders_every_row_and_names_its_commit(tmp_path):
                   "git_sha": ["c" * 40] * 2, "seeds": ["[0, 1, 2]"] * 2,
                   "date_utc": ["2026-12-18T00:00:00Z"] * 2}
                  ).to_csv(tmp_path / "table1_real_robot.csv", index=False)
-    block = claims.table1_block(tmp_path).splitlines()
+    block = report.table1_block(tmp_path).splitlines()
     assert block[:4] == ["| task | condition | HybridFlow | Diffusion Policy |",
                          "|---|---|---|---|", "| Pick | ID | 5/10 | 4/10 |",
                          "| Fold | Success | 6/10 | 7/10 |"]
     assert "notebook 05 at cccccccccc, training seeds [0, 1, 2]" in block[-1]
-    assert claims.table1_block(tmp_path / "nowhere") is None
+    assert report.table1_block(tmp_path / "nowhere") is None
 
 
 def test_committed_claims_table_is_the_rebuild_of_the_committed_results():
@@ -468,3 +469,27 @@ def test_committed_claims_table_is_the_rebuild_of_the_committed_results():
     rebuilt = pd.read_csv(_io.StringIO(rebuilt.to_csv(index=False)))
     committed = pd.read_csv(results / "claims.csv")[list(rebuilt.columns)]
     pd.testing.assert_frame_equal(committed, rebuilt)
+
+
+def test_versus_best_baseline_takes_the_best_of_8_or_16_steps_seed_means():
+    """Notebook 04's comparison: each baseline's best step count among 8 and 16 (its other
+    counts only when it ran neither), rates and intervals averaged over seeds first."""
+    def point(task, sampler, steps, seed, rate, low, high):
+        return dict(task=task, sampler=sampler, steps=steps, seed=seed, success_rate=rate,
+                    ci_low=low, ci_high=high)
+
+    results = pd.DataFrame([
+        point("lift", "hybridflow", 2, 0, 0.6, 0.5, 0.7),
+        point("lift", "hybridflow", 2, 1, 0.8, 0.7, 0.9),  # seed mean 0.7 in [0.6, 0.8]
+        point("lift", "ddim", 4, 0, 0.95, 0.9, 1.0),  # the best rate, but at 4 steps
+        point("lift", "ddim", 8, 0, 0.5, 0.4, 0.6),
+        point("lift", "ddim", 16, 0, 0.75, 0.65, 0.85),
+        point("lift", "euler", 1, 0, 0.2, 0.1, 0.3),  # no 8 or 16: every count counts
+        point("lift", "euler", 4, 0, 0.4, 0.3, 0.5)])
+    got = evidence.versus_best_baseline(results, ("lift",), {"ddim": "DP", "euler": "ReFlow"})
+    assert got[["baseline", "baseline_steps"]].values.tolist() == [["DP", 16], ["ReFlow", 4]]
+    assert got["baseline_rate"].tolist() == [0.75, 0.4]
+    assert got["hybridflow_rate"].tolist() == pytest.approx([0.7, 0.7])
+    assert got["difference"].tolist() == pytest.approx([-0.05, 0.3])
+    assert got["intervals_overlap"].tolist() == [True, False]  # [0.6, 0.8] vs [0.3, 0.5]
+    assert got["hybridflow_at_least_as_high"].tolist() == [False, True]

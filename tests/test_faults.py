@@ -21,24 +21,14 @@ import pytest
 import safetensors.torch
 import torch
 
-from paper_repro import checkpoint as C
-from paper_repro import (
-    claims,
-    cli,
-    demos,
-    envs,
-    io,
-    pipeline,
-    profiles,
-    provenance,
-    raw,
-    release,
-    repro,
-    stats,
-    train,
-)
-from paper_repro.config import NetConfig, TrainConfig
-from paper_repro.policy import Policy
+from paper_repro import cli
+from paper_repro.core import checkpoint as C
+from paper_repro.core import io, provenance, stats
+from paper_repro.core.config import NetConfig, TrainConfig
+from paper_repro.core.policy import Policy
+from paper_repro.experiments import claims, pipeline, profiles, raw, release, repro
+from paper_repro.robot import demos, envs
+from paper_repro.runs import train
 
 # ----------------------------------------------------------------------------- 4. damage
 

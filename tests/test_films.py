@@ -1,7 +1,6 @@
 """The films of a run: which runs are filmed, made by the eval stage, committed, read back
 on a machine without the weights; the filmstrip file round trip; the training log in raw."""
 
-import dataclasses
 import gzip
 import json
 import os
@@ -12,25 +11,20 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from paper_repro import demos, envs, films, pipeline, profiles, raw, repro, train
-from paper_repro.envs import filmstrip
+from paper_repro.experiments import cache, films, pipeline, profiles, raw, repro
+from paper_repro.robot import demos, envs
+from paper_repro.robot.envs import filmstrip
+from paper_repro.runs import train
+
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
-def tiny(**changes) -> profiles.ReproProfile:
-    """lift only, MeanFlow and DDPM (the two filmed objectives), a few steps."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
-                  objectives=("meanflow", "ddpm"), seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5",
-                                   "ckpt_every=5", "val_windows=16"),
-                  eval_episodes=3, eval_batch=2, step_counts=(2, 16), alphas=(0.15,),
-                  success_alphas=(0.15,), success_tasks=())
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
-
-
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+@pytest.fixture
+def tiny(tiny):
+    """lift's two filmed objectives, MeanFlow and DDPM, 3 episodes, step counts 2 and 16."""
+    return lambda **changes: tiny(**dict(objectives=("meanflow", "ddpm"), eval_episodes=3,
+                                         step_counts=(2, 16), alphas=(0.15,),
+                                         success_tasks=()) | changes)
 
 
 def test_the_films_of_each_run():
@@ -52,10 +46,10 @@ def test_the_films_of_each_run():
     assert films.requests(full, "fabric_fold", "meanflow", 1) == []
     assert films.requests(full, "pick_place_color", "ddpm", 0) == []
     with pytest.raises(ValueError, match="has no film 'nope'; its films: \\['lift_hybridflow2'"):
-        films.ensure_film(full, "lift", "meanflow", 0, "nope")
+        repro.ensure_film(full, "lift", "meanflow", 0, "nope")
 
 
-def test_bad_film_requests_and_profiles_raise():
+def test_bad_film_requests_and_profiles_raise(tiny):
     with pytest.raises(ValueError, match="kind must be one of"):
         films.Film("x", "movie", "hybridflow", 2)
     with pytest.raises(ValueError, match="batch must be"):
@@ -81,10 +75,10 @@ def test_a_strip_round_trips_losslessly(tmp_path):
         list(shot["phases"]), shot["steps"], shot["success"])
 
 
-def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(monkeypatch):
+def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(monkeypatch, tiny):
     p = tiny()
     pipeline.run_stage(p, "eval", progress=False)
-    logs = {o: pd.read_csv(repro.run_dir(p, "lift", o, 0) / "metrics.csv")
+    logs = {o: pd.read_csv(cache.run_dir(p, "lift", o, 0) / "metrics.csv")
             for o in p.objectives}
     for objective, (sampler, steps) in (("meanflow", ("hybridflow", 2)), ("ddpm", ("ddim", 16))):
         name = f"lift_{sampler}{steps}"
@@ -101,8 +95,8 @@ def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(
         assert (video["episode_seed"], video["success"], video["steps"]) == (
             row["episode_seed"], bool(row["success"]), row["episode_length"])
         log = gzip.decompress(raw.raw_path(p, "lift", objective, 0, raw.METRICS).read_bytes())
-        assert log == (repro.run_dir(p, "lift", objective, 0) / "metrics.csv").read_bytes()
-    shutil.rmtree(repro.cache_root(p))  # a new machine: no weights, no logs, no films
+        assert log == (cache.run_dir(p, "lift", objective, 0) / "metrics.csv").read_bytes()
+    shutil.rmtree(cache.cache_root(p))  # a new machine: no weights, no logs, no films
 
     def fail(*args, **kwargs):
         raise AssertionError("trained although the raw files hold the films and logs")
@@ -112,11 +106,11 @@ def test_the_eval_stage_films_and_a_fresh_machine_reads_films_and_logs_from_raw(
         pd.testing.assert_frame_equal(pd.read_csv(repro.run_metrics(p, "lift", objective, 0)),
                                       logs[objective])
         name = films.requests(p, "lift", objective, 0)[0].name
-        assert films.ensure_film(p, "lift", objective, 0, name) == raw.raw_path(
+        assert repro.ensure_film(p, "lift", objective, 0, name) == raw.raw_path(
             p, "lift", objective, 0, raw.FILMS) / name
 
 
-def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsys):
+def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsys, tiny):
     p = tiny(objectives=("meanflow",))
     pipeline.run_stage(p, "eval", progress=False)
     cached = films.film_dir(p, "lift", "meanflow", 0, "lift_hybridflow2")
@@ -126,11 +120,11 @@ def test_a_film_of_other_weights_is_refilmed_and_not_exported(monkeypatch, capsy
     files = raw.export_run(p, "lift", "meanflow", 0)
     assert not any(raw.FILMS in str(f) for f in files)
     assert "filmed with other weights" in capsys.readouterr().err
-    assert films.ensure_film(p, "lift", "meanflow", 0, "lift_hybridflow2") == cached
+    assert repro.ensure_film(p, "lift", "meanflow", 0, "lift_hybridflow2") == cached
     assert films.weights_of(cached) == record["weights_sha256"]  # filmed again
 
 
-def test_sigterm_records_the_interrupted_phase(monkeypatch):
+def test_sigterm_records_the_interrupted_phase(monkeypatch, tiny):
     p = tiny()
 
     def killed(*args, **kwargs):

@@ -1,4 +1,5 @@
-"""Tests of paper_repro.plan (issue 44): the cost model behind ``paper-repro repro --plan``."""
+"""Tests of paper_repro.experiments.plan (issue 44): the cost model behind
+``paper-repro repro --plan``."""
 
 import json
 import statistics
@@ -6,9 +7,10 @@ import statistics
 import pandas as pd
 import pytest
 
-from paper_repro import cli, plan, raw
-from paper_repro.io import REPO_ROOT
-from paper_repro.profiles import get_profile, with_train_overrides
+from paper_repro import cli
+from paper_repro.core.io import REPO_ROOT
+from paper_repro.experiments import plan, raw
+from paper_repro.experiments.profiles import get_profile, with_train_overrides
 
 RAW = REPO_ROOT / "results" / "raw"
 

@@ -1,6 +1,5 @@
 """The committed raw evidence: export, restore, resume without retraining, damage detected."""
 
-import dataclasses
 import gzip
 import io
 import shutil
@@ -8,27 +7,22 @@ import shutil
 import pandas as pd
 import pytest
 
-from paper_repro import demos, pipeline, profiles, raw, repro, train
+from paper_repro.experiments import cache, pipeline, raw, repro
+from paper_repro.robot import demos
+from paper_repro.runs import train
 
 POINT = ("lift", "meanflow", "hybridflow", 2)
 CONDITION = dict(condition="short", knobs={"time_limit": 2.0}, episodes=3)
 
 
-def tiny(**changes) -> profiles.ReproProfile:
-    """One task, MeanFlow only, a few steps (as test_repro's ``tiny``)."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(), objectives=("meanflow",),
-                  seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5",
-                                   "ckpt_every=5", "val_windows=16"),
-                  eval_episodes=2, eval_batch=2, step_counts=(1,), alphas=(0.1, 0.15),
-                  success_alphas=(0.15,), success_tasks=())
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+@pytest.fixture
+def tiny(tiny):
+    """MeanFlow only, step count 1, no success-rate ablation."""
+    return lambda **changes: tiny(**dict(objectives=("meanflow",), step_counts=(1,),
+                                         success_tasks=()) | changes)
 
 
 def _forbid_training(monkeypatch):
@@ -49,14 +43,14 @@ def _artefacts(p) -> dict:
 
 
 def _wipe(p) -> None:
-    shutil.rmtree(repro.cache_root(p))  # checkpoints, policy, demos, every CSV
+    shutil.rmtree(cache.cache_root(p))  # checkpoints, policy, demos, every CSV
 
 
 def _raw_frame(path) -> pd.DataFrame:
     return pd.read_csv(path, dtype=str, keep_default_na=False)
 
 
-def test_export_wipe_restore_and_resume_without_training(monkeypatch):
+def test_export_wipe_restore_and_resume_without_training(monkeypatch, tiny):
     p = tiny()
     before = _artefacts(p)
     files = raw.export_run(p, "lift", "meanflow", 0)
@@ -86,14 +80,14 @@ def test_export_wipe_restore_and_resume_without_training(monkeypatch):
     assert repro.ensure_alpha_validation(p, "lift", 0) in before
     for path, df in before.items():
         pd.testing.assert_frame_equal(pd.read_csv(path), df, check_exact=True)
-    assert not repro.run_dir(p, "lift", "meanflow", 0).exists()
+    assert not cache.run_dir(p, "lift", "meanflow", 0).exists()
 
     _wipe(p)  # without restore: ensure_eval puts the CSV back by itself
     path = repro.ensure_eval(p, *POINT)
     pd.testing.assert_frame_equal(pd.read_csv(path), before[path], check_exact=True)
 
 
-def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch):
+def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch, tiny):
     p = tiny()
     _artefacts(p)
     raw.export_run(p, "lift", "meanflow", 0)
@@ -113,21 +107,21 @@ def test_a_request_the_raw_files_do_not_cover_trains(monkeypatch):
     # a request the raw rows do not fit (other alphas) is recomputed, not taken
     other = tiny(alphas=(0.15, 0.3))
     assert raw.train_key(other, "lift", "meanflow", 0) == raw.train_key(p, "lift", "meanflow", 0)
-    shutil.rmtree(repro.run_dir(p, "lift", "meanflow", 0))
+    shutil.rmtree(cache.run_dir(p, "lift", "meanflow", 0))
     assert repro.eval_from_raw(p, *POINT) is not None
     monkeypatch.setattr(train, "train", lambda *a, **k: calls.append(2) or real(*a, **k))
     df = pd.read_csv(repro.ensure_alpha_validation(other, "lift", 0))
     assert sorted(df["alpha"]) == [0.15, 0.3] and calls[-1] == 2
 
 
-def test_another_training_config_is_never_used(monkeypatch):
+def test_another_training_config_is_never_used(monkeypatch, tiny):
     p = tiny()
     repro.ensure_eval(p, *POINT)
     raw.export_run(p, "lift", "meanflow", 0)
     _wipe(p)
     longer = tiny(train_overrides=("train_steps=12", "log_every=6", "val_every=6",
                                    "ckpt_every=6", "val_windows=16"))
-    assert repro.task_dir(longer, "lift") == "lift"  # the same raw files
+    assert cache.task_dir(longer, "lift") == "lift"  # the same raw files
     assert not raw.is_done(longer, "lift", "meanflow", 0)
     assert raw.restore(longer) == 0
     calls = []
@@ -149,7 +143,7 @@ def _rewrite(path, edit) -> None:
     ("weights", "mixes the weights"),
     ("path", "is not a CSV of this run"),
 ])
-def test_damaged_raw_files_raise(damage, match):
+def test_damaged_raw_files_raise(damage, match, tiny):
     p = tiny()
     repro.ensure_eval(p, *POINT)
     repro.ensure_eval(p, *POINT, **CONDITION)
@@ -166,10 +160,10 @@ def test_damaged_raw_files_raise(damage, match):
         raw.restore(p)
     with pytest.raises(ValueError, match=f"raw evidence .*seed0.evals.csv.gz.*{match}"):
         repro.ensure_eval(p, *POINT)
-    assert not repro.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
+    assert not cache.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
 
 
-def test_export_is_byte_deterministic_and_survives_a_round_trip():
+def test_export_is_byte_deterministic_and_survives_a_round_trip(tiny):
     p = tiny()
     _artefacts(p)
     files = raw.export_run(p, "lift", "meanflow", 0)[:2]
@@ -182,7 +176,7 @@ def test_export_is_byte_deterministic_and_survives_a_round_trip():
     assert [f.read_bytes() for f in files] == first
 
 
-def test_the_export_stage_writes_every_evaluated_run():
+def test_the_export_stage_writes_every_evaluated_run(tiny):
     p = tiny(objectives=("ddpm", "meanflow"))
     repro.ensure_eval(p, *POINT, **CONDITION)  # a notebook's condition: meanflow only
     assert pipeline.run_stage(p, "export", progress=False).keys() == {"export"}
@@ -194,14 +188,14 @@ def raw_text(path) -> str:
     return gzip.decompress(path.read_bytes()).decode()
 
 
-def test_export_needs_evaluations():
+def test_export_needs_evaluations(tiny):
     p = tiny()
     repro.ensure_final_validation(p, "lift", "meanflow", 0)
     with pytest.raises(FileNotFoundError, match="lift/meanflow/seed0 has no evaluation CSV"):
         raw.export_run(p, "lift", "meanflow", 0)
 
 
-def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch):
+def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch, tiny):
     p = tiny(objectives=("ddpm", "meanflow"))
     pipeline.run_stage(p, "eval", progress=False)
     assert raw.is_done(p, "lift", "ddpm", 0)
@@ -209,7 +203,7 @@ def test_the_eval_stage_exports_and_a_fresh_machine_resumes_from_raw(monkeypatch
     table = pd.read_csv(results / "success_rates_tiny.csv")
     runs = pd.read_csv(results / "train_runs_tiny.csv")
     # the eval stage also made what notebooks 02 and 03 read: the validation files are raw
-    val = {(o, r): pd.read_csv(repro.validation_path(p, "lift", o, 0, r))
+    val = {(o, r): pd.read_csv(cache.validation_path(p, "lift", o, 0, r))
            for o, r in (("ddpm", None), ("meanflow", None), ("meanflow", "printed"))}
     record = repro.run_record(p, "lift", "ddpm", 0)
     _wipe(p)

@@ -11,9 +11,10 @@ import pytest
 import safetensors.torch
 import torch
 
-from paper_repro import demos, losses, nets, samplers, toy
-from paper_repro import train as T
-from paper_repro.config import NetConfig, TrainConfig
+from paper_repro.core import losses, nets, samplers, toy
+from paper_repro.core.config import NetConfig, TrainConfig
+from paper_repro.robot import demos
+from paper_repro.runs import train as T
 
 
 def small_mlp(time_scale=nets.TIME_SCALE, seed=0):
@@ -293,7 +294,7 @@ def test_a_snapshot_is_the_run_of_its_budget(dataset, tmp_path):
 
 def test_default_recipes_keep_the_release_key(dataset):
     # a config at the defaults is keyed without the fields added after the first release
-    from paper_repro import config as cfgs
+    from paper_repro.core import config as cfgs
 
     cfg = TrainConfig(dataset=dataset)
     key = cfgs.key_dict(cfg)

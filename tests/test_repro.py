@@ -11,38 +11,13 @@ import pandas as pd
 import pytest
 import torch
 
-from paper_repro import (
-    cli,
-    data,
-    demos,
-    envs,
-    evaluate,
-    losses,
-    pipeline,
-    profiles,
-    provenance,
-    raw,
-    repro,
-    samplers,
-    train,
-)
+from paper_repro import cli
+from paper_repro.core import data, losses, provenance, samplers
+from paper_repro.experiments import cache, pipeline, profiles, raw, repro
+from paper_repro.robot import demos, envs
+from paper_repro.runs import evaluate, train
 
-
-def tiny(**changes) -> profiles.ReproProfile:
-    """One task, two objectives, a few steps: every path of the driver in seconds."""
-    fields = dict(name="tiny", sim_tasks=("lift",), real_tasks=(),
-                  objectives=("ddpm", "meanflow"), seeds=(0,), sim_demos=3,
-                  train_overrides=("train_steps=10", "log_every=5", "val_every=5", "ckpt_every=5",
-                                   "val_windows=16"),
-                  eval_episodes=2, eval_batch=2, step_counts=(1, 16), alphas=(0.1, 0.15),
-                  success_alphas=(0.15,), success_tasks=("lift",))
-    return dataclasses.replace(profiles.PROFILES["smoke"], **fields | changes)
-
-
-@pytest.fixture(autouse=True)
-def _isolated(tmp_path, monkeypatch):
-    monkeypatch.setenv("PAPER_REPRO_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setenv("PAPER_REPRO_OUT", str(tmp_path / "out"))
+pytestmark = pytest.mark.usefixtures("isolated")
 
 
 def _forbid(monkeypatch, module, name):
@@ -60,7 +35,7 @@ def test_presets_are_valid_and_fair():
         assert 0.02 in p.alphas or name == "smoke"
     smoke = profiles.PROFILES["smoke"]
     assert smoke.train_overrides[0] == "train_steps=100"
-    assert repro.train_config(smoke, "lift", "ddpm", 0).train_steps == 100
+    assert cache.train_config(smoke, "lift", "ddpm", 0).train_steps == 100
     assert profiles.CALIBRATION == ("ddpm", "ddim", 16)
     with pytest.raises(ValueError, match="unknown profile 'nope'"):
         profiles.get_profile("nope")
@@ -70,7 +45,7 @@ def test_presets_are_valid_and_fair():
     assert min(full.alphas) <= 0.02 and max(full.alphas) >= 0.7
     assert sum(0.1 <= a <= 0.3 for a in full.alphas) >= 6  # dense around 0.1-0.3
     # the same training config for every objective but the objective itself
-    cfgs = {o: repro.train_config(full, "lift", o, 0) for o in full.objectives}
+    cfgs = {o: cache.train_config(full, "lift", o, 0) for o in full.objectives}
     assert len({dataclasses.replace(c, objective="ddpm") for c in cfgs.values()}) == 1
 
 
@@ -91,7 +66,7 @@ def test_presets_are_valid_and_fair():
     (dict(knobs={"can": {"time_limit": 5.0}}), "not a task of the profile"),
     (dict(name="no spaces"), "identifier"),
 ])
-def test_bad_profile_raises(changes, match):
+def test_bad_profile_raises(changes, match, tiny):
     with pytest.raises((ValueError, TypeError), match=match):
         tiny(**changes)
 
@@ -100,19 +75,19 @@ def test_real_train_overrides_reach_the_real_tasks_only():
     p = dataclasses.replace(profiles.PROFILES["full"], real_train_overrides=("batch_size=48",))
     p = profiles.with_train_overrides(p, ["train_steps=123"])
     assert p.train_overrides_of("fabric_fold")[-2:] == ("batch_size=48", "train_steps=123")
-    real, sim = (repro.train_config(p, t, "ddpm", 0) for t in ("fabric_fold", "lift"))
+    real, sim = (cache.train_config(p, t, "ddpm", 0) for t in ("fabric_fold", "lift"))
     assert (real.batch_size, real.train_steps) == (48, 123)
-    base = repro.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
+    base = cache.train_config(profiles.PROFILES["full"], "lift", "ddpm", 0)
     assert (sim.batch_size, sim.train_steps) == (base.batch_size, 123)
     # another real-robot design trains into another directory; demos stay shared
     other = dataclasses.replace(p, real_train_overrides=("batch_size=32",))
-    assert repro.run_dir(other, "fabric_fold", "ddpm", 0) != repro.run_dir(p, "fabric_fold",
+    assert cache.run_dir(other, "fabric_fold", "ddpm", 0) != cache.run_dir(p, "fabric_fold",
                                                                             "ddpm", 0)
-    assert repro.run_dir(other, "lift", "ddpm", 0) == repro.run_dir(p, "lift", "ddpm", 0)
-    assert repro.demos_path(other, "fabric_fold") == repro.demos_path(p, "fabric_fold")
+    assert cache.run_dir(other, "lift", "ddpm", 0) == cache.run_dir(p, "lift", "ddpm", 0)
+    assert cache.demos_path(other, "fabric_fold") == cache.demos_path(p, "fabric_fold")
 
 
-def test_check_task():
+def test_check_task(tiny):
     p = tiny()
     p.check_task("lift")
     with pytest.raises(ValueError, match="unknown task 'can' for profile 'tiny'; known: lift"):
@@ -123,7 +98,7 @@ def test_check_task():
         repro.eval_points(p, ["can"])
 
 
-def test_the_default_alpha_and_refine_live_in_samplers():
+def test_the_default_alpha_and_refine_live_in_samplers(tiny):
     assert not hasattr(repro, "DEFAULT_ALPHA") and not hasattr(profiles, "DEFAULT_ALPHA")
     hybrid = [pt for pt in repro.eval_points(tiny()) if pt[2] == "hybridflow"]
     assert (samplers.DEFAULT_ALPHA, samplers.DEFAULT_REFINE) in {(pt[4], pt[5]) for pt in hybrid}
@@ -134,15 +109,15 @@ def test_the_default_alpha_and_refine_live_in_samplers():
                 if pt[1] == objective and pt[2] == sampler} >= set(tiny().step_counts)
 
 
-def test_knobs_change_the_cache_names():
+def test_knobs_change_the_cache_names(tiny):
     p = tiny(knobs={"lift": {"time_limit": 6.0}})
-    assert repro.task_dir(p, "lift").startswith("lift-")
-    assert repro.task_dir(tiny(), "lift") == "lift"
+    assert cache.task_dir(p, "lift").startswith("lift-")
+    assert cache.task_dir(tiny(), "lift") == "lift"
     with pytest.raises(TypeError):
         p.knobs["lift"]["time_limit"] = 1.0  # frozen all the way down
 
 
-def test_every_stage_caches(monkeypatch):
+def test_every_stage_caches(monkeypatch, tiny):
     p = tiny()
     demo = repro.ensure_demos(p, "lift")
     run = repro.ensure_run(p, "lift", "meanflow", 0)
@@ -156,18 +131,18 @@ def test_every_stage_caches(monkeypatch):
     assert repro.ensure_eval(p, "lift", "meanflow", "hybridflow", 2) == ev
     assert repro.ensure_alpha_validation(p, "lift", 0) == val
     assert ev.name == "hybridflow-2-a0.15-reflow-seed0.csv"
-    assert run.relative_to(repro.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
+    assert run.relative_to(cache.cache_root(p)).as_posix() == "runs/lift/meanflow/seed0"
 
 
-def test_alpha_validation_reproduces_the_logged_loss():
+def test_alpha_validation_reproduces_the_logged_loss(tiny):
     p = tiny()
     df = pd.read_csv(repro.ensure_alpha_validation(p, "lift", 0)).set_index("alpha")
-    logged = pd.read_csv(repro.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
+    logged = pd.read_csv(cache.run_dir(p, "lift", "meanflow", 0) / "metrics.csv")
     assert df.loc[0.15, "val_loss"] == pytest.approx(logged["val_hybridflow_2"].iloc[-1],
                                                      rel=1e-5)
 
 
-def test_recompute_rebuilds_once(monkeypatch):
+def test_recompute_rebuilds_once(monkeypatch, tiny):
     p = tiny()
     repro.ensure_demos(p, "lift")
     calls = []
@@ -182,7 +157,7 @@ def test_recompute_rebuilds_once(monkeypatch):
         repro.ensure_demos(p, "lift", recompute="1")
 
 
-def test_eval_points_and_calibration():
+def test_eval_points_and_calibration(tiny):
     p = tiny()
     points = repro.eval_points(p)
     assert len(points) == len(set(points))
@@ -197,7 +172,7 @@ def test_eval_points_and_calibration():
         pipeline.calibrate(p, ["can"], progress=False)
 
 
-def test_cli_demos_stage(monkeypatch, tmp_path):
+def test_cli_demos_stage(monkeypatch, tmp_path, tiny):
     monkeypatch.setitem(profiles.PROFILES, "smoke", tiny(name="smoke"))
     assert cli.main(["repro", "--profile", "smoke", "--stage", "demos", "--quiet"]) == 0
     assert (tmp_path / "cache" / "smoke" / "demos" / "lift.hdf5").is_file()
@@ -227,7 +202,7 @@ def test_cli_bad_input_exits_2(argv, message, capsys):
 def test_cli_device_reaches_the_trainings_and_is_restored(monkeypatch):
     """``repro --device`` is the default device of ``train.train`` for the stage (the
     environment its spawned workers inherit), and only for the stage."""
-    from paper_repro import train
+    from paper_repro.runs import train
 
     monkeypatch.delenv(train.DEVICE_ENV, raising=False)
     seen = []
@@ -252,17 +227,17 @@ def test_cli_bad_choice_exits_2(argv, capsys):
         capsys.readouterr().err)
 
 
-def test_knobs_reach_demos_and_evaluation(monkeypatch):
+def test_knobs_reach_demos_and_evaluation(monkeypatch, tiny):
     p = tiny(knobs={"lift": {"time_limit": 2.0}})  # 40 control steps
     path = repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     df = pd.read_csv(path)
     assert (df["episode_length"] <= 40).all() and set(df["knobs"]) == {'{"time_limit": 2.0}'}
-    assert path.parent.parent.name == repro.task_dir(p, "lift") != "lift"
+    assert path.parent.parent.name == cache.task_dir(p, "lift") != "lift"
     _forbid(monkeypatch, evaluate, "rollout_batch")
     assert repro.ensure_eval(p, "lift", "ddpm", "ddim", 16) == path
 
 
-def test_with_knobs():
+def test_with_knobs(tiny):
     p = profiles.with_knobs(tiny(), ["lift.time_limit=5", "lift.cube_range=0.05"])
     assert p.knobs_of("lift") == {"time_limit": 5, "cube_range": 0.05}
     for bad in (["lift"], ["lift=3"], [".x=1"]):
@@ -270,10 +245,10 @@ def test_with_knobs():
             profiles.with_knobs(tiny(), bad)
 
 
-def test_final_validation_windows_average_to_the_logged_loss():
+def test_final_validation_windows_average_to_the_logged_loss(tiny):
     p = tiny()
     df = pd.read_csv(repro.ensure_final_validation(p, "lift", "ddpm", 0))
-    logged = pd.read_csv(repro.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
+    logged = pd.read_csv(cache.run_dir(p, "lift", "ddpm", 0) / "metrics.csv").iloc[-1]
     means = df.groupby("column")["val_loss"].mean()
     assert set(means.index) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
     for col, mean in means.items():
@@ -281,7 +256,7 @@ def test_final_validation_windows_average_to_the_logged_loss():
     assert df.groupby("column")["window"].nunique().nunique() == 1  # same windows per column
 
 
-def test_alpha_validation_paired_differences():
+def test_alpha_validation_paired_differences(tiny):
     df = pd.read_csv(repro.ensure_alpha_validation(tiny(), "lift", 0))
     best = df.loc[df["val_loss"].idxmin()]
     assert best["minus_best"] == 0 and (df["minus_best"] >= 0).all()
@@ -294,7 +269,7 @@ def test_alpha_validation_paired_differences():
         (df["val_loss"] - best["val_loss"]).to_numpy(), rel=1e-6, abs=1e-9)
 
 
-def test_aggregate_keeps_only_the_profiles_knobs():
+def test_aggregate_keeps_only_the_profiles_knobs(tiny):
     p, attempt = tiny(), tiny(knobs={"lift": {"time_limit": 2.0}})  # same cache root
     repro.ensure_eval(p, "lift", "ddpm", "ddim", 16)
     repro.ensure_eval(attempt, "lift", "ddpm", "ddim", 16)
@@ -304,7 +279,7 @@ def test_aggregate_keeps_only_the_profiles_knobs():
     assert len(runs) == 1 and list(runs["objective"]) == ["ddpm"]
 
 
-def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
+def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch, tiny):
     p = tiny()
     run = repro.ensure_run(p, "lift", "ddpm", 0)
     record = json.loads((run / "run.json").read_text())
@@ -319,7 +294,7 @@ def test_runs_cached_under_the_old_field_names_are_still_used(monkeypatch):
     assert set(df["column"]) == {f"val_{s}_{k}" for s, k in losses.OBJECTIVES["ddpm"].val_samplers}
 
 
-def test_run_stage_rejects_unknown_stages_and_tasks():
+def test_run_stage_rejects_unknown_stages_and_tasks(tiny):
     assert pipeline.STAGES == ("calibrate", "demos", "pretrain", "features", "train", "eval",
                                "export", "all")
     with pytest.raises(ValueError, match="unknown stage 'nope'"):
@@ -328,7 +303,8 @@ def test_run_stage_rejects_unknown_stages_and_tasks():
         pipeline.run_stage(tiny(), "demos", ["can"])
 
 
-def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
+@pytest.mark.slow
+def test_workers_run_a_stage_in_processes_and_match_one_process(capsys, tiny):
     """``--workers 2``: the eval stage (demos, then one job per run: train, roll out, validate)
     on two spawned processes gives the artefacts a single process gives, one progress line
     per run, seed by seed; the phases' wall times go to results/stage_times."""
@@ -338,13 +314,13 @@ def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
     assert err.count("[complete ") == 2 and "[eval " not in err
     assert "lift/ddpm/0" in err and "lift/ddpm/1" in err
     points = repro.eval_points(p)
-    paths = [repro.eval_path(p, *pt) for pt in points]
+    paths = [cache.eval_path(p, *pt) for pt in points]
     parallel = [pd.read_csv(path)["success"].tolist() for path in paths]
     for path in paths:  # the same points again, in this process
         path.unlink()
     pipeline.run_stage(p, "eval", workers=1, progress=False)
     assert [pd.read_csv(path)["success"].tolist() for path in paths] == parallel
-    out = repro.cache_root(p).parent.parent / "out" / "results"
+    out = cache.cache_root(p).parent.parent / "out" / "results"
     assert (out / "success_rates_tiny.csv").is_file()
     times = pd.read_csv(out / "stage_times_tiny.csv")
     assert list(times["phase"]) == ["demos", "complete"] * 2  # the rerun: a row per phase
@@ -353,7 +329,7 @@ def test_workers_run_a_stage_in_processes_and_match_one_process(capsys):
     assert (times["wall_s"] >= 0).all() and times["wall_s"].iloc[1] > 0 and "git_sha" in times
 
 
-def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch):
+def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch, tiny):
     calls = []
     monkeypatch.setattr(provenance, "commit_outputs",
                         lambda paths, message: calls.append(([Path(x) for x in paths], message)))
@@ -369,7 +345,7 @@ def test_the_eval_stage_commits_each_finished_run_when_asked(monkeypatch):
     assert calls == []
 
 
-def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypatch):
+def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypatch, tiny):
     """Ctrl-C during the second run: the first run's raw files are committed, the phase's
     row (1 of 2 runs finished) is written and committed, and the interrupt propagates."""
     calls = []
@@ -392,15 +368,15 @@ def test_an_interrupted_eval_stage_keeps_its_finished_runs_and_its_time(monkeypa
     assert raw.is_done(p, "lift", "ddpm", 0) and not raw.is_done(p, "lift", "ddpm", 1)
 
 
-def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs():
+def test_the_stage_refuses_runs_on_other_data_than_the_committed_runs(tiny):
     p = tiny(objectives=("ddpm",), seeds=(0,), step_counts=(1,), alphas=(0.15,))
     pipeline.run_stage(p, "eval", progress=False)
-    with h5py.File(repro.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
+    with h5py.File(cache.demos_path(p, "lift"), "a") as f:  # other bytes than seed 0 read
         f.attrs["touched"] = 1
     with pytest.raises(ValueError, match=r"lift: its committed runs trained on data with "
                                          r"sha256 [0-9a-f]{10} \(ddpm seed 0\), but .*lift"):
         pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "eval", progress=False)
-    assert not repro.run_dir(p, "lift", "ddpm", 1).exists()  # refused before training
+    assert not cache.run_dir(p, "lift", "ddpm", 1).exists()  # refused before training
     pipeline.run_stage(dataclasses.replace(p, seeds=(0, 1)), "train", progress=False,
                        recompute=True)  # retraining them all reads the one file: allowed
 
@@ -417,22 +393,22 @@ def test_run_requests_add_the_named_conditions_of_the_task():
     assert {pt[1] for pt, _ in lift} == {"meanflow"}
 
 
-def test_workers_must_be_positive():
+def test_workers_must_be_positive(tiny):
     with pytest.raises(ValueError, match="workers must be an integer >= 1"):
         pipeline.run_stage(tiny(), "demos", workers=0)
     assert pipeline.default_workers() >= 1
 
 
-def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
+def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table(tiny):
     p = tiny()
     pipeline.calibrate(p, progress=False)
-    ev = repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
+    ev = cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0,
                          seed_block="calibration")
     df = pd.read_csv(ev)
     assert set(df["seed_block"]) == {"calibration"}
     assert df["episode_seed"].min() >= envs.CALIBRATION_SEED_OFFSET
-    assert not repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0).exists()
-    out = repro.cache_root(p).parent.parent / "out" / "results"
+    assert not cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0).exists()
+    out = cache.cache_root(p).parent.parent / "out" / "results"
     cal = pd.read_csv(out / "calibration_tiny.csv")
     assert list(cal["seed_block"]) == ["calibration"]
     fail = pd.read_csv(out / "calibration_failures_tiny.csv")
@@ -440,14 +416,14 @@ def test_calibration_uses_its_own_seed_block_and_writes_the_failure_table():
     assert fail.loc[fail["mode"] == "success", "count"].item() == cal["successes"].item()
 
 
-def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos():
+def test_a_budget_attempt_keeps_its_runs_apart_but_shares_the_demos(tiny):
     p = profiles.with_train_overrides(tiny(), ["train_steps=7"])
     assert p.budget_overrides == ("train_steps=7",)
-    assert repro.train_config(p, "lift", "meanflow", 0).train_steps == 7
-    assert repro.run_dir(p, "lift", "meanflow", 0) != repro.run_dir(tiny(), "lift", "meanflow", 0)
-    assert repro.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) != \
-        repro.eval_path(tiny(), "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0)
-    assert repro.demos_path(p, "lift") == repro.demos_path(tiny(), "lift")
+    assert cache.train_config(p, "lift", "meanflow", 0).train_steps == 7
+    assert cache.run_dir(p, "lift", "meanflow", 0) != cache.run_dir(tiny(), "lift", "meanflow", 0)
+    assert cache.eval_path(p, "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0) != \
+        cache.eval_path(tiny(), "lift", "ddpm", "ddim", 16, 0.15, "reflow", 0)
+    assert cache.demos_path(p, "lift") == cache.demos_path(tiny(), "lift")
     assert profiles.with_train_overrides(tiny(), []) == tiny()
     with pytest.raises(ValueError):
         profiles.with_train_overrides(tiny(), ["no_such_field=1"])
@@ -472,7 +448,8 @@ def test_appended_rows_replace_their_key_and_keep_rows_of_an_older_schema(tmp_pa
 
 def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path, monkeypatch):
     """A cached probe written into results/ again by later code keeps its own git sha."""
-    from paper_repro import pretrain, provenance
+    from paper_repro.core import provenance
+    from paper_repro.robot import pretrain
 
     enc = tmp_path / "encoder"
     enc.mkdir()
@@ -496,11 +473,11 @@ def test_probe_rows_keep_the_provenance_of_the_code_that_computed_them(tmp_path,
     assert table["val_loss"].tolist() == [0.1] and table["rmse_cm"].tolist() == [0.5]
 
 
-def test_frozen_encoder_design_runs_every_stage():
+def test_frozen_encoder_design_runs_every_stage(tiny):
     """The frozen-encoder design of Table 1 (no profile uses it now, so no notebook runs it):
     pretraining, cached features, training on them and evaluation through the composed
     cameras-in policy, each stage reused from the cache the second time."""
-    from paper_repro import features, pretrain
+    from paper_repro.robot import features, pretrain
 
     small = pretrain.PretrainConfig(scenes=8, val_scenes=4, steps=2, batch_size=4)
     with pytest.raises(ValueError, match="two designs"):  # the profiles' end-to-end CNN
@@ -510,10 +487,10 @@ def test_frozen_encoder_design_runs_every_stage():
     assert p.uses_encoder("fabric_fold") and not p.uses_encoder("lift")
     ev = repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2)
     assert len(pd.read_csv(ev)) == p.eval_episodes
-    cfg = repro.train_config(p, "fabric_fold", "meanflow", 0)
-    assert cfg.dataset == str(repro.features_path(p, "fabric_fold"))
+    cfg = cache.train_config(p, "fabric_fold", "meanflow", 0)
+    assert cfg.dataset == str(cache.features_path(p, "fabric_fold"))
     policy = repro.policy_dir(p, "fabric_fold", "meanflow", 0)
-    assert policy.name == "image_policy" and policy.is_relative_to(repro.run_dir(
+    assert policy.name == "image_policy" and policy.is_relative_to(cache.run_dir(
         p, "fabric_fold", "meanflow", 0))
     with pytest.MonkeyPatch.context() as mp:
         for module, name in ((pretrain, "pretrain"), (features, "write_features"),
@@ -522,6 +499,7 @@ def test_frozen_encoder_design_runs_every_stage():
         assert repro.ensure_eval(p, "fabric_fold", "meanflow", "hybridflow", 2) == ev
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_workers_end_with_a_killed_parent():
     """A stage killed mid-run (SIGKILL: no cleanup runs) leaves no worker behind."""
@@ -532,7 +510,7 @@ def test_workers_end_with_a_killed_parent():
     parent = subprocess.Popen([sys.executable, "-c", (
         "import multiprocessing, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
-        "from paper_repro import pipeline\n"
+        "from paper_repro.experiments import pipeline\n"
         "if __name__ == '__main__':\n"
         "    ctx = multiprocessing.get_context('spawn')\n"
         "    pool = ProcessPoolExecutor(2, mp_context=ctx, initializer=pipeline._init_worker)\n"

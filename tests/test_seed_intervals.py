@@ -5,7 +5,7 @@ difference is known."""
 import numpy as np
 import pytest
 
-from paper_repro import stats
+from paper_repro.core import stats
 
 
 def test_t_interval_matches_the_textbook():

@@ -8,8 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from paper_repro import config as cfgs
-from paper_repro import io, profiles, raw, study
+from paper_repro.core import config as cfgs
+from paper_repro.core import io
+from paper_repro.experiments import profiles, raw, study
 
 
 def test_every_method_gets_the_same_number_of_trials():
@@ -179,7 +180,7 @@ def test_evidence_off_the_calibration_block_is_refused(tmp_path):
 def test_the_study_is_a_design_log_for_the_release_check(tmp_path):
     # rows of other code under raw/study/ and in budget.csv / tuning.csv are not the
     # release's results; the same rows elsewhere are
-    from paper_repro import release
+    from paper_repro.experiments import release
 
     results = tmp_path / "results"
     study_dir = results / "raw" / "study" / "can" / "ddpm" / "release"
