@@ -21,7 +21,7 @@ MLP (width 256, depth 4).
     .venv/bin/python benchmarks/bench_train_step.py --nets mlp --threads 1 2 --json out.json
 
 ``--policy-net image`` (issue 44) times the Table 1 image policy's training step instead
-(``repro.train_config("full", "pick_place_color", objective, 0)``: both 84 px cameras
+(``cache.train_config("full", "pick_place_color", objective, 0)``: both 84 px cameras
 through the end-to-end CNN, batch 64, the ``full`` MLP; 10 scripted demos), split into the
 parts of one step, each timed in sequence inside the same step:
 
@@ -219,10 +219,10 @@ def bench_image(objective: str, dataset: str, reps: int, compiled: bool = False)
     from bench_train_overhead import train_step
 
     from paper_repro.core import config
-    from paper_repro.experiments import repro
+    from paper_repro.experiments import cache
     from paper_repro.runs import bench
 
-    cfg = config.override(repro.train_config("full", "pick_place_color", objective, 0),
+    cfg = config.override(cache.train_config("full", "pick_place_color", objective, 0),
                           [f'dataset="{dataset}"'])
     names = ("now", "before", *(("compiled",) if compiled else ()))
     parts: dict[str, list[dict]] = {name: [] for name in names}

@@ -26,7 +26,7 @@ from paper_repro.core import checkpoint as C
 from paper_repro.core import io, provenance, stats
 from paper_repro.core.config import NetConfig, TrainConfig
 from paper_repro.core.policy import Policy
-from paper_repro.experiments import claims, pipeline, profiles, raw, release, repro
+from paper_repro.experiments import cache, pipeline, profiles, raw, release, report, repro
 from paper_repro.robot import demos, envs
 from paper_repro.runs import train
 
@@ -74,7 +74,7 @@ def exported(tmp_path, monkeypatch):
         step_counts=(1,), alphas=(0.15,), success_alphas=(0.15,), success_tasks=())
     repro.ensure_eval(p, *POINT)
     files = raw.export_run(p, "lift", "meanflow", 0)
-    shutil.rmtree(repro.cache_root(p))
+    shutil.rmtree(cache.cache_root(p))
     return p, files
 
 
@@ -98,7 +98,7 @@ def test_1a_an_edited_success_is_refused_by_restore_and_eval_from_raw(exported):
         raw.restore(p)
     with pytest.raises(ValueError, match=match):
         repro.eval_from_raw(p, *POINT)  # what the notebooks read
-    assert not repro.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
+    assert not cache.eval_path(p, *POINT, 0.15, "reflow", 0).exists()
 
 
 def test_1b_claims_and_release_check_refuse_an_edited_raw_file(exported, tmp_path, capsys):
@@ -106,7 +106,7 @@ def test_1b_claims_and_release_check_refuse_an_edited_raw_file(exported, tmp_pat
     evals = raw.raw_path(p, "lift", "meanflow", 0, raw.EVALS)
     _flip_success(evals)
     with pytest.raises(ValueError, match="lift/meanflow/seed0.evals.csv.gz: does not match"):
-        claims.write()
+        report.write()
     results = tmp_path / "out" / "results"
     (results / release.RELEASE_FILE).write_text(json.dumps(
         {"sha": provenance.CODE_SHA if len(provenance.CODE_SHA) == 40 else "a" * 40,
