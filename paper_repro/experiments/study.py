@@ -55,6 +55,7 @@ from paper_repro.core import checkpoint, commands, io, provenance
 from paper_repro.core import config as cfgs
 from paper_repro.core.config import EvalConfig, SamplingConfig
 from paper_repro.experiments import cache, pipeline, raw, repro
+from paper_repro.experiments import plan as plan_
 from paper_repro.experiments.profiles import get_profile
 from paper_repro.runs import evaluate
 from paper_repro.runs import train as T
@@ -372,8 +373,8 @@ def plan(step_s: dict[str, float] | None = None, eval_s: float = 35.0, workers: 
     """Every job with its projected seconds: steps x the objective's measured seconds per
     step (release 1's 10,000-step runs on can and transport, ``results/raw``), plus
     ``eval_s`` per evaluated point (release 1's mean on those tasks, ~35 s), and whether it
-    is done (under ``root``, default ``io.out_root()``); ``attrs["wall_s"]``: a greedy
-    schedule of the jobs left on ``workers``."""
+    is done (under ``root``, default ``io.out_root()``); ``attrs["wall_s"]``: the jobs left
+    in order on ``workers`` (``plan.makespan``)."""
     step_s = step_s or measured_step_s(root)
     rows = []
     for task, name, seed in jobs():
@@ -383,10 +384,7 @@ def plan(step_s: dict[str, float] | None = None, eval_s: float = 35.0, workers: 
                      "points": points, "done": is_done(task, name, seed, root),
                      "seconds": recipe.steps * step_s[recipe.objective] + points * eval_s})
     df = pd.DataFrame(rows)
-    loads = [0.0] * workers
-    for s in df.loc[~df["done"], "seconds"]:
-        loads[loads.index(min(loads))] += s
-    df.attrs["wall_s"] = max(loads)
+    df.attrs["wall_s"] = plan_.makespan(df.loc[~df["done"], "seconds"].tolist(), workers)
     return df
 
 
