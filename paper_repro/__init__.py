@@ -25,6 +25,7 @@ _EXPORTS = {
     "config": ("paper_repro.core.config", None),
     "nets": ("paper_repro.core.nets", None),
     "losses": ("paper_repro.core.losses", None),
+    "recipes": ("paper_repro.core.recipes", None),
     "samplers": ("paper_repro.core.samplers", None),
     "toy": ("paper_repro.core.toy", None),
     "data": ("paper_repro.core.data", None),

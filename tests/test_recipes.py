@@ -11,7 +11,7 @@ import pytest
 import safetensors.torch
 import torch
 
-from paper_repro.core import losses, nets, samplers, toy
+from paper_repro.core import losses, nets, recipes, samplers, toy
 from paper_repro.core.config import NetConfig, TrainConfig
 from paper_repro.robot import demos
 from paper_repro.runs import train as T
@@ -119,7 +119,7 @@ def test_both_targets_agree_at_the_exact_field():
 def test_default_meanflow_draws_are_release_ones():
     # the defaults draw exactly what the first release drew (same generator calls)
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    r, t = losses.sample_meanflow_times(1000, generator=g1)
+    r, t = recipes.sample_meanflow_times(1000, generator=g1)
     a = torch.sigmoid(-0.4 + torch.randn(1000, generator=g2))
     b = torch.sigmoid(-0.4 + torch.randn(1000, generator=g2))
     keep = torch.rand(1000, generator=g2) < 0.25
@@ -130,11 +130,11 @@ def test_default_meanflow_draws_are_release_ones():
 def test_uniform_and_long_jump_samplers():
     n = 200_000
     g = torch.Generator().manual_seed(0)
-    r, t = losses.sample_meanflow_times(n, time_sampler="uniform", ratio_r_neq_t=1.0,
+    r, t = recipes.sample_meanflow_times(n, time_sampler="uniform", ratio_r_neq_t=1.0,
                                         generator=g)
     # max and min of two U(0, 1): means 2/3 and 1/3
     assert abs(t.mean().item() - 2 / 3) < 3e-3 and abs(r.mean().item() - 1 / 3) < 3e-3
-    r, t = losses.sample_meanflow_times(n, time_sampler="long_jump", long_jump_share=0.1,
+    r, t = recipes.sample_meanflow_times(n, time_sampler="long_jump", long_jump_share=0.1,
                                         generator=g)
     jump = (r == 0) & (t >= 0.8)
     assert abs(jump.float().mean().item() - 0.1) < 3e-3
@@ -142,13 +142,13 @@ def test_uniform_and_long_jump_samplers():
     assert abs(t[jump].mean().item() - 0.9) < 2e-3  # uniform on [0.8, 1]
     assert torch.all(r <= t)
     # the logit-normal pairs alone almost never jump that far
-    r0, t0 = losses.sample_meanflow_times(n, generator=g)
+    r0, t0 = recipes.sample_meanflow_times(n, generator=g)
     assert ((t0 - r0) > 0.8).float().mean().item() < 1e-3
 
 
 def test_flow_matching_logit_normal_draws():
     spec = losses.OBJECTIVES["flow_matching"]
-    opts = losses.FlowMatchingOptions(time_sampler="logit_normal", time_mean=0.5)
+    opts = recipes.FlowMatchingOptions(time_sampler="logit_normal", time_mean=0.5)
     got = spec.draws(8, (4, 2), torch.Generator().manual_seed(1), opts)
     g = torch.Generator().manual_seed(1)
     noise = torch.randn(8, 4, 2, generator=g)
@@ -175,7 +175,7 @@ def test_objectives_without_or_with_other_options():
                                          "objective 'ddpm'; known: \\[\\]"):
         TrainConfig(objective="ddpm", loss={"guidance_w": 2})
     cfg = TrainConfig(objective="shortcut", loss={"time_sampler": "logit_normal"})
-    assert cfg.options == losses.ShortcutOptions(time_sampler="logit_normal")
+    assert cfg.options == recipes.ShortcutOptions(time_sampler="logit_normal")
     assert TrainConfig(objective="ddpm").options is None
 
 

@@ -20,7 +20,7 @@ from torch.utils.data import default_collate
 from paper_repro import cli
 from paper_repro.core import checkpoint as C
 from paper_repro.core import config as cfgs
-from paper_repro.core import data, losses, rng, samplers
+from paper_repro.core import data, losses, recipes, rng, samplers
 from paper_repro.core.config import EvalConfig, NetConfig, SamplingConfig, TrainConfig
 from paper_repro.core.data import SequenceDataset
 from paper_repro.core.policy import Policy
@@ -433,7 +433,7 @@ def test_a_checkpoint_written_with_the_old_field_names_is_resumed(dataset, tmp_p
 def _logit_normal_draws(n, shape, g):
     """Flow matching's draws with a logit-normal instead of a uniform time."""
     noise = torch.randn((n, *shape), generator=g)
-    return {"t": losses.sample_logit_normal(n, 0.0, 1.0, generator=g), "noise": noise}
+    return {"t": recipes.sample_logit_normal(n, 0.0, 1.0, generator=g), "noise": noise}
 
 
 def test_a_new_objective_is_one_entry_in_the_registry(dataset, tmp_path, monkeypatch):
