@@ -182,7 +182,7 @@ def test_1e_a_policy_config_edited_to_another_objective_is_refused(knob_run, tmp
 @contextlib.contextmanager
 def _held_by_another_process(target):
     """A live process holding ``target``'s lock for the ``with`` block; yields its pid."""
-    code = ("import sys, time\nfrom paper_repro import io\nwith io.locked(sys.argv[1]):\n"
+    code = ("import sys, time\nfrom paper_repro.core import io\nwith io.locked(sys.argv[1]):\n"
             "    print('held', flush=True)\n    time.sleep(120)\n")
     proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE,
                             text=True)
