@@ -203,11 +203,12 @@ def eval_config(task: str, seed: int, sampler: str, steps: int, alpha: float) ->
 
 
 def is_done(task: str, recipe: str, seed: int, root: Path | None = None) -> bool:
-    """Whether the job's evidence is there and belongs to today's recipe (its config key)."""
+    """Whether the job's evidence is there and belongs to today's recipe (its config key); a
+    record that fails the raw manifest is refused (``raw.verify``), not counted as done."""
     path = raw_dir(task, recipe, root) / f"seed{seed}.run.json"
     if not path.is_file():
         return False
-    record = json.loads(path.read_text())
+    record = json.loads(raw.verify(path, raw_root(root)).read_text())
     return record.get("config") == cfgs.key_dict(train_config(task, RECIPES[recipe], seed))
 
 
@@ -260,8 +261,9 @@ def run(workers: int = 1, commit: bool = False, limit: int | None = None,
         if commit:
             files = [raw_dir(task, name) / f"seed{seed}.{k}"
                      for k in ("evals.csv.gz", "metrics.csv.gz", "run.json")]
-            provenance.commit_outputs(files, f"results/raw/study: {task} {name} seed {seed} "
-                                             f"(code {provenance.CODE_SHA[:10]})")
+            provenance.commit_outputs([*files, raw_root() / raw.MANIFEST],
+                                      f"results/raw/study: {task} {name} seed {seed} "
+                                      f"(code {provenance.CODE_SHA[:10]})")
 
     pipeline.run_jobs(get_profile("full"), "study", todo, workers, progress,
                       on_done=finished, work=_do_job)
